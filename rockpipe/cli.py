@@ -1,0 +1,161 @@
+"""The ``rockpipe`` command line.
+
+User errors (:class:`rockpipe.errors.RockpipeError`) are printed as one
+clear message without a traceback, with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+from . import __version__
+from .errors import RockpipeError
+
+log = logging.getLogger("rockpipe")
+
+
+def _add_engine(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--engine", default=None,
+                        help="'python' (in-process LAMMPS) or the path of an lmp executable; "
+                             "default: $ROCKPIPE_LMP, then the in-process binding, then lmp on the PATH")
+
+
+def _cmd_sample(args) -> int:
+    from .dem.sample import generate_sample
+    from .dem.settings import SampleSettings
+
+    settings = SampleSettings(grain_shape=args.shape, generation_friction_deg=args.friction,
+                              width_ratio=args.width_ratio, depth_ratio=args.depth_ratio, seed=args.seed)
+    sample = generate_sample(settings, args.out, engine=args.engine, n_points=args.points)
+    summary = {k: v for k, v in sample.to_dict().items() if k != "impact_points"}
+    summary["n_impact_points"] = len(sample.impact_points)
+    summary["folder"] = str(sample.folder)
+    if args.json:
+        print(json.dumps(summary, indent=2, sort_keys=True))
+    else:
+        print(f"sample written to {sample.folder}")
+        print(f"  shape {settings.grain_shape}, generation friction {settings.generation_friction_deg} deg, "
+              f"seed {settings.seed}")
+        print(f"  porosity {sample.porosity:.4f}  grains {sample.n_grains}  discs {sample.n_discs}  "
+              f"mass ratio {sample.mass_ratio:.2f}  depth {sample.depth:.3f} m  dt {sample.timestep:.3g} s")
+    return 0
+
+
+def _impact_settings(args):
+    from .dem.settings import ImpactSettings
+
+    return ImpactSettings(radius_ratio=args.radius_ratio, speed=args.speed, angle_deg=args.angle,
+                          spin=args.spin, x=args.x, point=args.point)
+
+
+def _cmd_impact(args) -> int:
+    from .dem.impact import run_impact
+
+    out = args.out or tempfile.mkdtemp(prefix="rockpipe-impact-")
+    result = run_impact(args.sample, _impact_settings(args), out, engine=args.engine)
+    if args.json:
+        payload = result.to_dict()
+        payload["folder"] = str(Path(out).resolve())
+        print(json.dumps(payload, indent=2, sort_keys=True))
+    else:
+        print(f"impact at x = {result.x:.3f} m, R_b = {result.radius:.3f} m, status {result.status}")
+        print("  V_in  = (%+.4f, %+.4f, %+.4f) m/s" % result.v_in)
+        print("  V_re  = (%+.4f, %+.4f, %+.4f) m/s" % result.v_re)
+        print(f"  contact {result.contact_duration * 1e3:.3f} ms, penetration {result.penetration * 1e3:.2f} mm, "
+              f"{result.n_contact_phases} contact phase(s), up to {result.max_contacts} grains")
+        print(f"  run folder {Path(out).resolve()}")
+    return 0
+
+
+def _cmd_verify(args) -> int:
+    from .dem.verify import run_verification
+
+    out = args.out or tempfile.mkdtemp(prefix="rockpipe-verify-")
+    cases = run_verification(out, engine=args.engine)
+    if args.json:
+        print(json.dumps(cases, indent=2, sort_keys=True))
+    else:
+        for case in cases:
+            flag = "ok  " if case["passed"] else "FAIL"
+            worst = max(case["relative_error"].values()) if case["relative_error"] else 0.0
+            print(f"{flag} {case['case']:<28} worst relative error {worst:.2e} (tolerance {case['tolerance']})")
+    return 0 if all(c["passed"] for c in cases) else 1
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(Path(args.out), engine=args.engine, quick=args.quick)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rockpipe", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"rockpipe {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="show progress messages")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="the main job: build a bed, run impacts, write a table")
+    demo.add_argument("--out", default="rockpipe-demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--quick", action="store_true", help="a smaller bed and fewer impacts")
+    _add_engine(demo)
+    demo.set_defaults(func=_cmd_demo)
+
+    dem = sub.add_parser("dem", help="2D DEM impact simulation").add_subparsers(dest="dem_command", required=True)
+
+    sample = dem.add_parser("sample", help="generate a soil sample by gravity deposition")
+    sample.add_argument("--out", required=True, help="sample folder to create")
+    sample.add_argument("--shape", default="disc", choices=["disc", "clump"], help="grain shape")
+    sample.add_argument("--friction", type=float, default=0.0,
+                        help="generation friction angle [deg], the porosity control (default 0)")
+    sample.add_argument("--width-ratio", type=float, default=150.0, help="sample width / R_m (default 150)")
+    sample.add_argument("--depth-ratio", type=float, default=12.5, help="sample depth / R_m (default 12.5)")
+    sample.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    sample.add_argument("--points", type=int, default=100, help="number of impact points (default 100)")
+    sample.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_engine(sample)
+    sample.set_defaults(func=_cmd_sample)
+
+    impact = dem.add_parser("impact", help="one boulder impact on a sample")
+    impact.add_argument("sample", help="sample folder")
+    impact.add_argument("--speed", type=float, default=10.0, help="incident speed V_in [m/s]")
+    impact.add_argument("--angle", type=float, default=30.0, help="incident angle alpha_in [deg], in [0, 90)")
+    impact.add_argument("--spin", type=float, default=0.0, help="incident spin omega_in [rad/s]")
+    impact.add_argument("--radius-ratio", type=float, default=1.0, help="R_b / R_m, in [0.5, 5]")
+    impact.add_argument("--point", type=int, default=0, help="index of the sample's impact point")
+    impact.add_argument("--x", type=float, default=None, help="impact abscissa [m] (overrides --point)")
+    impact.add_argument("--out", default=None, help="run folder (default: a new temporary folder)")
+    impact.add_argument("--json", action="store_true", help="print the result as JSON")
+    _add_engine(impact)
+    impact.set_defaults(func=_cmd_impact)
+
+    verify = dem.add_parser("verify", help="check the engine against Hertz and Chung & Ooi")
+    verify.add_argument("--out", default=None, help="folder for the verification runs")
+    verify.add_argument("--json", action="store_true", help="print every case as JSON")
+    _add_engine(verify)
+    verify.set_defaults(func=_cmd_verify)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except RockpipeError as exc:
+        print(f"rockpipe: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rockpipe: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,103 @@
+"""Write and read LAMMPS data files of ``atom_style sphere`` beds.
+
+rockpipe writes the initial grain layout itself and reads back the files
+LAMMPS' ``write_data`` produces. ``read_data`` turns the density column
+into a mass with the 3D formula m = 4/3 pi r^3 rho even in 2D, and
+``write_data`` inverts the same formula, so masses survive the round trip
+exactly; rockpipe therefore writes that "3D-equivalent" density.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import SampleError
+
+ATOM_COLUMNS = ["id", "type", "diameter", "density", "x", "y", "z"]
+
+
+def density_for_mass(mass, radius):
+    """The ``read_data`` density column that gives ``mass`` [kg/m^3]."""
+    return np.asarray(mass, dtype=float) / (4.0 / 3.0 * math.pi * np.asarray(radius, dtype=float) ** 3)
+
+
+def write_bed(path: str | Path, atoms: pd.DataFrame, box: tuple[float, float, float, float],
+              n_types: int = 2, title: str = "rockpipe bed") -> Path:
+    """Write ``atoms`` (columns id, mol, x, y, radius, mass) as a data file.
+
+    ``box`` is (xlo, xhi, ylo, yhi) [m]; z spans [-0.5, 0.5] (unit thickness).
+    """
+    path = Path(path)
+    xlo, xhi, ylo, yhi = box
+    dens = density_for_mass(atoms["mass"], atoms["radius"])
+    lines = [title, "", f"{len(atoms)} atoms", f"{n_types} atom types", "",
+             f"{float(xlo)!r} {float(xhi)!r} xlo xhi", f"{float(ylo)!r} {float(yhi)!r} ylo yhi", "-0.5 0.5 zlo zhi", "",
+             "Atoms # sphere", ""]
+    for i, d, rho, x, y in zip(atoms["id"], 2.0 * atoms["radius"], dens, atoms["x"], atoms["y"]):
+        lines.append(f"{int(i)} 1 {float(d)!r} {float(rho)!r} {float(x)!r} {float(y)!r} 0.0")
+    lines += ["", "Molecules", ""]
+    lines += [f"{int(i)} {int(m)}" for i, m in zip(atoms["id"], atoms["mol"])]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _sections(text: str) -> dict[str, list[str]]:
+    """Split a data file into {section header: data lines}; header lines under ''."""
+    sections: dict[str, list[str]] = {"": []}
+    current = ""
+    for raw in text.splitlines():
+        line = raw.split("#", 1)[0].strip() if not raw.strip().startswith("Atoms") else raw.strip()
+        if not line:
+            continue
+        head = line.split("#")[0].strip()
+        if head in ("Atoms", "Velocities", "Molecules", "Masses", "Ellipsoids"):
+            current = head
+            sections[current] = []
+        else:
+            sections[current].append(line)
+    return sections
+
+
+def read_bed(path: str | Path) -> tuple[pd.DataFrame, tuple[float, float, float, float]]:
+    """Read a ``write_data`` file of a sphere bed.
+
+    Returns
+    -------
+    atoms : DataFrame
+        Columns id, type, mol, x, y, radius [m], mass [kg], vx, vy [m/s],
+        omegaz [rad/s], sorted by id.
+    box : tuple
+        (xlo, xhi, ylo, yhi) [m].
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SampleError(f"bed data file {path} is missing")
+    try:
+        sections = _sections(path.read_text())
+        box = {}
+        for line in sections[""]:
+            parts = line.split()
+            if len(parts) == 4 and parts[2].endswith("lo") and parts[3].endswith("hi"):
+                box[parts[2][0]] = (float(parts[0]), float(parts[1]))
+        rows = [line.split() for line in sections["Atoms"]]
+        atoms = pd.DataFrame([r[:7] for r in rows], columns=ATOM_COLUMNS).astype(
+            {"id": "int64", "type": "int64", "diameter": float, "density": float,
+             "x": float, "y": float, "z": float})
+    except (KeyError, ValueError, IndexError) as exc:
+        raise SampleError(f"bed data file {path} is corrupt: {exc}") from None
+    if atoms.empty:
+        raise SampleError(f"bed data file {path} has no atoms")
+    atoms["radius"] = atoms["diameter"] / 2.0
+    atoms["mass"] = 4.0 / 3.0 * math.pi * atoms["radius"] ** 3 * atoms["density"]
+    mol = {int(a): int(b) for a, b in (l.split()[:2] for l in sections.get("Molecules", []))}
+    atoms["mol"] = atoms["id"].map(mol).fillna(atoms["id"]).astype("int64")
+    vel = {int(p[0]): (float(p[1]), float(p[2]), float(p[6])) for p in
+           (l.split() for l in sections.get("Velocities", []))}
+    v = np.array([vel.get(int(i), (0.0, 0.0, 0.0)) for i in atoms["id"]])
+    atoms["vx"], atoms["vy"], atoms["omegaz"] = v[:, 0], v[:, 1], v[:, 2]
+    atoms = atoms.drop(columns=["diameter", "density", "z"]).sort_values("id").reset_index(drop=True)
+    return atoms, (*box["x"], *box["y"])

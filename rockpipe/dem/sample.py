@@ -1,0 +1,302 @@
+"""Soil sample generation by gravity deposition, and loading samples back.
+
+A sample folder holds the rendered deck, the LAMMPS log, the initial
+layout, the settled bed (``bed.data``) and ``sample.json``: the settings,
+what was measured (2D porosity, grain count, mass ratio, depth), the time
+step, the impact points, the engine and the deck's hash.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import __version__
+from ..engine import Engine, find_engine, run_and_check
+from ..errors import InputError, SampleError
+from ..parsing import read_key_values
+from ..rundir import RunFolder
+from ..templates import deck_hash, render
+from . import geometry
+from .datafile import read_bed, write_bed
+from .settings import SampleSettings
+
+log = logging.getLogger(__name__)
+
+GRAVITY = 9.81  # [m/s^2]
+SAMPLE_FILE = "sample.json"
+BED_FILE = "bed.data"
+#: Minimum distance between two impact points [m] (paper 2.1: d_i = 0.05 m).
+MIN_POINT_SPACING = 0.05
+#: Share of the width kept free of impact points on each side (wall effects).
+WALL_MARGIN = 0.2
+#: Tsuji damping input during deposition only: the pile must come to rest.
+GENERATION_DAMPING = 0.5
+#: Settled depth aimed at before the cut, as a multiple of H.
+OVERFILL = 1.2
+
+
+@dataclass(frozen=True)
+class Grain:
+    """One grain of the initial layout: a disc or a clump of discs."""
+
+    x: float
+    y: float
+    discs: np.ndarray  # (n, 3): x, y, r in the grain's frame, already rotated
+    mass: float
+
+
+def draw_grains(settings: SampleSettings, n: int, rng: np.random.Generator) -> list[tuple[float, np.ndarray]]:
+    """Draw ``n`` grains: equivalent radius uniform in [r_min, r_max].
+
+    Returns (area, discs) pairs, the discs centred on the grain and
+    randomly oriented for clumps.
+    """
+    r_min, r_max = settings.radius_bounds
+    radii = rng.uniform(r_min, r_max, size=n)
+    grains = []
+    if settings.grain_shape == "disc":
+        for r in radii:
+            grains.append((math.pi * r * r, np.array([[0.0, 0.0, r]])))
+        return grains
+    lo, hi = settings.aspect_ratio_range
+    aspects = rng.uniform(lo, hi, size=n)
+    angles = rng.uniform(0.0, math.pi, size=n)
+    for r, aspect, theta in zip(radii, aspects, angles):
+        discs, area = geometry.clump_discs(float(r), float(aspect))
+        c, s = math.cos(theta), math.sin(theta)
+        rotated = discs.copy()
+        rotated[:, 0] = c * discs[:, 0] - s * discs[:, 1]
+        rotated[:, 1] = s * discs[:, 0] + c * discs[:, 1]
+        grains.append((area, rotated))
+    return grains
+
+
+def expected_grain_count(settings: SampleSettings, porosity_guess: float = 0.18) -> int:
+    """Grains needed to fill the box to OVERFILL * H [-]."""
+    r_min, r_max = settings.radius_bounds
+    mean_area = math.pi * (r_min ** 2 + r_min * r_max + r_max ** 2) / 3.0
+    return int(math.ceil(settings.width * settings.depth * OVERFILL * (1 - porosity_guess) / mean_area))
+
+
+def initial_layout(settings: SampleSettings, rng: np.random.Generator) -> tuple[pd.DataFrame, float]:
+    """Non-overlapping random start: one grain per cell of a jittered grid.
+
+    Returns the atoms table (id, mol, x, y, radius, mass) and the top of
+    the layout [m].
+    """
+    n = expected_grain_count(settings)
+    grains = draw_grains(settings, n, rng)
+    reach = max(float(np.max(np.hypot(d[:, 0], d[:, 1]) + d[:, 2])) for _, d in grains)
+    cell = 2.0 * reach * 1.05
+    per_row = int(settings.width // cell)
+    if per_row < 1:
+        raise InputError("width_ratio", settings.width_ratio, "wide enough for one grain per row")
+    rows = []
+    atom_id = 0
+    density = settings.contact.density
+    for k, (area, discs) in enumerate(grains):
+        row, col = divmod(k, per_row)
+        free = cell / 2.0 - float(np.max(np.hypot(discs[:, 0], discs[:, 1]) + discs[:, 2]))
+        jitter = rng.uniform(-free, free, size=2) * 0.9
+        cx = (col + 0.5) * cell + (settings.width - per_row * cell) / 2.0 + jitter[0]
+        cy = (row + 0.5) * cell + jitter[1]
+        disc_area = float(np.sum(math.pi * discs[:, 2] ** 2))
+        for dx, dy, r in discs:
+            atom_id += 1
+            # each disc's share of the grain's mass rho * area (unit thickness)
+            rows.append((atom_id, k + 1, cx + dx, cy + dy, r, density * area * (math.pi * r * r) / disc_area))
+    atoms = pd.DataFrame(rows, columns=["id", "mol", "x", "y", "radius", "mass"])
+    top = (n // per_row + 1) * cell
+    return atoms, top
+
+
+def grain_table(atoms: pd.DataFrame) -> pd.DataFrame:
+    """One row per grain (molecule): mass [kg], centre of mass [m], disc count."""
+    g = atoms.assign(mx=atoms["mass"] * atoms["x"], my=atoms["mass"] * atoms["y"]).groupby("mol")
+    table = pd.DataFrame({"mass": g["mass"].sum(), "n_discs": g.size()})
+    table["x"] = g["mx"].sum() / table["mass"]
+    table["y"] = g["my"].sum() / table["mass"]
+    return table
+
+
+def choose_impact_points(width: float, n_points: int) -> np.ndarray:
+    """``n_points`` evenly spaced abscissae [m] away from the side walls."""
+    x0, x1 = WALL_MARGIN * width, (1 - WALL_MARGIN) * width
+    points = np.linspace(x0, x1, n_points)
+    if n_points > 1 and points[1] - points[0] < MIN_POINT_SPACING:
+        most = int((x1 - x0) / MIN_POINT_SPACING) + 1
+        raise InputError("n_points", n_points, f"at most {most} on a {width:g} m wide sample "
+                         f"(points at least {MIN_POINT_SPACING} m apart)")
+    return points
+
+
+@dataclass
+class Sample:
+    """A generated soil sample, as stored in its folder.
+
+    Attributes
+    ----------
+    folder : Path
+        The sample folder.
+    settings : SampleSettings
+        How it was generated.
+    porosity : float
+        Measured 2D porosity [-].
+    n_grains, n_discs : int
+        Grains (clumps count once) and discs in the bed.
+    mass_ratio : float
+        Measured m_max / m_min of the grains [-].
+    depth : float
+        Measured height of the highest grain top [m].
+    timestep : float
+        Time step used, from the Rayleigh time of the smallest disc [s].
+    impact_points : ndarray
+        Abscissae of the impact points [m].
+    metadata : dict
+        Engine, versions, deck hash, seed.
+    """
+
+    folder: Path
+    settings: SampleSettings
+    porosity: float
+    n_grains: int
+    n_discs: int
+    mass_ratio: float
+    depth: float
+    timestep: float
+    impact_points: np.ndarray
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def bed_file(self) -> Path:
+        return self.folder / BED_FILE
+
+    def bed(self) -> pd.DataFrame:
+        """The settled grains' discs (id, mol, x, y, radius, mass, velocities)."""
+        return read_bed(self.bed_file)[0]
+
+    def box(self) -> tuple[float, float, float, float]:
+        return read_bed(self.bed_file)[1]
+
+    def to_dict(self) -> dict:
+        return {
+            "settings": self.settings.to_dict(), "porosity": self.porosity, "n_grains": self.n_grains,
+            "n_discs": self.n_discs, "mass_ratio": self.mass_ratio, "depth": self.depth,
+            "timestep": self.timestep, "impact_points": [float(x) for x in self.impact_points],
+            "metadata": self.metadata,
+        }
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "Sample":
+        """Load a sample folder; :class:`SampleError` if missing or corrupt."""
+        folder = Path(folder)
+        summary = folder / SAMPLE_FILE
+        if not folder.is_dir():
+            raise SampleError(f"sample folder {folder} does not exist; create one with 'rockpipe dem sample'")
+        if not summary.is_file():
+            raise SampleError(f"{folder} is not a sample folder: {SAMPLE_FILE} is missing")
+        try:
+            data = json.loads(summary.read_text())
+            sample = cls(folder=folder, settings=SampleSettings.from_dict(data["settings"]),
+                         porosity=float(data["porosity"]), n_grains=int(data["n_grains"]),
+                         n_discs=int(data["n_discs"]), mass_ratio=float(data["mass_ratio"]),
+                         depth=float(data["depth"]), timestep=float(data["timestep"]),
+                         impact_points=np.asarray(data["impact_points"], dtype=float),
+                         metadata=dict(data.get("metadata", {})))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise SampleError(f"{summary} is corrupt ({type(exc).__name__}: {exc})") from None
+        if not sample.bed_file.is_file():
+            raise SampleError(f"sample {folder} is incomplete: {BED_FILE} is missing")
+        return sample
+
+
+def measure(atoms: pd.DataFrame, settings: SampleSettings) -> dict:
+    """Porosity, grain count, mass ratio and depth of a settled bed."""
+    grains = grain_table(atoms)
+    tops = atoms["y"] + atoms["radius"]
+    r_max = settings.radius_bounds[1]
+    # Porosity window: clear of the side walls and of the rough top layer.
+    window = (2 * r_max, settings.width - 2 * r_max, 0.0, float(settings.depth - 2 * r_max))
+    resolution = settings.radius_bounds[0] / 15.0
+    return {
+        "porosity": geometry.porosity_2d(atoms["x"], atoms["y"], atoms["radius"], window, resolution),
+        "porosity_window": list(window),
+        "n_grains": int(len(grains)),
+        "n_discs": int(len(atoms)),
+        "mass_ratio": float(grains["mass"].max() / grains["mass"].min()),
+        "depth": float(tops.max()),
+    }
+
+
+def generate_sample(settings: SampleSettings, folder: str | Path, *, engine: str | Engine | None = None,
+                    n_points: int = 100) -> Sample:
+    """Generate a soil sample by gravity deposition into ``folder``.
+
+    Parameters
+    ----------
+    settings : SampleSettings
+        Validated here; an :class:`InputError` names a bad parameter.
+    folder : path
+        Created if needed; receives the deck, log, bed and ``sample.json``.
+    engine : str or Engine, optional
+        See :func:`rockpipe.engine.find_engine`.
+    n_points : int
+        Number of impact points to lay out on the surface.
+    """
+    settings.validate()
+    if not isinstance(n_points, int) or n_points < 1:
+        raise InputError("n_points", n_points, "an integer >= 1")
+    points = choose_impact_points(settings.width, n_points)
+    engine = find_engine(engine)
+    run = RunFolder.create(folder)
+    rng = np.random.default_rng(settings.seed)
+    atoms, top = initial_layout(settings, rng)
+    smallest = float(atoms["radius"].min())
+    dt = settings.timestep(smallest)
+    write_bed(run.file("initial.data"), atoms, (0.0, settings.width, 0.0, top * 1.05))
+    c = settings.contact
+    m_mean = c.density * math.pi * settings.mean_radius ** 2
+    n_grains = int(atoms["mol"].nunique())
+    integrator = ("fix             integrate all nve/sphere disc" if settings.grain_shape == "disc"
+                  else "fix             integrate all rigid/small molecule")
+    values = {
+        "initial_data": run.file("initial.data"), "bed_data": run.file(BED_FILE),
+        "skin": 0.3 * settings.radius_bounds[0], "timestep": dt,
+        "youngs_modulus": c.youngs_modulus, "poisson_ratio": c.poisson_ratio,
+        "generation_damping": GENERATION_DAMPING,
+        "generation_mu": math.tan(math.radians(settings.generation_friction_deg)),
+        "width": settings.width, "depth": settings.depth, "integrator": integrator,
+        "ke_threshold": settings.settle_energy_ratio * n_grains * m_mean * GRAVITY * settings.mean_radius,
+        "min_steps": int(0.05 / dt), "check_every": 500, "thermo_every": 5000,
+        "max_steps": int(settings.max_settle_time / dt),
+    }
+    deck = render("sample.lmp", values)
+    run.write_deck(deck)
+    log.info("generating a %s sample in %s (%d grains, dt = %.3g s)", settings.grain_shape, run.path,
+             n_grains, dt)
+    report = run_and_check(engine, run)
+    results = read_key_values(run.log)
+    bed, _ = read_bed(run.file(BED_FILE))
+    measured = measure(bed, settings)
+    if measured["depth"] < 0.8 * settings.depth:
+        raise SampleError(f"the settled sample is {measured['depth']:.3f} m deep, short of H = "
+                          f"{settings.depth:.3f} m: increase OVERFILL or check the deposition")
+    settled = float(results.get("final_ke", math.inf)) < values["ke_threshold"]
+    metadata = {
+        **engine.describe(), "log_version": report.version, "rockpipe_version": __version__,
+        "deck_sha256": deck_hash(deck), "seed": settings.seed, "settled": settled,
+        "deposit_steps": results.get("deposit_steps"), "settle_steps": results.get("settle_steps"),
+        "final_kinetic_energy": results.get("final_ke"), "ke_threshold": values["ke_threshold"],
+        "porosity_window": measured.pop("porosity_window"),
+    }
+    sample = Sample(folder=run.path, settings=settings, timestep=dt, impact_points=points,
+                    metadata=metadata, **measured)
+    run.write_json(SAMPLE_FILE, sample.to_dict())
+    return sample

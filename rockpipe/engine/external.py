@@ -1,0 +1,76 @@
+"""LAMMPS as an external ``lmp`` executable (bring your own build)."""
+
+from __future__ import annotations
+
+import functools
+import shutil
+import signal
+import subprocess
+from pathlib import Path
+
+from ..errors import EngineError, EngineNotFoundError
+from ..parsing import scan_log
+from ..rundir import RunFolder
+from .base import Engine
+
+
+def describe_returncode(code: int) -> str:
+    """Turn a process return code into words.
+
+    Examples
+    --------
+    >>> describe_returncode(-11)
+    'terminated by signal 11 (SIGSEGV)'
+    >>> describe_returncode(1)
+    'exited with code 1'
+    """
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = "unknown"
+        return f"terminated by signal {-code} ({name})"
+    return f"exited with code {code}"
+
+
+class ExternalEngine(Engine):
+    """Run decks with an ``lmp`` executable in a subprocess."""
+
+    name = "lammps-exe"
+
+    def __init__(self, executable: str | Path):
+        resolved = shutil.which(str(executable))
+        if resolved is None:
+            raise EngineNotFoundError(
+                f"LAMMPS executable {str(executable)!r} not found or not executable; "
+                "give the full path of an lmp binary")
+        self.executable = Path(resolved)
+
+    @functools.cached_property
+    def version(self) -> str:
+        try:
+            out = subprocess.run([str(self.executable), "-h"], capture_output=True, text=True,
+                                 timeout=60, stdin=subprocess.DEVNULL).stdout
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise EngineNotFoundError(f"cannot run {self.executable}: {exc}") from exc
+        for line in out.splitlines():
+            if "LAMMPS" in line and "(" in line:
+                return line.strip()
+        return "LAMMPS (unknown version)"
+
+    def _execute(self, run: RunFolder) -> str:
+        argv = [str(self.executable), "-in", str(run.deck), "-log", str(run.log),
+                "-screen", "none", "-nocite"]
+        command = " ".join(argv)
+        try:
+            proc = subprocess.run(argv, cwd=run.path, capture_output=True, text=True,
+                                  stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            raise EngineError(f"cannot start LAMMPS: {exc}", command=command, folder=run.path) from exc
+        if proc.returncode != 0:
+            report = scan_log(run.log.read_text()) if run.log.is_file() else None
+            reason = report.errors[0] if report and report.errors else (proc.stderr.strip()[-500:] or "no message")
+            raise EngineError(f"LAMMPS {describe_returncode(proc.returncode)}: {reason}",
+                              command=command, folder=run.path,
+                              log_tail=report.last_lines if report else None)
+        return command

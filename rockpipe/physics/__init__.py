@@ -1,0 +1,1 @@
+"""Closed-form physics used as oracles and to choose numerical settings."""

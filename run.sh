@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# rockpipe's one-step set-up and entry point.
+#   ./run.sh demo [options]   the main job (see 'rockpipe demo --help')
+#   ./run.sh test [pytest options]   the test suite (not the slow checks)
+#   ./run.sh validate         the slow checks (longer verification runs)
+#   ./run.sh bench            the benchmarks
+# The first call creates a virtual environment (.venv, or $ROCKPIPE_VENV)
+# and installs rockpipe with everything it needs from PyPI; later calls
+# reuse it and reinstall only when pyproject.toml changes.
+set -euo pipefail
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+venv=${ROCKPIPE_VENV:-$here/.venv}
+python=${PYTHON:-python3}
+
+if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+  echo "run.sh: rockpipe needs Python >= 3.11 (found: $("$python" --version 2>&1)); set PYTHON=..." >&2
+  exit 2
+fi
+if [ ! -x "$venv/bin/python" ]; then
+  echo "run.sh: creating the environment in $venv" >&2
+  "$python" -m venv "$venv"
+fi
+stamp=$venv/.rockpipe-installed
+if [ ! -f "$stamp" ] || [ "$here/pyproject.toml" -nt "$stamp" ]; then
+  echo "run.sh: installing rockpipe and its dependencies (first run: about a minute)" >&2
+  "$venv/bin/python" -m pip install --quiet --upgrade pip 2>&1 | grep -v '^WARNING: Location' >&2 || true
+  "$venv/bin/python" -m pip install --quiet -e "$here[test]" 2>&1 | grep -v '^WARNING: Location' >&2 || true
+  "$venv/bin/python" -c 'import rockpipe, lammps, pandas, pyarrow' || { echo "run.sh: install failed" >&2; exit 1; }
+  touch "$stamp"
+fi
+
+cmd=${1:-}
+[ $# -gt 0 ] && shift
+cd "$here"
+case "$cmd" in
+  demo)     exec "$venv/bin/rockpipe" demo "$@" ;;
+  test)     exec "$venv/bin/python" -m pytest -m "not slow" "$@" ;;
+  validate) exec "$venv/bin/python" -m pytest -m slow "$@" ;;
+  bench)    for b in benchmarks/bench_*.py; do "$venv/bin/python" "$b" "$@"; done ;;
+  rockpipe) exec "$venv/bin/rockpipe" "$@" ;;
+  *) echo "usage: ./run.sh demo|test|validate|bench|rockpipe [args]" >&2; exit 2 ;;
+esac
