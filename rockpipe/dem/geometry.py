@@ -41,12 +41,12 @@ def clump_discs(equivalent_radius: float, aspect_ratio: float) -> tuple[np.ndarr
     xs = np.linspace(-span / 2.0, span / 2.0, n) if n > 1 else np.zeros(1)
     r = width / 2.0
     discs = np.column_stack([xs, np.zeros(n), np.full(n, r)])
-    if n == 1:
-        return discs, math.pi * r * r
-    # Union area, exactly: n discs minus the n-1 lenses shared by neighbours.
-    d = span / (n - 1)
-    lens = 2 * r * r * math.acos(d / (2 * r)) - 0.5 * d * math.sqrt(4 * r * r - d * d)
-    area = n * math.pi * r * r - (n - 1) * lens
+    area = math.pi * r * r
+    if n > 1:
+        # Union area, exactly: n discs minus the n-1 lenses shared by neighbours.
+        d = span / (n - 1)
+        lens = 2 * r * r * math.acos(d / (2 * r)) - 0.5 * d * math.sqrt(4 * r * r - d * d)
+        area = n * math.pi * r * r - (n - 1) * lens
     target = math.pi * equivalent_radius ** 2
     discs *= math.sqrt(target / area)  # the scallops would otherwise make it light
     return discs, target

@@ -183,7 +183,7 @@ def impact_values(sample: Sample, settings: ImpactSettings, run: RunFolder,
     radius = settings.radius_ratio * sample.settings.mean_radius
     bx, by = start_position(bed, x, radius, settings.angle_deg, settings.gap)
     vx, vy = settings.incident_velocity
-    dt = sample.timestep
+    dt = sample.timestep * settings.timestep_scale
     top = float((bed["y"] + bed["radius"]).max())
     values = {
         "bed_data": sample.bed_file, "timestep": dt, "skin": 0.3 * float(bed["radius"].min()),
@@ -219,7 +219,7 @@ def run_impact(sample: Sample | str | Path, settings: ImpactSettings, folder: st
                 "deck_sha256": deck_hash(deck), "sample": str(sample.folder),
                 "sample_porosity": sample.porosity, "settings": settings.to_dict()}
     result = _result_from_run(run, sample.settings.mean_radius * settings.radius_ratio, settings, x,
-                              sample.timestep, metadata)
+                              values["timestep"], metadata)
     run.write_json(RESULT_FILE, result.to_dict())
     return result
 

@@ -258,6 +258,8 @@ class ImpactSettings:
         Free flight after the last contact that ends the run [s].
     output_every : int
         Steps between two records of the boulder's state [-].
+    timestep_scale : float
+        Multiplies the sample's time step (convergence checks) [-].
     contact : ContactLaw
         Contact law during the impact.
     """
@@ -272,6 +274,7 @@ class ImpactSettings:
     max_time: float = 1.0
     free_flight: float = 5e-3
     output_every: int = 5
+    timestep_scale: float = 1.0
     contact: ContactLaw = field(default_factory=ContactLaw)
 
     def validate(self) -> None:
@@ -289,6 +292,7 @@ class ImpactSettings:
         _check_range("free_flight", self.free_flight, 0.0, 1.0, low_open=True)
         if not isinstance(self.output_every, int) or self.output_every < 1:
             raise InputError("output_every", self.output_every, "an integer >= 1")
+        _check_range("timestep_scale", self.timestep_scale, 0.0, 2.0, low_open=True)
         self.contact.validate()
 
     @property

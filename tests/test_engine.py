@@ -1,0 +1,73 @@
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+from rockpipe.engine import ENV_VAR, find_engine, run_and_check
+from rockpipe.engine.external import ExternalEngine, describe_returncode
+from rockpipe.errors import EngineError, EngineNotFoundError
+from rockpipe.rundir import RunFolder
+
+GOOD_DECK = """units si
+dimension 2
+boundary f f p
+atom_style sphere
+region box block 0 1 0 1 -0.5 0.5
+create_box 1 box
+print "ROCKPIPE answer 42"
+print "ROCKPIPE_END_OF_RUN"
+"""
+
+WHEEL_LMP = Path(sys.prefix) / "bin" / "lmp"
+
+
+def test_env_var_naming_a_missing_executable_says_how_to_fix(monkeypatch):
+    monkeypatch.setenv(ENV_VAR, "/nonexistent/lmp")
+    with pytest.raises(EngineNotFoundError, match="not found"):
+        find_engine()
+
+
+def test_explicit_argument_wins_over_env_var(monkeypatch, engine):
+    monkeypatch.setenv(ENV_VAR, "/nonexistent/lmp")
+    assert find_engine("python").name == "lammps-python"
+
+
+def test_returncode_in_words():
+    assert describe_returncode(-9) == "terminated by signal 9 (SIGKILL)"
+    assert describe_returncode(2) == "exited with code 2"
+
+
+@pytest.fixture(params=["python", "external"])
+def any_engine(request, engine):
+    if request.param == "python":
+        return find_engine("python")
+    if not WHEEL_LMP.exists():
+        pytest.skip(f"no lmp executable at {WHEEL_LMP}")
+    return ExternalEngine(WHEEL_LMP)
+
+
+def test_a_good_deck_runs_and_passes_the_checks(any_engine, tmp_path):
+    run = RunFolder.create(tmp_path / "ok")
+    run.write_deck(GOOD_DECK)
+    report = run_and_check(any_engine, run)
+    assert report.finished and not report.errors
+    assert "22 Jul 2025" in report.version
+
+
+def test_an_engine_error_carries_message_command_and_folder(any_engine, tmp_path):
+    run = RunFolder.create(tmp_path / "bad")
+    run.write_deck(GOOD_DECK.replace("create_box 1 box", "create_box 1 box\nfix 1 all nve/bogus"))
+    with pytest.raises(EngineError) as err:
+        run_and_check(any_engine, run)
+    text = str(err.value)
+    assert "nve/bogus" in text
+    assert str(run.path) in text and err.value.command
+    assert err.value.folder == run.path
+
+
+def test_a_deck_without_end_marker_is_rejected(any_engine, tmp_path):
+    run = RunFolder.create(tmp_path / "short")
+    run.write_deck(GOOD_DECK.replace('print "ROCKPIPE_END_OF_RUN"\n', ""))
+    with pytest.raises(EngineError, match="end-of-run marker"):
+        run_and_check(any_engine, run)
