@@ -1,0 +1,130 @@
+"""Boulder impacts on a sample (engine needed)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rockpipe.cli import main
+from rockpipe.dem.impact import analyse_trajectory, load_impact, run_impact, start_position
+from rockpipe.dem.settings import ContactLaw, ImpactSettings
+from rockpipe.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def first_impact(disc_sample, engine, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("impact")
+    settings = ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=4)
+    return settings, folder, run_impact(disc_sample, settings, folder, engine=engine)
+
+
+def test_impact_records_incident_and_reflected_vectors(first_impact, disc_sample):
+    settings, _, r = first_impact
+    radius = disc_sample.settings.mean_radius
+    assert r.v_in == pytest.approx((5.0, -10 * math.cos(math.radians(30)), radius * 3.0))
+    assert r.status == "ok"
+    assert r.v_re[1] > 0  # it bounced
+    energy_in = np.dot(r.v_in[:2], r.v_in[:2]) + 0.5 * r.v_in[2] ** 2
+    energy_re = np.dot(r.v_re[:2], r.v_re[:2]) + 0.5 * r.v_re[2] ** 2
+    assert energy_re < energy_in  # friction dissipates, nothing creates energy
+    assert 2e-4 < r.contact_duration < 0.05
+    assert 0 < r.penetration < radius
+    assert r.n_contact_phases >= 1 and r.max_contacts >= 1
+
+
+def test_same_inputs_same_numbers_bit_for_bit(first_impact, disc_sample, engine, tmp_path):
+    settings, _, r = first_impact
+    again = run_impact(disc_sample, settings, tmp_path, engine=engine)
+    assert again.v_re == r.v_re and again.contact_duration == r.contact_duration
+
+
+def test_run_folder_reparses_without_rerunning(first_impact):
+    _, folder, r = first_impact
+    reparsed = load_impact(folder)
+    assert reparsed.v_re == r.v_re and reparsed.penetration == r.penetration
+    for name in ("in.lmp", "log.lammps", "boulder.dump", "impact.json"):
+        assert (folder / name).is_file()
+
+
+def test_start_position_is_just_before_first_contact(disc_sample):
+    bed = disc_sample.bed()
+    x, radius = float(disc_sample.impact_points[3]), 0.3
+    for angle in (0.0, 45.0, 75.0):
+        bx, by = start_position(bed, x, radius, angle, gap=1e-3)
+        clearance = np.hypot(bed["x"] - bx, bed["y"] - by) - bed["radius"] - radius
+        assert 0 < clearance.min() <= 1e-3 + 1e-12
+        # one gap further along the incident path the boulder touches a grain
+        a = math.radians(angle)
+        tx, ty = bx + 1e-3 * math.sin(a), by - 1e-3 * math.cos(a)
+        touching = np.hypot(bed["x"] - tx, bed["y"] - ty) - bed["radius"] - radius
+        assert touching.min() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_halving_the_time_step_changes_reflection_by_under_one_percent(disc_sample, engine, tmp_path):
+    base = ImpactSettings(speed=15.0, angle_deg=45.0, spin=-3.0, point=7, output_every=1)
+    fine = ImpactSettings(speed=15.0, angle_deg=45.0, spin=-3.0, point=7, output_every=2, timestep_scale=0.5)
+    a = np.array(run_impact(disc_sample, base, tmp_path / "a", engine=engine).v_re)
+    b = np.array(run_impact(disc_sample, fine, tmp_path / "b", engine=engine).v_re)
+    assert np.linalg.norm(a - b) < 0.01 * np.linalg.norm(a)
+
+
+def test_contact_damping_option_dissipates_more(disc_sample, engine, tmp_path, first_impact):
+    settings, _, elastic = first_impact
+    damped = run_impact(disc_sample, ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=4,
+                                                    contact=ContactLaw(restitution=0.3)),
+                        tmp_path, engine=engine)
+    assert damped.v_re[1] < elastic.v_re[1]
+
+
+def test_impact_on_a_clump_sample(clump_sample, engine, tmp_path):
+    r = run_impact(clump_sample, ImpactSettings(speed=10.0, angle_deg=0.0, point=3), tmp_path, engine=engine)
+    assert r.status in ("ok", "stuck") and r.n_contact_phases >= 1
+    assert np.isfinite(r.v_re).all()
+
+
+def test_impact_point_outside_the_sample_is_rejected(disc_sample, tmp_path):
+    with pytest.raises(InputError, match="point"):
+        run_impact(disc_sample, ImpactSettings(point=999), tmp_path)
+    with pytest.raises(InputError, match="x = -1.0"):
+        run_impact(disc_sample, ImpactSettings(x=-1.0), tmp_path)
+
+
+def test_analysis_reports_a_boulder_that_never_leaves():
+    import pandas as pd
+
+    track = pd.DataFrame({"timestep": [0, 1, 2], "x": [0.0] * 3, "y": [1.0, 0.99, 0.98],
+                          "vx": [1.0] * 3, "vy": [-1.0, -0.5, -0.4], "omegaz": [0.0] * 3,
+                          "c_n_contacts": [0, 1, 1]})
+    result = analyse_trajectory(track, 0.3, 1e-3, halted=False)
+    assert result["status"] == "stuck" and result["v_re"][1] == -0.4
+
+
+# -- command line -----------------------------------------------------------
+
+def test_cli_impact_json(disc_sample, capsys, tmp_path):
+    code = main(["dem", "impact", str(disc_sample.folder), "--speed", "5", "--angle", "15",
+                 "--point", "2", "--out", str(tmp_path), "--json"])
+    assert code == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["status"] == "ok" and len(payload["v_re"]) == 3
+    assert payload["metadata"]["engine"] == "lammps-python"
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--angle", "95"], ["angle_deg", "[0.0, 90.0)"]),
+    (["--radius-ratio", "7"], ["radius_ratio", "[0.5, 5.0]"]),
+    (["--speed", "-3"], ["speed", "(0.0, 200.0]"]),
+])
+def test_cli_bad_input_is_one_clear_line(disc_sample, capsys, argv, words, tmp_path):
+    code = main(["dem", "impact", str(disc_sample.folder), "--out", str(tmp_path), *argv])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "Traceback" not in err and err.startswith("rockpipe: error:")
+    for word in words:
+        assert word in err
+
+
+def test_cli_missing_sample_folder(capsys, tmp_path):
+    assert main(["dem", "impact", str(tmp_path / "nothing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
