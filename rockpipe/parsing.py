@@ -188,7 +188,7 @@ def _column_array(values: np.ndarray, name: str, lines: _Lines, first_lineno: in
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _read_atoms(lines: _Lines, columns: list[str], natoms: int) -> pd.DataFrame:
+def _read_atoms(lines: _Lines, columns: list[str], natoms: int) -> dict[str, np.ndarray]:
     first_lineno = lines.lineno + 1
     rows = []
     for _ in range(natoms):
@@ -200,9 +200,7 @@ def _read_atoms(lines: _Lines, columns: list[str], natoms: int) -> pd.DataFrame:
             lines.bad(f"expected {len(columns)} values ({' '.join(columns)}), got {len(tokens)}")
         rows.append(tokens)
     table = np.array(rows, dtype=str).reshape(natoms, len(columns))
-    data = {name: _column_array(table[:, j], name, lines, first_lineno)
-            for j, name in enumerate(columns)}
-    return pd.DataFrame(data, columns=columns)
+    return {name: _column_array(table[:, j], name, lines, first_lineno) for j, name in enumerate(columns)}
 
 
 def _read_number(lines: _Lines, kind: type, what: str):
@@ -213,8 +211,12 @@ def _read_number(lines: _Lines, kind: type, what: str):
         lines.bad(f"{what} {text!r} is not a number")
 
 
-def _read_frame(lines: _Lines) -> DumpFrame | None:
-    """Read one frame; None at a clean end of input."""
+def _read_frame(lines: _Lines) -> tuple | None:
+    """Read one frame as (timestep, natoms, box, {column: array}); None at a clean end.
+
+    Frames stay plain arrays here: building a DataFrame per frame costs
+    more than the parsing itself for the one-atom dumps of an impact.
+    """
     timestep = natoms = box = None
     while True:
         line = lines.next()
@@ -245,12 +247,33 @@ def _read_frame(lines: _Lines) -> DumpFrame | None:
             if timestep is None or natoms is None or box is None:
                 raise ParseError(f"dump {lines.name} line {lines.lineno}: ITEM: ATOMS before "
                                  "TIMESTEP, NUMBER OF ATOMS and BOX BOUNDS")
-            atoms = _read_atoms(lines, item.split()[1:], natoms)
-            return DumpFrame(timestep=timestep, natoms=natoms, box=box, atoms=atoms)
+            return timestep, natoms, box, _read_atoms(lines, item.split()[1:], natoms)
         elif item in ("UNITS", "TIME"):  # dump_modify units/time yes: one value line
             lines.value()
         else:
             raise ParseError(f"dump {lines.name} line {lines.lineno}: unknown item {text!r}")
+
+
+def _iter_raw_frames(source: Source, allow_truncated: bool) -> Iterator[tuple]:
+    """Frames as :func:`_read_frame` tuples, handling truncation."""
+    name = _source_name(source)
+    with _open_text(source) as handle:
+        lines = _Lines(handle, name)
+        while True:
+            start = lines.lineno + 1
+            try:
+                frame = _read_frame(lines)
+            except _Truncated as exc:
+                if allow_truncated:
+                    logger.warning("dump %s: dropping the partial frame starting at line %d",
+                                   name, start)
+                    return
+                raise ParseError(f"dump {name} line {exc.lineno}: file ends inside the frame "
+                                 f"starting at line {start} (truncated dump; pass "
+                                 "allow_truncated=True to keep the complete frames)") from None
+            if frame is None:
+                return
+            yield frame
 
 
 def iter_dump_frames(source: Source, allow_truncated: bool = False) -> Iterator[DumpFrame]:
@@ -293,24 +316,8 @@ def iter_dump_frames(source: Source, allow_truncated: bool = False) -> Iterator[
     0     1   7  0.50
     1     2   3  0.25
     """
-    name = _source_name(source)
-    with _open_text(source) as handle:
-        lines = _Lines(handle, name)
-        while True:
-            start = lines.lineno + 1
-            try:
-                frame = _read_frame(lines)
-            except _Truncated as exc:
-                if allow_truncated:
-                    logger.warning("dump %s: dropping the partial frame starting at line %d",
-                                   name, start)
-                    return
-                raise ParseError(f"dump {name} line {exc.lineno}: file ends inside the frame "
-                                 f"starting at line {start} (truncated dump; pass "
-                                 "allow_truncated=True to keep the complete frames)") from None
-            if frame is None:
-                return
-            yield frame
+    for timestep, natoms, box, data in _iter_raw_frames(source, allow_truncated):
+        yield DumpFrame(timestep=timestep, natoms=natoms, box=box, atoms=pd.DataFrame(data, columns=list(data)))
 
 
 def read_dump(source: Source, allow_truncated: bool = False) -> pd.DataFrame:
@@ -344,18 +351,75 @@ def read_dump(source: Source, allow_truncated: bool = False) -> pd.DataFrame:
     0         0   1  0.5
     1        10   1  0.5
     """
-    frames = list(iter_dump_frames(source, allow_truncated=allow_truncated))
+    fast = _read_uniform_dump(source)
+    if fast is not None:
+        return fast
+    frames = list(_iter_raw_frames(source, allow_truncated))
     if not frames:
         raise ParseError(f"dump {_source_name(source)} is empty (no complete frame)")
-    tables = []
-    for frame in frames:
-        table = frame.atoms.copy()
-        table.insert(0, "timestep", np.full(len(table), frame.timestep, dtype=np.int64))
-        tables.append(table)
+    pieces = []  # consecutive frames with the same columns are joined as arrays
+    for timestep, natoms, _, data in frames:
+        stamped = {"timestep": np.full(natoms, timestep, dtype=np.int64), **data}
+        if pieces and list(pieces[-1][0]) == list(stamped):
+            pieces[-1].append(stamped)
+        else:
+            pieces.append([stamped])
+    tables = [pd.DataFrame({c: np.concatenate([f[c] for f in group]) for c in group[0]})
+              for group in pieces]
     # Empty frames add no rows; leaving them out keeps pandas from warning
     # about (and re-typing) empty pieces.  All empty: keep one for the columns.
     non_empty = [t for t in tables if len(t)] or tables[:1]
-    return pd.concat(non_empty, ignore_index=True)
+    return pd.concat(non_empty, ignore_index=True) if len(non_empty) > 1 else non_empty[0]
+
+
+def _read_uniform_dump(source: Source) -> pd.DataFrame | None:
+    """Fast path of :func:`read_dump` for the common case, or None.
+
+    When every frame has the same atom count and columns (an impact's
+    boulder track: thousands of one-atom frames), the frames are sliced
+    out of the text at fixed strides and converted in one go. Anything
+    irregular (truncation, empty frames, extra items) returns None and
+    the careful line-by-line reader takes over, with its error messages.
+    """
+    if not isinstance(source, (str, os.PathLike)) or (isinstance(source, str) and "\n" in source):
+        return None
+    if str(source).endswith(".gz"):
+        return None
+    try:
+        lines = Path(source).read_text().splitlines()
+    except OSError:
+        return None
+    if len(lines) < 10 or lines[0] != "ITEM: TIMESTEP" or not lines[8].startswith("ITEM: ATOMS"):
+        return None
+    try:
+        natoms = int(lines[3])
+    except ValueError:
+        return None
+    stride = 9 + natoms
+    if natoms < 1 or len(lines) % stride:
+        return None
+    frames = len(lines) // stride
+    header = lines[8]
+    if any(lines[k * stride] != "ITEM: TIMESTEP" or lines[k * stride + 8] != header
+           or lines[k * stride + 3] != lines[3] for k in range(frames)):
+        return None
+    columns = header.split()[2:]
+    rows = [lines[k * stride + 9 + i] for k in range(frames) for i in range(natoms)]
+    try:
+        table = np.array([r.split() for r in rows], dtype=str)
+        steps = np.array([lines[k * stride + 1] for k in range(frames)], dtype=np.int64)
+    except ValueError:
+        return None
+    if table.ndim != 2 or table.shape[1] != len(columns):
+        return None
+    data = {"timestep": np.repeat(steps, natoms)}
+    for j, name in enumerate(columns):
+        integer = name in _INT_DUMP_COLUMNS or bool(_INT_DUMP_PREFIX.match(name))
+        try:
+            data[name] = table[:, j].astype(np.int64 if integer else np.float64)
+        except ValueError:
+            return None
+    return pd.DataFrame(data)
 
 
 def _is_number(token: str) -> bool:

@@ -375,3 +375,25 @@ def test_read_key_values_last_wins_and_prefix():
 def test_docstring_examples_run():
     result = doctest.testmod(parsing, optionflags=doctest.ELLIPSIS)
     assert result.attempted >= 6 and result.failed == 0
+
+
+def test_fast_path_for_uniform_dumps_matches_the_careful_reader(tmp_path):
+    """A file of equal frames takes the stride-sliced path; text the line reader."""
+    frames = []
+    for step in range(0, 50, 5):
+        frames += ["ITEM: TIMESTEP", str(step), "ITEM: NUMBER OF ATOMS", "2",
+                   "ITEM: BOX BOUNDS ff ff pp", "0 9", "0 20", "-0.5 0.5",
+                   "ITEM: ATOMS id x vy c_n_contacts",
+                   f"7 {step * 0.1} {-1.0 + step} {step % 3}", f"9 {step * 0.2} 2.5e-3 0"]
+    text = "\n".join(frames) + "\n"
+    path = tmp_path / "uniform.dump"
+    path.write_text(text)
+    fast = parsing._read_uniform_dump(path)
+    assert fast is not None, "the uniform file should take the fast path"
+    pd.testing.assert_frame_equal(read_dump(path), read_dump(text))
+    assert list(read_dump(path).columns) == ["timestep", "id", "x", "vy", "c_n_contacts"]
+    # an irregular file (truncated) falls back to the careful reader and its error
+    path.write_text(text[:-10])
+    assert parsing._read_uniform_dump(path) is None
+    with pytest.raises(ParseError, match="truncated"):
+        read_dump(path)

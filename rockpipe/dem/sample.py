@@ -173,17 +173,23 @@ class Sample:
     timestep: float
     impact_points: np.ndarray
     metadata: dict = field(default_factory=dict)
+    _bed: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def bed_file(self) -> Path:
         return self.folder / BED_FILE
 
+    def _read_bed(self) -> tuple:
+        if self._bed is None:  # read once: every impact of a campaign needs it
+            self._bed = read_bed(self.bed_file)
+        return self._bed
+
     def bed(self) -> pd.DataFrame:
         """The settled grains' discs (id, mol, x, y, radius, mass, velocities)."""
-        return read_bed(self.bed_file)[0]
+        return self._read_bed()[0].copy()
 
     def box(self) -> tuple[float, float, float, float]:
-        return read_bed(self.bed_file)[1]
+        return self._read_bed()[1]
 
     def to_dict(self) -> dict:
         return {
