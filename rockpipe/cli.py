@@ -82,8 +82,11 @@ def _cmd_verify(args) -> int:
     else:
         for case in cases:
             flag = "ok  " if case["passed"] else "FAIL"
-            worst = max(case["relative_error"].values()) if case["relative_error"] else 0.0
-            print(f"{flag} {case['case']:<28} worst relative error {worst:.2e} (tolerance {case['tolerance']})")
+            errors = case["relative_error"]
+            name = max(errors, key=lambda k: errors[k] / case["tolerance"][k]) if errors else None
+            detail = (f"worst: {name} relative error {errors[name]:.2e} (tolerance {case['tolerance'][name]:g})"
+                      if name else "")
+            print(f"{flag} {case['case']:<36} {detail}")
     return 0 if all(c["passed"] for c in cases) else 1
 
 

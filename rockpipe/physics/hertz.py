@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-#: t_c = HERTZ_DURATION_FACTOR * delta_max / v for an elastic Hertz impact.
-#: 2 * integral_0^1 dx / sqrt(1 - x^(5/2)) = 2.9432.
-HERTZ_DURATION_FACTOR = 2.9432
+#: t_c = HERTZ_DURATION_FACTOR * delta_max / v for an elastic Hertz impact:
+#: 2 * integral_0^1 dx / sqrt(1 - x^(5/2)) (Johnson 1985, eq. 11.24).
+HERTZ_DURATION_FACTOR = 2.943275
 
 
 def youngs_modulus(shear_modulus, poisson_ratio):
