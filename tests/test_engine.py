@@ -71,3 +71,32 @@ def test_a_deck_without_end_marker_is_rejected(any_engine, tmp_path):
     run.write_deck(GOOD_DECK.replace('print "ROCKPIPE_END_OF_RUN"\n', ""))
     with pytest.raises(EngineError, match="end-of-run marker"):
         run_and_check(any_engine, run)
+
+
+def test_external_engine_given_a_relative_path(monkeypatch, tmp_path, engine):
+    if not WHEEL_LMP.exists():
+        pytest.skip(f"no lmp executable at {WHEEL_LMP}")
+    monkeypatch.chdir(WHEEL_LMP.parent)
+    external = find_engine("./lmp")
+    run = RunFolder.create(tmp_path / "rel")  # the run's cwd is elsewhere
+    run.write_deck(GOOD_DECK)
+    assert run_and_check(external, run).finished
+
+
+def test_external_engine_reports_its_version(engine):
+    if not WHEEL_LMP.exists():
+        pytest.skip(f"no lmp executable at {WHEEL_LMP}")
+    assert "22 Jul 2025" in ExternalEngine(WHEEL_LMP).version
+
+
+def test_in_process_and_external_engines_agree(disc_sample, tmp_path, engine):
+    """Same deck, two ways to run it: the same numbers."""
+    if not WHEEL_LMP.exists():
+        pytest.skip(f"no lmp executable at {WHEEL_LMP}")
+    from rockpipe.dem.impact import run_impact
+    from rockpipe.dem.settings import ImpactSettings
+
+    settings = ImpactSettings(speed=20.0, angle_deg=60.0, spin=-6.0, point=10, radius_ratio=2.0)
+    a = run_impact(disc_sample, settings, tmp_path / "a", engine=find_engine("python"))
+    b = run_impact(disc_sample, settings, tmp_path / "b", engine=ExternalEngine(WHEEL_LMP))
+    assert a.v_re == b.v_re

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 import shutil
 import signal
 import subprocess
@@ -44,7 +45,7 @@ class ExternalEngine(Engine):
             raise EngineNotFoundError(
                 f"LAMMPS executable {str(executable)!r} not found or not executable; "
                 "give the full path of an lmp binary")
-        self.executable = Path(resolved)
+        self.executable = Path(resolved).resolve()  # runs happen in their own folder
 
     @functools.cached_property
     def version(self) -> str:
@@ -53,9 +54,11 @@ class ExternalEngine(Engine):
                                  timeout=60, stdin=subprocess.DEVNULL).stdout
         except (OSError, subprocess.TimeoutExpired) as exc:
             raise EngineNotFoundError(f"cannot run {self.executable}: {exc}") from exc
+        # "Large-scale Atomic/Molecular Massively Parallel Simulator - 22 Jul 2025 - Update 4"
         for line in out.splitlines():
-            if "LAMMPS" in line and "(" in line:
-                return line.strip()
+            match = re.search(r"Simulator - (\d{1,2} \w{3} \d{4}.*)$", line.strip())
+            if match:
+                return f"LAMMPS ({match.group(1)})"
         return "LAMMPS (unknown version)"
 
     def _execute(self, run: RunFolder) -> str:

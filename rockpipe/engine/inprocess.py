@@ -55,7 +55,7 @@ class InProcessEngine(Engine):
     def __init__(self):
         probe = new_instance()
         try:
-            self._version = f"LAMMPS {probe.version()}"
+            self._version = f"LAMMPS {probe.version()}"  # e.g. 20250722
             missing = [p for p in ("GRANULAR", "RIGID") if not probe.has_package(p)]
         finally:
             probe.close()
