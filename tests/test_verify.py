@@ -20,8 +20,7 @@ import pytest
 
 from rockpipe.dem import verify
 from rockpipe.dem.settings import ContactLaw
-from rockpipe.engine import find_engine
-from rockpipe.errors import EngineNotFoundError, InputError
+from rockpipe.errors import InputError
 
 RECORD_KEYS = {"case", "inputs", "measured", "expected", "relative_error", "tolerance", "passed"}
 
@@ -67,14 +66,6 @@ def test_oblique_case_refuses_angles_without_gross_sliding(tmp_path):
 
 
 # ---------------------------------------------------------------- engine runs
-
-@pytest.fixture(scope="module")
-def engine():
-    try:
-        return find_engine()
-    except EngineNotFoundError as exc:
-        pytest.skip(f"no LAMMPS engine: {exc}")
-
 
 @pytest.fixture(scope="module")
 def results(engine, tmp_path_factory):
