@@ -225,3 +225,49 @@ def test_campaign_resumes_after_sigkill(disc_sample, engine, tmp_path):
     assert meta["rockpipe_version"] and meta["engine_version"].startswith("LAMMPS")
     assert meta["samples"][Path(disc_sample.folder).name]["porosity"] == disc_sample.porosity
     assert meta["units"]["vx_re"] == "m/s" and len(meta["deck_sha256"]) == 64
+
+
+def _relabelled_as_clumps(disc_sample, folder):
+    """A copy of the disc sample that claims to be made of clumps (cheap stand-in)."""
+    import json
+    import shutil
+
+    from rockpipe.dem.sample import Sample
+
+    shutil.copytree(disc_sample.folder, folder)
+    meta = json.loads((folder / "sample.json").read_text())
+    meta["settings"]["grain_shape"] = "clump"
+    (folder / "sample.json").write_text(json.dumps(meta))
+    return Sample.load(folder)
+
+
+def test_clump_like_samples_use_the_fresh_instance_fallback(disc_sample, tmp_path, monkeypatch):
+    from rockpipe.campaign import worker as worker_module
+    from rockpipe.dem.settings import ImpactSettings
+
+    sample = _relabelled_as_clumps(disc_sample, tmp_path / "clumpish")
+    calls = []
+    monkeypatch.setattr(worker_module, "run_impact",
+                        lambda s, settings, folder, engine=None: calls.append((s.folder, settings)) or "done")
+    settings = ImpactSettings(speed=10.0, angle_deg=15.0, spin=-3.0, point=2)
+    with pytest.raises(InputError):
+        worker_module.ImpactWorker(sample, persistent=True)
+    with worker_module.ImpactWorker(sample) as worker:
+        assert not worker.persistent
+        assert worker.run(settings) == "done"
+    assert calls == [(sample.folder, settings)]
+
+
+@pytest.mark.slow  # generating the clump sample takes about a minute
+def test_clump_samples_fall_back_to_a_fresh_instance_per_impact(clump_sample, engine, tmp_path):
+    from rockpipe.campaign.worker import ImpactWorker
+    from rockpipe.dem.impact import run_impact
+    from rockpipe.dem.settings import ImpactSettings
+
+    settings = ImpactSettings(speed=10.0, angle_deg=15.0, spin=-3.0, point=2)
+    with pytest.raises(InputError):
+        ImpactWorker(clump_sample, persistent=True)
+    with ImpactWorker(clump_sample) as worker:
+        assert not worker.persistent
+        got = worker.run(settings)
+    assert got.v_re == run_impact(clump_sample, settings, tmp_path, engine=engine).v_re

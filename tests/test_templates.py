@@ -33,8 +33,18 @@ def test_unknown_template_lists_the_available_ones():
         template_path("nope.lmp")
 
 
-@pytest.mark.parametrize("path", sorted(TEMPLATE_DIR.glob("*.template")), ids=lambda p: p.name)
-def test_every_template_prints_the_end_marker_last(path):
+# Campaign fragments are fed piecewise to a live LAMMPS instance; the
+# worker checks each step itself, so they carry no end-of-run marker.
+FRAGMENTS = {"campaign_setup.lmp.template", "campaign_impact.lmp.template", "campaign_reset.lmp.template"}
+DECKS = sorted(p for p in TEMPLATE_DIR.glob("*.template") if p.name not in FRAGMENTS)
+
+
+def test_fragments_are_named_and_exist():
+    assert FRAGMENTS <= {p.name for p in TEMPLATE_DIR.glob("*.template")}
+
+
+@pytest.mark.parametrize("path", DECKS, ids=lambda p: p.name)
+def test_every_deck_prints_the_end_marker_last(path):
     text = path.read_text()
     commands = [l for l in text.splitlines() if l.strip() and not l.strip().startswith("#")]
     assert commands[-1].split() == ["print", '"ROCKPIPE_END_OF_RUN"']

@@ -47,7 +47,7 @@ from ..dem.impact import (DUMP_FILE, ImpactResult, analyse_trajectory, impact_va
 from ..dem.sample import Sample
 from ..dem.settings import ImpactSettings
 from ..engine.inprocess import new_instance
-from ..errors import EngineError
+from ..errors import EngineError, InputError
 from ..parsing import read_dump
 from ..rundir import RunFolder
 from ..templates import deck_hash, render
@@ -87,8 +87,12 @@ class ImpactWorker:
         self._own_scratch = scratch is None
         self.scratch = RunFolder.create(tempfile.mkdtemp(prefix="rockpipe-worker-") if scratch is None
                                         else scratch)
+        is_disc = self.sample.settings.grain_shape == "disc"
         if persistent is None:
-            persistent = self.sample.settings.grain_shape == "disc"
+            persistent = is_disc
+        if persistent and not is_disc:
+            raise InputError("persistent", persistent, "False for clump samples (rigid bodies are not "
+                             "rebuilt in memory; they run one fresh instance per impact)")
         self.persistent = persistent
         self._bed_table = self.sample.bed()
         self._lmp = None
