@@ -90,6 +90,19 @@ def _cmd_verify(args) -> int:
     return 0 if all(c["passed"] for c in cases) else 1
 
 
+def _cmd_campaign(args) -> int:
+    import pandas as pd
+
+    from .campaign.run import run_campaign
+
+    summary = run_campaign(args.config, args.out, workers=args.workers, progress=not args.quiet)
+    print(f"{summary['n_rows']} impacts in the database ({summary['n_run']} run now, "
+          f"{summary['n_skipped']} already done); by status: {summary['counts']}")
+    with pd.option_context("display.width", 200, "display.max_columns", 20):
+        print(summary["per_config"])
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -136,6 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
     impact.add_argument("--json", action="store_true", help="print the result as JSON")
     _add_engine(impact)
     impact.set_defaults(func=_cmd_impact)
+
+    campaign = dem.add_parser("campaign", help="run (or resume) an impact campaign from a TOML file")
+    campaign.add_argument("config", help="campaign description (TOML, see docs/campaign.md)")
+    campaign.add_argument("--out", required=True, help="campaign folder; an existing one is resumed")
+    campaign.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    campaign.add_argument("--quiet", action="store_true", help="no progress bar")
+    campaign.set_defaults(func=_cmd_campaign)
 
     verify = dem.add_parser("verify", help="check the engine against Hertz and Chung & Ooi")
     verify.add_argument("--out", default=None, help="folder for the verification runs")

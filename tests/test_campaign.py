@@ -271,3 +271,20 @@ def test_clump_samples_fall_back_to_a_fresh_instance_per_impact(clump_sample, en
         assert not worker.persistent
         got = worker.run(settings)
     assert got.v_re == run_impact(clump_sample, settings, tmp_path, engine=engine).v_re
+
+
+def test_cli_campaign_runs_and_resumes(disc_sample, tmp_path, capsys):
+    from rockpipe.cli import main
+    from rockpipe.campaign.database import load_database
+
+    config = tmp_path / "c.toml"
+    config.write_text(f'[campaign]\nn_points = 2\nworkers = 1\n[samples]\nfolders = ["{disc_sample.folder}"]\n'
+                      '[grid]\nspeed = [5.0]\nangle_deg = [0.0, 45.0]\nspin = [0.0]\n')
+    assert main(["dem", "campaign", str(config), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert "4 impacts in the database (4 run now" in capsys.readouterr().out
+    assert main(["dem", "campaign", str(config), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert "(0 run now, 4 already done)" in capsys.readouterr().out
+    assert len(load_database(tmp_path / "out")) == 4
+    config.write_text(f'[grid]\nangle_deg = [0.0, 95.0]\n[samples]\nfolders = ["{disc_sample.folder}"]\n')
+    assert main(["dem", "campaign", str(config), "--out", str(tmp_path / "bad")]) == 2
+    assert "grid.angle_deg[1]" in capsys.readouterr().err
