@@ -8,6 +8,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
+def write_json_atomic(target: Path, payload: dict, default=None) -> Path:
+    """Write ``payload`` as JSON so that readers never see a partial file.
+
+    The text goes to a temporary file beside ``target`` (named with the
+    process id, so concurrent writers do not collide) and is renamed over
+    it; a kill at any moment leaves either the old file or the new one.
+    """
+    target = Path(target)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True, default=default))
+    os.replace(tmp, target)
+    return target
+
+
 @dataclass(frozen=True)
 class RunFolder:
     """Owns every file of one LAMMPS run.
@@ -43,9 +57,5 @@ class RunFolder:
         return self.deck
 
     def write_json(self, name: str, payload: dict) -> Path:
-        """Write ``payload`` atomically (temporary file, then rename)."""
-        target = self.path / name
-        tmp = target.with_suffix(target.suffix + ".tmp")
-        tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
-        os.replace(tmp, target)
-        return target
+        """Write ``payload`` atomically (see :func:`write_json_atomic`)."""
+        return write_json_atomic(self.path / name, payload)

@@ -22,30 +22,26 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..rundir import write_json_atomic
+
 METADATA_FILE = "campaign.json"
 PARTS_DIR = "parts"
 
-#: Columns and their dtypes, in order.
-COLUMNS: dict[str, str] = {
-    "config_id": "string", "sample_id": "string", "point": "int64", "x": "float64",
-    "V": "float64", "alpha": "float64", "omega": "float64",
-    "vx_in": "float64", "vy_in": "float64", "Rw_in": "float64",
-    "vx_re": "float64", "vy_re": "float64", "Rw_re": "float64",
-    "contact_duration": "float64", "penetration": "float64",
-    "n_contact_phases": "int64", "max_contacts": "int64",
-    "status": "string", "reason": "string",
+#: Every column, in order, with its dtype and unit ("-" for none, "" for labels).
+SCHEMA: dict[str, tuple[str, str]] = {
+    "config_id": ("string", ""), "sample_id": ("string", ""), "point": ("int64", "-"),
+    "x": ("float64", "m"), "V": ("float64", "m/s"), "alpha": ("float64", "deg"),
+    "omega": ("float64", "rad/s"),
+    "vx_in": ("float64", "m/s"), "vy_in": ("float64", "m/s"), "Rw_in": ("float64", "m/s"),
+    "vx_re": ("float64", "m/s"), "vy_re": ("float64", "m/s"), "Rw_re": ("float64", "m/s"),
+    "contact_duration": ("float64", "s"), "penetration": ("float64", "m"),
+    "n_contact_phases": ("int64", "-"), "max_contacts": ("int64", "-"),
+    "status": ("string", ""), "reason": ("string", ""),
 }
-
-#: Units of every column ("-" for none, "" for labels).
-UNITS: dict[str, str] = {
-    "config_id": "", "sample_id": "", "point": "-", "x": "m",
-    "V": "m/s", "alpha": "deg", "omega": "rad/s",
-    "vx_in": "m/s", "vy_in": "m/s", "Rw_in": "m/s",
-    "vx_re": "m/s", "vy_re": "m/s", "Rw_re": "m/s",
-    "contact_duration": "s", "penetration": "m",
-    "n_contact_phases": "-", "max_contacts": "-",
-    "status": "", "reason": "",
-}
+#: Column dtypes, in order.
+COLUMNS: dict[str, str] = {name: dtype for name, (dtype, _) in SCHEMA.items()}
+#: Column units.
+UNITS: dict[str, str] = {name: unit for name, (_, unit) in SCHEMA.items()}
 
 #: One impact of a campaign.
 KEY = ["config_id", "point", "V", "alpha", "omega"]
@@ -114,12 +110,8 @@ def write_metadata(folder: str | Path, payload: dict) -> Path:
     """Write ``campaign.json`` atomically (with the column units)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    target = folder / METADATA_FILE
-    tmp = folder / f".{METADATA_FILE}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps({**payload, "columns": COLUMNS, "units": UNITS}, indent=2, sort_keys=True,
-                              default=_jsonable))
-    os.replace(tmp, target)
-    return target
+    return write_json_atomic(folder / METADATA_FILE, {**payload, "columns": COLUMNS, "units": UNITS},
+                             default=_jsonable)
 
 
 def read_metadata(folder: str | Path) -> dict:

@@ -229,12 +229,4 @@ class ImpactWorker:
                             timestep=values["timestep"], steps=steps, metadata=metadata, **analysis)
 
 
-def setup_deck_hash() -> str:
-    """Hash of the three campaign templates (recorded in the metadata)."""
-    from ..templates import template_path
-
-    text = "".join(template_path(n).read_text() for n in (SETUP_TEMPLATE, IMPACT_TEMPLATE, RESET_TEMPLATE))
-    return deck_hash(text)
-
-
-__all__ = ["ImpactWorker", "setup_deck_hash"]
+__all__ = ["ImpactWorker"]

@@ -42,16 +42,6 @@ GENERATION_DAMPING = 0.5
 OVERFILL = 1.2
 
 
-@dataclass(frozen=True)
-class Grain:
-    """One grain of the initial layout: a disc or a clump of discs."""
-
-    x: float
-    y: float
-    discs: np.ndarray  # (n, 3): x, y, r in the grain's frame, already rotated
-    mass: float
-
-
 def draw_grains(settings: SampleSettings, n: int, rng: np.random.Generator) -> list[tuple[float, np.ndarray]]:
     """Draw ``n`` grains: equivalent radius uniform in [r_min, r_max].
 
