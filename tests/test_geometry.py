@@ -36,3 +36,23 @@ def test_first_contact_distance_against_inflated_circle():
     assert t == pytest.approx(3.5)
     miss = geometry.first_contact_distance((3.0, 5.0), (0.0, -1.0), [0.0], [0.0], [1.0], 0.5)
     assert miss == math.inf
+
+
+def test_plate_inertia_of_a_disc_and_of_a_clump():
+    m, (cx, cy), i = geometry.plate_inertia([0.2], [-0.1], [0.3], 2650.0, cells=800)
+    assert m == pytest.approx(2650.0 * math.pi * 0.09, rel=1e-3)
+    assert (cx, cy) == pytest.approx((0.2, -0.1), abs=1e-6)
+    assert i[2] == pytest.approx(0.5 * m * 0.09, rel=2e-3)  # a disc: m r^2 / 2
+    assert i[0] == pytest.approx(0.25 * m * 0.09 + m / 12.0, rel=2e-3)  # slab of unit thickness
+    discs, area = geometry.clump_discs(0.3, 3.0)
+    coarse = geometry.plate_inertia(discs[:, 0], discs[:, 1], discs[:, 2], 2650.0, cells=400)
+    fine = geometry.plate_inertia(discs[:, 0], discs[:, 1], discs[:, 2], 2650.0, cells=1600)
+    assert coarse[0] == pytest.approx(2650.0 * area, rel=1e-3)
+    assert coarse[2][2] == pytest.approx(fine[2][2], rel=1e-3)
+    # what LAMMPS would use without the infile: 2/5 m r^2 per sphere plus m d^2
+    each = 2650.0 * area / len(discs)
+    spheres = sum(0.4 * each * r * r + each * x * x for x, _, r in discs)
+    assert coarse[2][2] > 1.2 * spheres
+    # a clump lying along y has its long-axis moment in Ixx, not Iyy
+    rotated = geometry.plate_inertia(discs[:, 1], discs[:, 0], discs[:, 2], 2650.0, cells=400)
+    assert rotated[2][0] == pytest.approx(coarse[2][1], rel=1e-9)

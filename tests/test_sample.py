@@ -78,3 +78,37 @@ def test_missing_and_corrupt_sample_folders(tmp_path):
 def test_too_many_impact_points_is_an_input_error(tmp_path):
     with pytest.raises(InputError, match="n_points"):
         generate_sample(SampleSettings(width_ratio=10.0), tmp_path, n_points=1000)
+
+
+def test_lammps_uses_the_slab_inertia_of_each_clump(clump_sample, engine, tmp_path):
+    """Every clump's z moment in LAMMPS is the one written to bed.rigid."""
+    from rockpipe.engine import run_and_check
+    from rockpipe.rundir import RunFolder
+
+    rigid = clump_sample.rigid_file()
+    rows = [l.split() for l in rigid.read_text().splitlines()[3:]]
+    expected = {int(r[0]): float(r[7]) for r in rows}  # izz
+    run = RunFolder.create(tmp_path / "inertia")
+    run.write_deck(f"""units si
+dimension 2
+boundary f f p
+atom_style sphere
+atom_modify map array
+comm_modify vel yes cutoff 2.0
+fix grain_id all property/atom mol ghost yes
+read_data {clump_sample.bed_file} fix grain_id NULL Molecules
+fix bodies all rigid/small molecule infile {rigid}
+compute body all rigid/local bodies mol inertiax inertiay inertiaz
+dump bodies all local 1 {run.file("bodies.txt")} c_body[1] c_body[2] c_body[3] c_body[4]
+dump_modify bodies format float %.15g
+thermo_style custom step atoms
+run 0
+print "ROCKPIPE_END_OF_RUN"
+""")
+    run_and_check(engine, run)
+    lines = run.file("bodies.txt").read_text().splitlines()
+    entries = [l.split() for l in lines[lines.index(next(l for l in lines if l.startswith("ITEM: ENTRIES"))) + 1:]]
+    assert len(entries) == len(expected)
+    for body, *principal in entries:
+        # principal moments come unordered: the z axis is one of them in 2D
+        assert min(abs(float(p) / expected[int(body)] - 1) for p in principal) < 1e-9

@@ -29,7 +29,7 @@ def test_floats_render_exactly():
 
 
 def test_unknown_template_lists_the_available_ones():
-    with pytest.raises(TemplateError, match="sample.lmp"):
+    with pytest.raises(TemplateError, match="settle.lmp"):
         template_path("nope.lmp")
 
 

@@ -101,3 +101,36 @@ def read_bed(path: str | Path) -> tuple[pd.DataFrame, tuple[float, float, float,
     atoms["vx"], atoms["vy"], atoms["omegaz"] = v[:, 0], v[:, 1], v[:, 2]
     atoms = atoms.drop(columns=["diameter", "density", "z"]).sort_values("id").reset_index(drop=True)
     return atoms, (*box["x"], *box["y"])
+
+
+def write_rigid_bodies(path: str | Path, atoms: pd.DataFrame, density: float) -> Path:
+    """Write the ``infile`` of ``fix rigid/small`` for the clumps of ``atoms``.
+
+    Each molecule's mass and centre come from its discs as LAMMPS sums
+    them; its inertia is that of the slab shaped as the union of its discs
+    (:func:`rockpipe.dem.geometry.plate_inertia`), scaled to that mass.
+    Velocities and angular momentum are those of the bodies' current
+    motion (zero for a new layout), so a settled bed stays as it was.
+    """
+    from .geometry import plate_inertia
+
+    lines = ["# rockpipe: rigid clumps (fix rigid/small infile), SI units",
+             "# id mass xcm ycm zcm ixx iyy izz ixy ixz iyz vxcm vycm vzcm lx ly lz ixcm iycm izcm",
+             str(atoms["mol"].nunique())]
+    has_velocity = {"vx", "vy", "omegaz"} <= set(atoms.columns)
+    for mol, discs in atoms.groupby("mol", sort=True):
+        mass = float(discs["mass"].sum())
+        xcm = float((discs["mass"] * discs["x"]).sum() / mass)
+        ycm = float((discs["mass"] * discs["y"]).sum() / mass)
+        plate_mass, _, inertia = plate_inertia(discs["x"], discs["y"], discs["radius"], density)
+        inertia = [i * mass / plate_mass for i in inertia]  # exact mass, raster shape
+        vx = vy = lz = 0.0
+        if has_velocity:
+            vx = float((discs["mass"] * discs["vx"]).sum() / mass)
+            vy = float((discs["mass"] * discs["vy"]).sum() / mass)
+            lz = inertia[2] * float(discs["omegaz"].mean())  # all discs of a body share omega
+        values = [mass, xcm, ycm, 0.0, *inertia, vx, vy, 0.0, 0.0, 0.0, lz]
+        lines.append(f"{int(mol)} " + " ".join(repr(float(v)) for v in values) + " 0 0 0")
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path

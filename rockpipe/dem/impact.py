@@ -192,7 +192,8 @@ def impact_values(sample: Sample, settings: ImpactSettings, run: RunFolder,
         "density": settings.contact.density, "vx": vx, "vy": vy, "omega": float(settings.spin),
         "soil_integrator": ("fix             move_soil soil nve/sphere disc"
                             if sample.settings.grain_shape == "disc"
-                            else "fix             move_soil soil rigid/small molecule"),
+                            else "fix             move_soil soil rigid/small molecule infile "
+                            f"{sample.rigid_file()}"),
         "output_every": settings.output_every, "vy_drop": GRAVITY * settings.free_flight,
         "dump_file": run.file(DUMP_FILE), "thermo_every": 1000,
         "max_steps": int(math.ceil(settings.max_time / dt)),

@@ -24,7 +24,7 @@ from ..parsing import read_key_values
 from ..rundir import RunFolder
 from ..templates import deck_hash, render
 from . import geometry
-from .datafile import read_bed, write_bed
+from .datafile import read_bed, write_bed, write_rigid_bodies
 from .settings import SampleSettings
 
 log = logging.getLogger(__name__)
@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 GRAVITY = 9.81  # [m/s^2]
 SAMPLE_FILE = "sample.json"
 BED_FILE = "bed.data"
+#: Rigid-body properties of a clump bed (fix rigid/small infile).
+RIGID_FILE = "bed.rigid"
 #: Minimum distance between two impact points [m] (paper 2.1: d_i = 0.05 m).
 MIN_POINT_SPACING = 0.05
 #: Share of the width kept free of impact points on each side (wall effects).
@@ -178,6 +180,16 @@ class Sample:
         """The settled grains' discs (id, mol, x, y, radius, mass, velocities)."""
         return self._read_bed()[0].copy()
 
+    def rigid_file(self) -> Path:
+        """The clumps' masses, centres and slab inertias for ``fix rigid/small``.
+
+        Written at generation; rebuilt from the bed if a folder lacks it.
+        """
+        path = self.folder / RIGID_FILE
+        if not path.is_file():
+            write_rigid_bodies(path, self._read_bed()[0], self.settings.contact.density)
+        return path
+
     def box(self) -> tuple[float, float, float, float]:
         return self._read_bed()[1]
 
@@ -251,48 +263,73 @@ def generate_sample(settings: SampleSettings, folder: str | Path, *, engine: str
         raise InputError("n_points", n_points, "an integer >= 1")
     points = choose_impact_points(settings.width, n_points)
     engine = find_engine(engine)
-    run = RunFolder.create(folder)
+    folder = RunFolder.create(folder)
     rng = np.random.default_rng(settings.seed)
     atoms, top = initial_layout(settings, rng)
-    smallest = float(atoms["radius"].min())
-    dt = settings.timestep(smallest)
-    write_bed(run.file("initial.data"), atoms, (0.0, settings.width, 0.0, top * 1.05))
-    c = settings.contact
-    m_mean = c.density * math.pi * settings.mean_radius ** 2
-    n_grains = int(atoms["mol"].nunique())
-    integrator = ("fix             integrate all nve/sphere disc" if settings.grain_shape == "disc"
-                  else "fix             integrate all rigid/small molecule")
-    values = {
-        "initial_data": run.file("initial.data"), "bed_data": run.file(BED_FILE),
-        "skin": 0.3 * settings.radius_bounds[0], "timestep": dt,
-        "youngs_modulus": c.youngs_modulus, "poisson_ratio": c.poisson_ratio,
-        "generation_damping": GENERATION_DAMPING,
-        "generation_mu": math.tan(math.radians(settings.generation_friction_deg)),
-        "width": settings.width, "depth": settings.depth, "integrator": integrator,
-        "ke_threshold": settings.settle_energy_ratio * n_grains * m_mean * GRAVITY * settings.mean_radius,
-        "min_steps": int(0.05 / dt), "check_every": 500, "thermo_every": 5000,
-        "max_steps": int(settings.max_settle_time / dt),
-    }
-    deck = render("sample.lmp", values)
-    run.write_deck(deck)
-    log.info("generating a %s sample in %s (%d grains, dt = %.3g s)", settings.grain_shape, run.path,
-             n_grains, dt)
-    report = run_and_check(engine, run)
-    results = read_key_values(run.log)
-    bed, _ = read_bed(run.file(BED_FILE))
+    dt = settings.timestep(float(atoms["radius"].min()))
+    box = (0.0, settings.width, 0.0, top * 1.05)
+    m_mean = settings.contact.density * math.pi * settings.mean_radius ** 2
+    threshold = settings.settle_energy_ratio * int(atoms["mol"].nunique()) * m_mean * GRAVITY * settings.mean_radius
+    log.info("generating a %s sample in %s (%d grains, dt = %.3g s)", settings.grain_shape, folder.path,
+             atoms["mol"].nunique(), dt)
+    # Stage 1: deposition from the random start. Stage 2: the deposit cut
+    # to depth H (whole grains above it removed) settles again.
+    deposit = _settle(engine, RunFolder.create(folder.file("deposit")), atoms, box, settings, dt, threshold,
+                      folder.file("deposit") / "deposit.data")
+    deposited, _ = read_bed(deposit["output"])
+    kept = cut_to_depth(deposited, settings.depth)
+    settle = _settle(engine, RunFolder.create(folder.file("settle")), kept, box, settings, dt, threshold,
+                     folder.file(BED_FILE))
+    bed, _ = read_bed(folder.file(BED_FILE))
+    if settings.grain_shape == "clump":
+        write_rigid_bodies(folder.file(RIGID_FILE), bed, settings.contact.density)
     measured = measure(bed, settings)
     if measured["depth"] < 0.8 * settings.depth:
         raise SampleError(f"the settled sample is {measured['depth']:.3f} m deep, short of H = "
                           f"{settings.depth:.3f} m: increase OVERFILL or check the deposition")
-    settled = float(results.get("final_ke", math.inf)) < values["ke_threshold"]
     metadata = {
-        **engine.describe(), "log_version": report.version, "rockpipe_version": __version__,
-        "deck_sha256": deck_hash(deck), "seed": settings.seed, "settled": settled,
-        "deposit_steps": results.get("deposit_steps"), "settle_steps": results.get("settle_steps"),
-        "final_kinetic_energy": results.get("final_ke"), "ke_threshold": values["ke_threshold"],
+        **engine.describe(), "log_version": settle["report"].version, "rockpipe_version": __version__,
+        "deck_sha256": deck_hash(settle["deck"]), "deposit_deck_sha256": deck_hash(deposit["deck"]),
+        "seed": settings.seed, "settled": bool(settle["final_ke"] < threshold),
+        "deposit_steps": deposit["steps"], "settle_steps": settle["steps"],
+        "final_kinetic_energy": settle["final_ke"], "ke_threshold": threshold,
         "porosity_window": measured.pop("porosity_window"),
     }
-    sample = Sample(folder=run.path, settings=settings, timestep=dt, impact_points=points,
+    sample = Sample(folder=folder.path, settings=settings, timestep=dt, impact_points=points,
                     metadata=metadata, **measured)
-    run.write_json(SAMPLE_FILE, sample.to_dict())
+    folder.write_json(SAMPLE_FILE, sample.to_dict())
     return sample
+
+
+def cut_to_depth(atoms: pd.DataFrame, depth: float) -> pd.DataFrame:
+    """Remove every grain with a disc centre above ``depth`` [m] (whole clumps)."""
+    above = atoms.loc[atoms["y"] > depth, "mol"].unique()
+    return atoms[~atoms["mol"].isin(above)].reset_index(drop=True)
+
+
+def _settle(engine: Engine, run: RunFolder, atoms: pd.DataFrame, box: tuple, settings: SampleSettings,
+            dt: float, threshold: float, output: Path) -> dict:
+    """Run one settling stage on ``atoms``; the settled bed goes to ``output``."""
+    write_bed(run.file("input.data"), atoms, box)
+    c = settings.contact
+    if settings.grain_shape == "disc":
+        integrator = "fix             integrate all nve/sphere disc"
+    else:  # the clumps' slab inertia, for their current positions
+        rigid = write_rigid_bodies(run.file("input.rigid"), atoms, c.density)
+        integrator = f"fix             integrate all rigid/small molecule infile {rigid}"
+    values = {
+        "input_data": run.file("input.data"), "bed_data": output,
+        "skin": 0.3 * settings.radius_bounds[0], "timestep": dt,
+        "youngs_modulus": c.youngs_modulus, "poisson_ratio": c.poisson_ratio,
+        "generation_damping": GENERATION_DAMPING,
+        "generation_mu": math.tan(math.radians(settings.generation_friction_deg)),
+        "width": settings.width, "integrator": integrator, "ke_threshold": threshold,
+        "min_steps": int(0.05 / dt), "check_every": 500, "thermo_every": 5000,
+        "max_steps": int(settings.max_settle_time / dt),
+    }
+    deck = render("settle.lmp", values)
+    run.write_deck(deck)
+    report = run_and_check(engine, run)
+    keys = read_key_values(run.log)
+    return {"deck": deck, "report": report, "output": output, "steps": keys.get("steps"),
+            "final_ke": float(keys.get("final_ke", math.inf))}
