@@ -128,3 +128,16 @@ def test_cli_bad_input_is_one_clear_line(disc_sample, capsys, argv, words, tmp_p
 def test_cli_missing_sample_folder(capsys, tmp_path):
     assert main(["dem", "impact", str(tmp_path / "nothing")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_finished_impact_has_bounced_upwards(disc_sample, engine, tmp_path):
+    """A boulder knocked sideways and down into a hollow is not done yet.
+
+    Status ``ok`` means it left the soil moving up; before the deck waited
+    for upward motion, a quarter of the slow normal impacts on the demo bed
+    ended in free fall with v_y < 0.
+    """
+    for point in range(0, 20, 2):
+        r = run_impact(disc_sample, ImpactSettings(speed=5.0, angle_deg=0.0, point=point),
+                       tmp_path / f"p{point}", engine=engine)
+        assert r.status != "ok" or r.v_re[1] > 0, (point, r.v_re)
