@@ -4,7 +4,8 @@
 * :mod:`.worker` -- :class:`ImpactWorker`, one LAMMPS instance kept alive
   across the impacts of one sample (same numbers as ``run_impact``);
 * :mod:`.database` -- the results table, one parquet part per chunk;
-* :mod:`.run` -- :func:`run_campaign` on a local process pool.
+* :mod:`.run` -- :func:`run_campaign` on a local process pool, or on a Dask
+  cluster through :mod:`.dask_backend` (``scheduler=ADDRESS``).
 """
 
 from .config import CampaignConfig, load_config

@@ -1,4 +1,4 @@
-"""Run a campaign on a local process pool, resumable after a kill.
+"""Run a campaign on a local process pool or a Dask cluster, resumable after a kill.
 
 The impacts of each configuration (sample x R_b/R_m) are listed in a fixed
 order (point, V, alpha, omega) and cut into chunks of ``chunk_size``. Each
@@ -9,6 +9,18 @@ sample for its whole life, and writes the chunk's rows as a parquet part
 file atomically when the chunk is done. On a restart the impacts already in
 the database are skipped, so a killed campaign loses at most the chunks
 that were running.
+
+With ``scheduler`` (a Dask scheduler address or a ``distributed.Client``)
+the same chunks, with the same chunk function :func:`run_chunk`, run on the
+Dask cluster instead (:mod:`rockpipe.campaign.dask_backend`): each Dask
+worker process keeps its LAMMPS instances across chunks the same way, but
+returns the rows and the client writes the part files, as chunks complete.
+The database is the same either way.
+
+A chunk that fails as a whole (its worker process died, Dask's
+``KilledWorker``, an error outside the per-impact handling) is logged and
+counted in the summary (``n_failed``, ``failed_chunks``); the other chunks
+go on, and running the campaign again runs the failed chunks.
 """
 
 from __future__ import annotations
@@ -19,6 +31,7 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -40,6 +53,7 @@ REFLECTED = ("vx_re", "vy_re", "Rw_re")
 
 # -- worker side ----------------------------------------------------------
 _WORKERS: dict = {}
+_LOCK = threading.Lock()  # one chunk at a time per process: a LAMMPS instance is not thread safe
 
 
 def _worker_for(folder: str, persistent: bool | None):
@@ -72,8 +86,19 @@ _REASONS = {"stuck": "still in contact with the soil at max_time",
             "no_contact": "the boulder never touched the soil"}
 
 
-def run_chunk(task: dict) -> dict:
-    """Run one chunk of impacts and write its part file (in a worker process)."""
+def run_chunk(task: dict, write: bool = True) -> dict:
+    """Run one chunk of impacts in a worker process (local pool or Dask worker).
+
+    The process keeps one :class:`ImpactWorker` per sample folder across
+    chunks. With ``write`` the chunk's rows are written as the part file
+    ``task["part_name"]`` of ``task["out_dir"]``; without (Dask), they are
+    returned as ``"rows"`` for the client to write.
+    """
+    with _LOCK:
+        return _run_chunk(task, write)
+
+
+def _run_chunk(task: dict, write: bool) -> dict:
     persistent = {"auto": None, "persistent": True, "fresh": False}[task["engine"]]
     worker = _worker_for(task["sample_folder"], persistent)
     contact = ContactLaw.from_dict(task["contact"])
@@ -87,8 +112,12 @@ def run_chunk(task: dict) -> dict:
         except RockpipeError as exc:  # EngineError, ParseError, InputError...
             reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             rows.append(_row(task, impact, status="error", reason=reason))
-    database.write_part(task["out_dir"], rows, task["part_name"])
-    return {"n": len(rows), "persistent": worker.persistent}
+    result = {"n": len(rows), "persistent": worker.persistent, "pid": os.getpid()}
+    if write:
+        database.write_part(task["out_dir"], rows, task["part_name"])
+    else:
+        result["rows"] = rows
+    return result
 
 
 # -- main side --------------------------------------------------------------
@@ -163,8 +192,26 @@ def campaign_deck_hash() -> str:
     return deck_hash("".join(template_path(n).read_text() for n in names))
 
 
+def _local_chunks(tasks: list[dict], n_workers: int):
+    """Run the chunks on a local process pool; yield ``(task, result, error)`` as they finish."""
+    context = multiprocessing.get_context("spawn")  # no fork of a process holding LAMMPS/MPI
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
+        futures = {pool.submit(run_chunk, t): t for t in tasks}
+        try:
+            for future in as_completed(futures):
+                try:
+                    result = future.result()
+                except Exception as exc:  # BrokenProcessPool (a worker died), an error in the chunk
+                    yield futures[future], None, exc
+                else:
+                    yield futures[future], result, None
+        finally:
+            for future in futures:
+                future.cancel()
+
+
 def run_campaign(config: CampaignConfig | str | Path, out_dir: str | Path, workers: int | None = None,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, scheduler=None) -> dict:
     """Run (or resume) a campaign into ``out_dir``.
 
     Parameters
@@ -173,29 +220,58 @@ def run_campaign(config: CampaignConfig | str | Path, out_dir: str | Path, worke
     out_dir : path
         Campaign folder (created): ``campaign.json``, ``parts/``, ``samples/``.
     workers : int, optional
-        Worker processes; default the config's ``workers``, else one per core.
+        Worker processes of the local pool; default the config's ``workers``,
+        else one per core. Ignored with ``scheduler``.
     progress : bool
         Show a tqdm bar (only when stderr is a terminal).
+    scheduler : str or distributed.Client, optional
+        Run the chunks on this Dask cluster (e.g. ``"tcp://host:8786"``)
+        instead of a local process pool. The workers need rockpipe (same
+        version) with LAMMPS, and the sample folders at the same paths.
 
     Returns
     -------
     dict
-        ``n_impacts`` (planned), ``n_run`` (this call), ``n_skipped``
-        (already in the database), ``counts`` (rows by status) and
+        ``n_impacts`` (planned), ``n_run`` (run and written by this call),
+        ``n_skipped`` (already in the database), ``n_failed`` (impacts of the
+        chunks that failed as a whole, not in the database: run again to
+        retry them), ``failed_chunks`` (config_id, chunk, n and error of each),
+        ``backend`` ("local" or "dask"), ``counts`` (rows by status) and
         ``per_config`` (a DataFrame indexed by config_id: n_ok, mean and
         std of vx_re, vy_re and Rw_re over the ``ok`` impacts, in m/s).
     """
     config = config if isinstance(config, CampaignConfig) else load_config(config)
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    tasks, sample_meta = plan(config, out_dir)
+    client, own_client = None, False
+    if scheduler is not None:
+        from . import dask_backend
 
+        client, own_client = dask_backend.connect(scheduler)  # fail early on a bad address
+    try:
+        tasks, sample_meta = plan(config, out_dir)
+        return _run(config, out_dir, tasks, sample_meta, workers, progress, client)
+    finally:
+        if own_client:
+            client.close()
+
+
+def _run(config, out_dir, tasks, sample_meta, workers, progress, client) -> dict:
     from ..engine import find_engine
 
-    engine = find_engine("python")
+    deck = campaign_deck_hash()
+    n_threads = None
+    if client is None:
+        engine_meta = find_engine("python").describe()
+    else:  # the engine of the workers (the client needs no LAMMPS)
+        from . import dask_backend
+
+        n_threads, engine_meta = dask_backend.check_workers(
+            client, [m["folder"] for m in sample_meta.values()], __version__, deck)
+        engine_meta = engine_meta or find_engine("python").describe()  # no worker yet
     database.write_metadata(out_dir, {
-        **engine.describe(), "campaign_engine": config.engine, "rockpipe_version": __version__,
-        "deck_sha256": campaign_deck_hash(), "seeds": [m["seed"] for m in sample_meta.values()],
+        **engine_meta, "campaign_engine": config.engine, "rockpipe_version": __version__,
+        "deck_sha256": deck, "seeds": [m["seed"] for m in sample_meta.values()],
         "samples": sample_meta, "config": config.to_dict(),
     })
 
@@ -212,27 +288,52 @@ def run_campaign(config: CampaignConfig | str | Path, out_dir: str | Path, worke
             task["part_name"] = _part_name(task, partial)
             todo.append(task)
 
-    n_workers = workers or config.workers or os.cpu_count() or 1
-    n_workers = max(1, min(n_workers, len(todo))) if todo else 1
     n_todo = sum(len(t["impacts"]) for t in todo)
-    log.info("campaign %s: %d impacts to run, %d already done, %d workers", out_dir, n_todo, n_skipped,
-             n_workers)
+    if client is None:
+        n_workers = workers or config.workers or os.cpu_count() or 1
+        n_workers = max(1, min(n_workers, len(todo))) if todo else 1
+        log.info("campaign %s: %d impacts to run, %d already done, %d workers", out_dir, n_todo, n_skipped,
+                 n_workers)
+    else:
+        log.info("campaign %s: %d impacts to run, %d already done, on the Dask cluster %s (%d threads)",
+                 out_dir, n_todo, n_skipped, client.scheduler.address, n_threads)
+    failed = []
     if todo:
         from tqdm import tqdm
 
         show = progress and sys.stderr.isatty()
         bar = tqdm(total=n_todo, unit="impact", disable=not show, smoothing=0.05)
-        context = multiprocessing.get_context("spawn")  # no fork of a process holding LAMMPS/MPI
+        if client is None:
+            results = _local_chunks(todo, n_workers)
+        else:
+            from . import dask_backend
+
+            results = dask_backend.iter_chunks(client, run_chunk, todo)
         try:
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
-                futures = {pool.submit(run_chunk, t): t for t in todo}
-                for future in as_completed(futures):
-                    future.result()
-                    bar.update(len(futures[future]["impacts"]))
+            for task, result, error in results:
+                if error is None and "rows" in result:
+                    try:  # the client writes the parts of remote chunks
+                        database.write_part(out_dir, result["rows"], task["part_name"])
+                    except OSError as exc:
+                        error = exc
+                if error is not None:
+                    message = f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+                    log.error("chunk %d of %s (%d impacts) failed: %s", task["chunk"], task["config_id"],
+                              len(task["impacts"]), message)
+                    failed.append({"config_id": task["config_id"], "chunk": task["chunk"],
+                                   "n": len(task["impacts"]), "error": message})
+                bar.update(len(task["impacts"]))
         finally:
+            results.close()
             bar.close()
+    n_failed = sum(f["n"] for f in failed)
+    if failed:
+        log.error("%d chunk(s) failed (%d impacts, not in the database); run the campaign again to retry them",
+                  len(failed), n_failed)
     return summarize(out_dir, {t["config_id"] for t in tasks}, n_impacts=sum(len(t["impacts"]) for t in tasks),
-                     n_run=n_todo, n_skipped=n_skipped)
+                     n_run=n_todo - n_failed, n_skipped=n_skipped, n_failed=n_failed,
+                     failed_chunks=sorted(failed, key=lambda f: (f["config_id"], f["chunk"])),
+                     backend="local" if client is None else "dask")
 
 
 def summarize(out_dir: str | Path, config_ids: set[str] | None = None, **extra) -> dict:
@@ -249,26 +350,41 @@ def summarize(out_dir: str | Path, config_ids: set[str] | None = None, **extra) 
     return {**extra, "n_rows": int(len(table)), "counts": counts, "per_config": per_config}
 
 
+def report(summary: dict) -> int:
+    """Print a campaign summary; the exit code (1 when chunks failed)."""
+    print(f"{summary['n_rows']} impacts in the database ({summary['n_run']} run now, "
+          f"{summary['n_skipped']} already done); by status: {summary['counts']}")
+    with pd.option_context("display.width", 200, "display.max_columns", 20):
+        print(summary["per_config"])
+    failed = summary.get("failed_chunks") or []
+    if failed:
+        print(f"{len(failed)} chunk(s) failed ({summary['n_failed']} impacts, not in the database); "
+              "run the same command again to retry them:", file=sys.stderr)
+        for f in failed:
+            print(f"  {f['config_id']} chunk {f['chunk']} ({f['n']} impacts): {f['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m rockpipe.campaign CONFIG OUT_DIR [--workers N] [--quiet]``."""
+    """``python -m rockpipe.campaign CONFIG OUT_DIR [--workers N] [--scheduler ADDRESS] [--quiet]``."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m rockpipe.campaign", description=main.__doc__)
     parser.add_argument("config")
     parser.add_argument("out_dir")
     parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="run on this Dask scheduler (e.g. tcp://host:8786) instead of a local pool")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     try:
-        summary = run_campaign(args.config, args.out_dir, workers=args.workers, progress=not args.quiet)
+        summary = run_campaign(args.config, args.out_dir, workers=args.workers, progress=not args.quiet,
+                               scheduler=args.scheduler)
     except RockpipeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"{summary['n_rows']} impacts in the database ({summary['n_run']} run now, "
-          f"{summary['n_skipped']} already done); by status: {summary['counts']}")
-    with pd.option_context("display.width", 200, "display.max_columns", 20):
-        print(summary["per_config"])
-    return 0
+    return report(summary)
 
 
 if __name__ == "__main__":  # pragma: no cover
