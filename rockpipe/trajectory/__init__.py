@@ -1,0 +1,23 @@
+"""3D rockfall trajectories with the stochastic bouncing model (paper section 4.2).
+
+* :mod:`.grid` -- grid geometry, ESRI ASCII reader/writer.
+* :mod:`.terrain` -- triangulated terrain (DEM or mesh) with a bucket grid.
+* :mod:`.ballistic` -- exact parabola / terrain first intersection.
+* :mod:`.bounce` -- bounce-law protocol, matrix and classical laws, deviation, 3D reflection.
+* :mod:`.zones` -- soil zones and release.
+* :mod:`.engine` -- :func:`simulate` and :class:`SimulationResult`.
+
+See docs/trajectory.md.
+"""
+
+from .bounce import (DEVIATION_CLASSES, BounceLaw, ClassicalBounceLaw, MatrixBounceLaw, default_test_law,
+                     reflect, sample_deviation)
+from .engine import REASONS, SimulationResult, cell_statistics, simulate
+from .grid import GridSpec, Raster, read_esri_ascii, write_esri_ascii
+from .terrain import TriSurface, read_mesh, surface_from_dem, surface_from_mesh
+from .zones import Release, SoilParams, Zones
+
+__all__ = ["BounceLaw", "ClassicalBounceLaw", "DEVIATION_CLASSES", "GridSpec", "MatrixBounceLaw", "REASONS",
+           "Raster", "Release", "SimulationResult", "SoilParams", "TriSurface", "Zones", "cell_statistics",
+           "default_test_law", "read_esri_ascii", "read_mesh", "reflect", "sample_deviation", "simulate",
+           "surface_from_dem", "surface_from_mesh", "write_esri_ascii"]

@@ -1,0 +1,261 @@
+"""Terrain as a triangulated 2.5D surface with a bucket grid for fast walks.
+
+Both terrain kinds use the same representation, :class:`TriSurface`:
+
+* a regular-grid DEM (:func:`surface_from_dem`): the elevations are the
+  vertices (cell centres of the DEM); each quad between four centres is
+  split along its south-west/north-east diagonal into two triangles. The
+  bucket grid is this quad grid (``nrows - 1`` by ``ncols - 1``, corners
+  at DEM cell centres), two triangles per bucket. A quad with a NODATA
+  corner keeps the triangle(s) whose three vertices are valid; the rest is
+  a hole that boulders fall through (reason ``left_terrain``).
+* a triangulated mesh (:func:`surface_from_mesh`, :func:`read_mesh`): each
+  triangle is listed in every bucket its xy bounding box overlaps.
+
+The surface is a height field: near-vertical triangles (|n_z| < 1e-9) are
+dropped. The bucket grid is also the raster of the per-cell statistics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rockpipe.errors import InputError
+
+from .grid import GridSpec, Raster
+
+#: Tolerance of the in-triangle test, in barycentric units [-].
+BARY_TOL = 1e-9
+
+
+@dataclass
+class TriSurface:
+    """Triangulated terrain with per-triangle plane coefficients and a bucket grid.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (nv, 3)
+        Vertex coordinates [m].
+    triangles : ndarray of int, shape (nt, 3)
+        Vertex indices of each triangle.
+    buckets : GridSpec
+        Bucket (walk and statistics) grid [m].
+    table : ndarray of int, shape (nbuckets, K)
+        Triangle ids per bucket (``bucket = j * ncols + i``), -1 padding.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    buckets: GridSpec
+    table: np.ndarray
+
+    def __post_init__(self):
+        v = self.vertices[self.triangles]                       # (nt, 3, 3)
+        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        n = np.cross(e1, e2)
+        n *= np.where(n[:, 2] < 0, -1.0, 1.0)[:, None]
+        n /= np.linalg.norm(n, axis=1)[:, None]
+        #: Upward unit normals (nt, 3) [-].
+        self.normals = n
+        # plane z = a x + b y + c
+        self.plane = np.column_stack([-n[:, 0] / n[:, 2], -n[:, 1] / n[:, 2],
+                                      (n * v[:, 0]).sum(1) / n[:, 2]])
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        self.p0 = v[:, 0, :2].copy()
+        # inverse of [[e1x, e2x], [e1y, e2y]] -> barycentric (l1, l2)
+        self.minv = np.stack([np.column_stack([e2[:, 1], -e2[:, 0]]),
+                              np.column_stack([-e1[:, 1], e1[:, 0]])], axis=1) / det[:, None, None]
+        self.z_min = float(self.vertices[:, 2].min()) if len(self.vertices) else 0.0
+        self.z_max = float(self.vertices[:, 2].max()) if len(self.vertices) else 0.0
+        # sentinel row for "no triangle" so that table lookups stay vectorised
+        self._plane_s = np.vstack([self.plane, [0.0, 0.0, np.nan]])
+        self._p0_s = np.vstack([self.p0, [np.nan, np.nan]])
+        self._minv_s = np.concatenate([self.minv, np.full((1, 2, 2), np.nan)])
+
+    @property
+    def n_triangles(self) -> int:
+        return len(self.triangles)
+
+    def inside(self, tri, x, y) -> np.ndarray:
+        """Whether points ``(x, y)`` [m] lie in triangles ``tri`` (-1 = none -> False), in xy."""
+        q0 = x - self._p0_s[tri, 0]
+        q1 = y - self._p0_s[tri, 1]
+        m = self._minv_s[tri]
+        l1 = m[..., 0, 0] * q0 + m[..., 0, 1] * q1
+        l2 = m[..., 1, 0] * q0 + m[..., 1, 1] * q1
+        return (l1 >= -BARY_TOL) & (l2 >= -BARY_TOL) & (l1 + l2 <= 1 + BARY_TOL)
+
+    def locate(self, x, y) -> np.ndarray:
+        """Triangle containing each point ``(x, y)`` [m]; -1 outside or in a hole."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        i, j, ok = self.buckets.index(x, y)
+        b = np.where(ok, j * self.buckets.ncols + i, 0)
+        tris = np.where(ok[..., None], self.table[b], -1)              # (..., K)
+        hit = self.inside(tris, x[..., None], y[..., None]) & (tris >= 0)
+        first = np.argmax(hit, axis=-1)
+        found = np.take_along_axis(tris, first[..., None], -1)[..., 0]
+        return np.where(hit.any(-1), found, -1)
+
+    def height_at(self, x, y) -> np.ndarray:
+        """Terrain elevation [m] below points ``(x, y)`` [m]; NaN off the surface."""
+        tri = self.locate(x, y)
+        p = self._plane_s[tri]
+        return p[..., 0] * x + p[..., 1] * y + p[..., 2]
+
+    def normal_at(self, x, y) -> np.ndarray:
+        """Upward unit normal [-] at points ``(x, y)`` [m]; NaN off the surface."""
+        tri = self.locate(x, y)
+        out = np.full(np.shape(tri) + (3,), np.nan)
+        ok = tri >= 0
+        out[ok] = self.normals[tri[ok]]
+        return out
+
+
+def surface_from_dem(dem: Raster) -> TriSurface:
+    """Triangulate a DEM (values at cell centres) into a :class:`TriSurface`.
+
+    Parameters
+    ----------
+    dem : Raster
+        Elevations [m], south to north, NaN = NODATA.
+
+    Returns
+    -------
+    TriSurface
+        Two triangles per quad of four cell centres; bucket grid = quad grid
+        (origin at the centre of the south-west DEM cell, cell size of the DEM).
+    """
+    s = dem.spec
+    if s.nrows < 2 or s.ncols < 2:
+        raise InputError("DEM size", s.shape, "at least 2 x 2 cells")
+    xc, yc = s.centres()
+    X, Y = np.meshgrid(xc, yc)
+    verts = np.column_stack([X.ravel(), Y.ravel(), dem.data.ravel()])
+    nc = s.ncols
+    jj, ii = np.meshgrid(np.arange(s.nrows - 1), np.arange(s.ncols - 1), indexing="ij")
+    v00 = (jj * nc + ii).ravel()
+    v10, v01, v11 = v00 + 1, v00 + nc, v00 + nc + 1
+    t_lo = np.column_stack([v00, v10, v11])              # south-east triangle
+    t_hi = np.column_stack([v00, v11, v01])              # north-west triangle
+    nb = len(v00)
+    valid = np.isfinite(verts[:, 2])
+    ok_lo = valid[t_lo].all(1)
+    ok_hi = valid[t_hi].all(1)
+    tris = np.concatenate([t_lo[ok_lo], t_hi[ok_hi]])
+    ids = np.full((nb, 2), -1, dtype=np.int64)
+    ids[ok_lo, 0] = np.arange(ok_lo.sum())
+    ids[ok_hi, 1] = ok_lo.sum() + np.arange(ok_hi.sum())
+    verts = np.where(np.isfinite(verts), verts, 0.0)
+    buckets = GridSpec(float(xc[0]), float(yc[0]), s.dx, s.dy, s.ncols - 1, s.nrows - 1)
+    return TriSurface(verts, tris.astype(np.int64), buckets, ids)
+
+
+def surface_from_mesh(vertices, triangles, bucket_size: float | None = None) -> TriSurface:
+    """Build a :class:`TriSurface` from a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : array_like, shape (nv, 3)
+        Vertex coordinates [m].
+    triangles : array_like of int, shape (nt, 3)
+        Vertex indices.
+    bucket_size : float, optional
+        Bucket cell size [m]; default 1.5 x the square root of the mean
+        xy area of the triangles.
+
+    Returns
+    -------
+    TriSurface
+    """
+    v = np.asarray(vertices, float)
+    t = np.asarray(triangles, np.int64)
+    p = v[t]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    n = np.cross(e1, e2)
+    nn = np.linalg.norm(n, axis=1)
+    keep = (nn > 0) & (np.abs(n[:, 2]) > 1e-9 * nn)
+    t, p = t[keep], p[keep]
+    if len(t) == 0:
+        raise InputError("mesh", "no triangle", "at least one non-vertical triangle")
+    area = 0.5 * np.abs(n[keep, 2])
+    h = bucket_size or 1.5 * float(np.sqrt(area.mean()))
+    lo, hi = p[:, :, :2].min(1), p[:, :, :2].max(1)
+    x0, y0 = lo.min(0)
+    x1, y1 = hi.max(0)
+    ncols = max(1, int(np.ceil((x1 - x0) / h)))
+    nrows = max(1, int(np.ceil((y1 - y0) / h)))
+    spec = GridSpec(float(x0), float(y0), h, h, ncols, nrows)
+    i0 = np.clip(np.floor((lo[:, 0] - x0) / h).astype(int), 0, ncols - 1)
+    i1 = np.clip(np.floor((hi[:, 0] - x0) / h).astype(int), 0, ncols - 1)
+    j0 = np.clip(np.floor((lo[:, 1] - y0) / h).astype(int), 0, nrows - 1)
+    j1 = np.clip(np.floor((hi[:, 1] - y0) / h).astype(int), 0, nrows - 1)
+    ni, nj = i1 - i0 + 1, j1 - j0 + 1
+    cnt = ni * nj
+    tid = np.repeat(np.arange(len(t)), cnt)
+    local = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    bi = i0[tid] + local % ni[tid]
+    bj = j0[tid] + local // ni[tid]
+    b = bj * ncols + bi
+    order = np.argsort(b, kind="stable")
+    b, tid = b[order], tid[order]
+    counts = np.bincount(b, minlength=ncols * nrows)
+    K = int(counts.max())
+    slot = np.arange(len(b)) - np.repeat(np.cumsum(counts) - counts, counts)
+    table = np.full((ncols * nrows, K), -1, dtype=np.int64)
+    table[b, slot] = tid
+    return TriSurface(v, t, spec, table)
+
+
+def read_mesh(path: str | Path, bucket_size: float | None = None) -> TriSurface:
+    """Read a triangulated terrain: OBJ and STL (ASCII or binary) natively, others via meshio.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.obj``, ``.stl``, or any format meshio reads (``.vtu``, ...) if
+        meshio is installed.
+    bucket_size : float, optional
+        See :func:`surface_from_mesh` [m].
+    """
+    path = Path(path)
+    suf = path.suffix.lower()
+    if suf == ".obj":
+        verts, faces = [], []
+        for line in path.read_text().splitlines():
+            parts = line.split()
+            if not parts:
+                continue
+            if parts[0] == "v":
+                verts.append([float(c) for c in parts[1:4]])
+            elif parts[0] == "f":
+                idx = [int(c.split("/")[0]) for c in parts[1:]]
+                idx = [k - 1 if k > 0 else len(verts) + k for k in idx]
+                for m in range(1, len(idx) - 1):          # fan-triangulate polygons
+                    faces.append([idx[0], idx[m], idx[m + 1]])
+        return surface_from_mesh(np.array(verts), np.array(faces), bucket_size)
+    if suf == ".stl":
+        raw = path.read_bytes()
+        if raw[:5].lower() == b"solid" and b"facet" in raw[:1000]:
+            nums = [list(map(float, ln.split()[1:4])) for ln in raw.decode(errors="replace").splitlines()
+                    if ln.strip().startswith("vertex")]
+            pts = np.array(nums).reshape(-1, 3)
+        else:
+            n = int(np.frombuffer(raw[80:84], "<u4")[0])
+            rec = np.frombuffer(raw[84:84 + 50 * n], dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)),
+                                                                  ("a", "<u2")]))
+            pts = rec["v"].reshape(-1, 3).astype(float)
+        uniq, inv = np.unique(np.round(pts, 6), axis=0, return_inverse=True)
+        return surface_from_mesh(uniq, inv.reshape(-1, 3), bucket_size)
+    try:
+        import meshio
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise InputError("mesh format", suf, ".obj or .stl (install meshio for other formats)") from exc
+    m = meshio.read(path)
+    tri = [c.data for c in m.cells if c.type == "triangle"]
+    if not tri:
+        raise InputError("mesh cells", [c.type for c in m.cells], "triangle cells")
+    return surface_from_mesh(m.points[:, :3], np.concatenate(tri), bucket_size)
