@@ -6,6 +6,10 @@
 * :mod:`.bounce` -- bounce-law protocol, matrix and classical laws, deviation, 3D reflection.
 * :mod:`.zones` -- soil zones and release.
 * :mod:`.engine` -- :func:`simulate` and :class:`SimulationResult`.
+* :mod:`.io` -- GeoTIFF (rasterio) and mesh (meshio) terrains, GeoJSON zones, lines and release areas.
+* :mod:`.scenario` -- scenario TOML files (:func:`load_scenario`).
+* :mod:`.outputs` -- the run folder (:func:`write_outputs`).
+* :mod:`.cli` -- ``rockpipe trajectory run``.
 
 See docs/trajectory.md.
 """
@@ -16,8 +20,12 @@ from .engine import REASONS, SimulationResult, cell_statistics, simulate
 from .grid import GridSpec, Raster, read_esri_ascii, write_esri_ascii
 from .terrain import TriSurface, read_mesh, surface_from_dem, surface_from_mesh
 from .zones import Release, SoilParams, Zones
+from .io import read_raster, read_terrain, write_geotiff, zones_from_geojson
+from .scenario import Scenario, load_scenario
+from .outputs import write_outputs
 
 __all__ = ["BounceLaw", "ClassicalBounceLaw", "DEVIATION_CLASSES", "GridSpec", "MatrixBounceLaw", "REASONS",
            "Raster", "Release", "SimulationResult", "SoilParams", "TriSurface", "Zones", "cell_statistics",
            "default_test_law", "read_esri_ascii", "read_mesh", "reflect", "sample_deviation", "simulate",
-           "surface_from_dem", "surface_from_mesh", "write_esri_ascii"]
+           "surface_from_dem", "surface_from_mesh", "write_esri_ascii", "read_raster", "read_terrain",
+           "write_geotiff", "zones_from_geojson", "Scenario", "load_scenario", "write_outputs"]

@@ -79,10 +79,14 @@ class Raster:
         Values, row 0 = south [unit of the variable].
     spec : GridSpec
         Geometry.
+    crs : object, optional
+        Coordinate reference system of the source (a ``rasterio.crs.CRS`` for a
+        GeoTIFF, a string such as ``"EPSG:2056"`` from a scenario, or None).
     """
 
     data: np.ndarray
     spec: GridSpec
+    crs: object = None
 
     def sample(self, x, y, fill=np.nan) -> np.ndarray:
         """Value of the cell containing each point (nearest-cell lookup); ``fill`` outside."""

@@ -5,11 +5,14 @@ Both terrain kinds use the same representation, :class:`TriSurface`:
 * a regular-grid DEM (:func:`surface_from_dem`): the elevations are the
   vertices (cell centres of the DEM); each quad between four centres is
   split along its south-west/north-east diagonal into two triangles. The
-  bucket grid is this quad grid (``nrows - 1`` by ``ncols - 1``, corners
-  at DEM cell centres), two triangles per bucket. A quad with a NODATA
+  bucket grid is the DEM grid itself (``cells="dem"``, default: each cell
+  lists the up to 6 triangles overlapping it, so per-cell statistics are
+  on the input grid), or the quad grid (``cells="quads"``: ``nrows - 1``
+  by ``ncols - 1``, corners at DEM cell centres, i.e. offset by half a
+  cell, two triangles per bucket). A quad with a NODATA
   corner keeps the triangle(s) whose three vertices are valid; the rest is
   a hole that boulders fall through (reason ``left_terrain``).
-* a triangulated mesh (:func:`surface_from_mesh`, :func:`read_mesh`): each
+* a triangulated mesh (:func:`surface_from_mesh`, :func:`read_mesh` through meshio): each
   triangle is listed in every bucket its xy bounding box overlaps.
 
 The surface is a height field: near-vertical triangles (|n_z| < 1e-9) are
@@ -45,12 +48,18 @@ class TriSurface:
         Bucket (walk and statistics) grid [m].
     table : ndarray of int, shape (nbuckets, K)
         Triangle ids per bucket (``bucket = j * ncols + i``), -1 padding.
+    crs : object, optional
+        Coordinate reference system of the source (kept for the outputs).
+    dem_spec : GridSpec, optional
+        Grid of the source DEM (None for a mesh).
     """
 
     vertices: np.ndarray
     triangles: np.ndarray
     buckets: GridSpec
     table: np.ndarray
+    crs: object = None
+    dem_spec: GridSpec | None = None
 
     def __post_init__(self):
         v = self.vertices[self.triangles]                       # (nt, 3, 3)
@@ -115,23 +124,31 @@ class TriSurface:
         return out
 
 
-def surface_from_dem(dem: Raster) -> TriSurface:
+def surface_from_dem(dem: Raster, cells: str = "dem") -> TriSurface:
     """Triangulate a DEM (values at cell centres) into a :class:`TriSurface`.
 
     Parameters
     ----------
     dem : Raster
         Elevations [m], south to north, NaN = NODATA.
+    cells : {"dem", "quads"}
+        Bucket (walk and statistics) grid. ``"dem"`` (default): the DEM's own
+        grid (same origin, cell size and shape), each cell listing the (up to
+        6) triangles that overlap it, so per-cell outputs are on the input
+        grid. ``"quads"``: the quad grid of four cell centres (``nrows - 1``
+        by ``ncols - 1``, origin at the centre of the south-west DEM cell,
+        i.e. offset by half a cell), two triangles per bucket (a little faster).
 
     Returns
     -------
     TriSurface
-        Two triangles per quad of four cell centres; bucket grid = quad grid
-        (origin at the centre of the south-west DEM cell, cell size of the DEM).
+        Two triangles per quad of four cell centres.
     """
     s = dem.spec
     if s.nrows < 2 or s.ncols < 2:
         raise InputError("DEM size", s.shape, "at least 2 x 2 cells")
+    if cells not in ("dem", "quads"):
+        raise InputError("cells", cells, "'dem' or 'quads'")
     xc, yc = s.centres()
     X, Y = np.meshgrid(xc, yc)
     verts = np.column_stack([X.ravel(), Y.ravel(), dem.data.ravel()])
@@ -139,8 +156,8 @@ def surface_from_dem(dem: Raster) -> TriSurface:
     jj, ii = np.meshgrid(np.arange(s.nrows - 1), np.arange(s.ncols - 1), indexing="ij")
     v00 = (jj * nc + ii).ravel()
     v10, v01, v11 = v00 + 1, v00 + nc, v00 + nc + 1
-    t_lo = np.column_stack([v00, v10, v11])              # south-east triangle
-    t_hi = np.column_stack([v00, v11, v01])              # north-west triangle
+    t_lo = np.column_stack([v00, v10, v11])              # south-east triangle (local y <= x)
+    t_hi = np.column_stack([v00, v11, v01])              # north-west triangle (local y >= x)
     nb = len(v00)
     valid = np.isfinite(verts[:, 2])
     ok_lo = valid[t_lo].all(1)
@@ -150,8 +167,20 @@ def surface_from_dem(dem: Raster) -> TriSurface:
     ids[ok_lo, 0] = np.arange(ok_lo.sum())
     ids[ok_hi, 1] = ok_lo.sum() + np.arange(ok_hi.sum())
     verts = np.where(np.isfinite(verts), verts, 0.0)
-    buckets = GridSpec(float(xc[0]), float(yc[0]), s.dx, s.dy, s.ncols - 1, s.nrows - 1)
-    return TriSurface(verts, tris.astype(np.int64), buckets, ids)
+    if cells == "quads":
+        buckets = GridSpec(float(xc[0]), float(yc[0]), s.dx, s.dy, s.ncols - 1, s.nrows - 1)
+        table = ids
+    else:
+        # DEM cell (j, i) is centred on vertex (j, i): it overlaps both triangles of the quads to its
+        # south-west and north-east, the north-west triangle of the quad to its south-east and the
+        # south-east triangle of the quad to its north-west.
+        nr = s.nrows
+        Q = np.full((nr + 1, nc + 1, 2), -1, dtype=np.int64)
+        Q[1:nr, 1:nc] = ids.reshape(nr - 1, nc - 1, 2)
+        table = np.stack([Q[:-1, :-1, 0], Q[:-1, :-1, 1], Q[:-1, 1:, 1], Q[1:, :-1, 0], Q[1:, 1:, 0],
+                          Q[1:, 1:, 1]], axis=-1).reshape(nr * nc, 6)
+        buckets = s
+    return TriSurface(verts, tris.astype(np.int64), buckets, table, crs=dem.crs, dem_spec=s)
 
 
 def surface_from_mesh(vertices, triangles, bucket_size: float | None = None) -> TriSurface:
@@ -210,52 +239,53 @@ def surface_from_mesh(vertices, triangles, bucket_size: float | None = None) -> 
     return TriSurface(v, t, spec, table)
 
 
-def read_mesh(path: str | Path, bucket_size: float | None = None) -> TriSurface:
-    """Read a triangulated terrain: OBJ and STL (ASCII or binary) natively, others via meshio.
+#: Mesh formats read through meshio (by suffix).
+MESH_SUFFIXES = (".stl", ".obj", ".vtu", ".vtk", ".ply", ".off")
+
+
+def read_mesh(path: str | Path, bucket_size: float | None = None, crs=None) -> TriSurface:
+    """Read a triangulated terrain through meshio (STL ASCII/binary, OBJ, VTU, VTK, PLY, OFF).
+
+    Triangle cells are used as they are; quad and polygon cells are
+    fan-triangulated; other cells (lines, vertices) are ignored. Duplicate
+    vertices (STL) are merged. Coordinates are taken as x, y, z [m].
 
     Parameters
     ----------
     path : str or Path
-        ``.obj``, ``.stl``, or any format meshio reads (``.vtu``, ...) if
-        meshio is installed.
+        Mesh file.
     bucket_size : float, optional
         See :func:`surface_from_mesh` [m].
+    crs : object, optional
+        Coordinate reference system to attach (a mesh carries none).
     """
+    import meshio
+
     path = Path(path)
-    suf = path.suffix.lower()
-    if suf == ".obj":
-        verts, faces = [], []
-        for line in path.read_text().splitlines():
-            parts = line.split()
-            if not parts:
-                continue
-            if parts[0] == "v":
-                verts.append([float(c) for c in parts[1:4]])
-            elif parts[0] == "f":
-                idx = [int(c.split("/")[0]) for c in parts[1:]]
-                idx = [k - 1 if k > 0 else len(verts) + k for k in idx]
-                for m in range(1, len(idx) - 1):          # fan-triangulate polygons
-                    faces.append([idx[0], idx[m], idx[m + 1]])
-        return surface_from_mesh(np.array(verts), np.array(faces), bucket_size)
-    if suf == ".stl":
-        raw = path.read_bytes()
-        if raw[:5].lower() == b"solid" and b"facet" in raw[:1000]:
-            nums = [list(map(float, ln.split()[1:4])) for ln in raw.decode(errors="replace").splitlines()
-                    if ln.strip().startswith("vertex")]
-            pts = np.array(nums).reshape(-1, 3)
-        else:
-            n = int(np.frombuffer(raw[80:84], "<u4")[0])
-            rec = np.frombuffer(raw[84:84 + 50 * n], dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)),
-                                                                  ("a", "<u2")]))
-            pts = rec["v"].reshape(-1, 3).astype(float)
-        uniq, inv = np.unique(np.round(pts, 6), axis=0, return_inverse=True)
-        return surface_from_mesh(uniq, inv.reshape(-1, 3), bucket_size)
+    if not path.is_file():
+        raise InputError("terrain.path", str(path), "an existing mesh file")
     try:
-        import meshio
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise InputError("mesh format", suf, ".obj or .stl (install meshio for other formats)") from exc
-    m = meshio.read(path)
-    tri = [c.data for c in m.cells if c.type == "triangle"]
-    if not tri:
-        raise InputError("mesh cells", [c.type for c in m.cells], "triangle cells")
-    return surface_from_mesh(m.points[:, :3], np.concatenate(tri), bucket_size)
+        m = meshio.read(path)
+    except Exception as exc:  # meshio raises several types (ReadError, ValueError, KeyError...)
+        raise InputError("terrain.path", str(path), f"a mesh meshio can read ({type(exc).__name__}: {exc})") \
+            from None
+    faces = []
+    for block in m.cells:
+        data = np.asarray(block.data, np.int64)
+        if block.type == "triangle":
+            faces.append(data)
+        elif block.type in ("quad", "polygon") or block.type.startswith("polygon"):
+            k = data.shape[1]
+            for c in range(1, k - 1):
+                faces.append(data[:, [0, c, c + 1]])
+    if not faces:
+        raise InputError("mesh cells", [c.type for c in m.cells], "triangle, quad or polygon cells")
+    pts = np.asarray(m.points, float)
+    if pts.shape[1] < 3:
+        raise InputError("mesh points", pts.shape, "3D points (x, y, z)")
+    tri = np.concatenate(faces)
+    uniq, inv = np.unique(np.round(pts[:, :3], 9), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    surf = surface_from_mesh(uniq, inv[tri], bucket_size)
+    surf.crs = crs
+    return surf
