@@ -4,6 +4,7 @@
 #   ./run.sh test [pytest options]   the test suite (not the slow checks)
 #   ./run.sh validate         the slow checks (longer verification runs)
 #   ./run.sh bench            the benchmarks
+#   ./run.sh install-liggghts the optional second DEM engine (Debian package, as root)
 # The first call creates a virtual environment (.venv, or $ROCKPIPE_VENV)
 # and installs rockpipe with everything it needs from PyPI; later calls
 # reuse it and reinstall only when pyproject.toml changes.
@@ -12,6 +13,10 @@ here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 venv=${ROCKPIPE_VENV:-$here/.venv}
 python=${PYTHON:-python3}
 
+if [ "${1:-}" = install-liggghts ]; then  # the second DEM engine, from Debian (no venv needed)
+  apt-get update && apt-get install -y --no-install-recommends liggghts
+  exit
+fi
 if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
   echo "run.sh: rockpipe needs Python >= 3.11 (found: $("$python" --version 2>&1)); set PYTHON=..." >&2
   exit 2
@@ -38,5 +43,5 @@ case "$cmd" in
   validate) exec "$venv/bin/python" -m pytest -m slow "$@" ;;
   bench)    for b in benchmarks/bench_*.py; do "$venv/bin/python" "$b" "$@"; done ;;
   rockpipe) exec "$venv/bin/rockpipe" "$@" ;;
-  *) echo "usage: ./run.sh demo|test|validate|bench|rockpipe [args]" >&2; exit 2 ;;
+  *) echo "usage: ./run.sh demo|test|validate|bench|rockpipe|install-liggghts [args]" >&2; exit 2 ;;
 esac

@@ -91,22 +91,40 @@ def _cmd_verify(args) -> int:
 
 
 def _cmd_campaign(args) -> int:
-    import pandas as pd
+    from .campaign.run import report, run_campaign
 
-    from .campaign.run import run_campaign
-
-    summary = run_campaign(args.config, args.out, workers=args.workers, progress=not args.quiet)
-    print(f"{summary['n_rows']} impacts in the database ({summary['n_run']} run now, "
-          f"{summary['n_skipped']} already done); by status: {summary['counts']}")
-    with pd.option_context("display.width", 200, "display.max_columns", 20):
-        print(summary["per_config"])
-    return 0
+    summary = run_campaign(args.config, args.out, workers=args.workers, progress=not args.quiet,
+                           scheduler=args.scheduler)
+    return report(summary)
 
 
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
     run_demo(Path(args.out), engine=args.engine, quick=args.quick)
+    return 0
+
+
+def _cmd_calibrate(args) -> int:
+    from .calibration import FIGURE_FILE, REPORT_FILE, calibrate
+
+    result = calibrate(args.recordings, args.setup, args.out, workers=args.workers, progress=not args.quiet)
+    out = Path(args.out)
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2, sort_keys=True, default=str))
+        return 0
+    print(f"{result.n_recordings} recordings, {len(result.conditions)} incident condition(s), "
+          f"DKW band +/- {result.band_halfwidth:.3f} ({result.confidence:.0%})")
+    print(f"  {'friction':>8} {'porosity':>8} {'impacts':>7} {'KS_x':>6} {'KS_y':>6} {'in band':>8}")
+    for c in result.candidates:
+        mark = " <- chosen" if c.friction_deg == result.chosen_friction_deg else ""
+        print(f"  {c.friction_deg:8g} {c.porosity:8.4f} {c.n_impacts:7d} {c.ks_x:6.3f} {c.ks_y:6.3f} "
+              f"{('x' if c.inside_x else '-') + ('y' if c.inside_y else '-'):>8}{mark}")
+    print(f"chosen porosity {result.chosen_porosity:.4f} (generation friction {result.chosen_friction_deg:g} deg, "
+          f"{'inside' if result.within_band else 'NOT inside'} the band for both components, "
+          f"{'consistent' if result.consistent else 'NOT consistent'} by the two-sample KS test); "
+          f"interpolated {result.interpolated_porosity:.4f}")
+    print(f"report {out / REPORT_FILE}, figure {out / FIGURE_FILE} ({result.run_time:.0f} s)")
     return 0
 
 
@@ -121,6 +139,19 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quick", action="store_true", help="a smaller bed and fewer impacts")
     _add_engine(demo)
     demo.set_defaults(func=_cmd_demo)
+
+    calib = sub.add_parser("calibrate", help="calibrate the soil porosity against impact recordings "
+                                             "(paper 2.2-2.3, Figure 6)")
+    calib.add_argument("recordings", help="recordings CSV: speed, angle_deg, vx_re, vy_re[, spin] "
+                                          "(see docs/calibration.md)")
+    calib.add_argument("--setup", required=True, help="experiment set-up and candidates (TOML)")
+    calib.add_argument("--out", required=True, help="output folder (report.json, figure6.png, the "
+                                                    "candidates' campaigns; an existing one is resumed)")
+    calib.add_argument("--workers", type=int, default=None, help="worker processes (default: the set-up's, "
+                                                                 "else one per core)")
+    calib.add_argument("--quiet", action="store_true", help="no progress bar")
+    calib.add_argument("--json", action="store_true", help="print the report as JSON")
+    calib.set_defaults(func=_cmd_calibrate)
 
     dem = sub.add_parser("dem", help="2D DEM impact simulation").add_subparsers(dest="dem_command", required=True)
 
@@ -154,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     campaign.add_argument("config", help="campaign description (TOML, see docs/campaign.md)")
     campaign.add_argument("--out", required=True, help="campaign folder; an existing one is resumed")
     campaign.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    campaign.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                          help="run the chunks on this Dask scheduler (e.g. tcp://host:8786) instead of a "
+                               "local process pool; see docs/campaign.md")
     campaign.add_argument("--quiet", action="store_true", help="no progress bar")
     campaign.set_defaults(func=_cmd_campaign)
 
@@ -162,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--json", action="store_true", help="print every case as JSON")
     _add_engine(verify)
     verify.set_defaults(func=_cmd_verify)
+
+    from .trajectory.cli import add_parser as add_trajectory_parser
+    add_trajectory_parser(sub)
     return parser
 
 

@@ -91,13 +91,13 @@ class _Killer:
 def _inject(folder, kind):
     from rockpipe.campaign import run
 
-    run._WORKERS[(folder, None)] = _Killer() if kind == "kill" else _Exploding()
+    run._WORKERS[(folder, "auto")] = _Killer() if kind == "kill" else _Exploding()
 
 
 def _forget(folder):
     from rockpipe.campaign import run
 
-    run._WORKERS.pop((folder, None), None)
+    run._WORKERS.pop((folder, "auto"), None)
 
 
 def _copy(disc_sample, folder):

@@ -8,7 +8,8 @@ Example (every key but the samples is optional; defaults shown)::
 
     [campaign]
     engine = "auto"        # "auto": persistent instance for discs, fresh
-                           # instance per impact for clumps; "persistent"; "fresh"
+                           # instance per impact for clumps; "persistent"; "fresh";
+                           # "liggghts": one LIGGGHTS process per impact (disc beds)
     workers = 0            # 0: one worker process per core
     chunk_size = 50        # impacts per database part file
     n_points = 0           # 0: all of the sample's impact points
@@ -55,7 +56,7 @@ from ..errors import InputError
 DEFAULT_SPEEDS = (5.0, 10.0, 15.0, 20.0, 25.0)
 DEFAULT_ANGLES = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
 DEFAULT_SPINS = (-6.0, -3.0, 0.0, 3.0, 6.0)
-ENGINES = ("auto", "persistent", "fresh")
+ENGINES = ("auto", "persistent", "fresh", "liggghts")
 
 _SECTIONS = ("campaign", "samples", "grid", "impact", "contact")
 _CAMPAIGN_KEYS = ("engine", "workers", "chunk_size", "n_points")

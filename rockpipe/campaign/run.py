@@ -56,12 +56,34 @@ _WORKERS: dict = {}
 _LOCK = threading.Lock()  # one chunk at a time per process: a LAMMPS instance is not thread safe
 
 
-def _worker_for(folder: str, persistent: bool | None):
+class LiggghtsWorker:
+    """Runs each impact as one LIGGGHTS process: it has no in-process binding."""
+
+    persistent = False
+
+    def __init__(self, folder: str):
+        import tempfile
+
+        self.sample = Sample.load(folder)
+        self.scratch = Path(tempfile.mkdtemp(prefix="rockpipe-liggghts-"))
+
+    def run(self, settings: ImpactSettings):
+        from ..dem.liggghts_impact import run_liggghts_impact
+
+        return run_liggghts_impact(self.sample, settings, self.scratch / "impact")
+
+
+def _worker_for(folder: str, engine: str):
+    """The process's impact runner for a sample folder and campaign engine."""
     from .worker import ImpactWorker
 
-    key = (folder, persistent)
+    key = (folder, engine)
     if key not in _WORKERS:
-        _WORKERS[key] = ImpactWorker(folder, persistent=persistent)
+        if engine == "liggghts":
+            _WORKERS[key] = LiggghtsWorker(folder)
+        else:
+            persistent = {"auto": None, "persistent": True, "fresh": False}[engine]
+            _WORKERS[key] = ImpactWorker(folder, persistent=persistent)
     return _WORKERS[key]
 
 
@@ -99,8 +121,7 @@ def run_chunk(task: dict, write: bool = True) -> dict:
 
 
 def _run_chunk(task: dict, write: bool) -> dict:
-    persistent = {"auto": None, "persistent": True, "fresh": False}[task["engine"]]
-    worker = _worker_for(task["sample_folder"], persistent)
+    worker = _worker_for(task["sample_folder"], task["engine"])
     contact = ContactLaw.from_dict(task["contact"])
     rows = []
     for impact in task["impacts"]:
@@ -188,7 +209,8 @@ def _part_name(task: dict, partial: bool) -> str:
 
 
 def campaign_deck_hash() -> str:
-    names = ("campaign_setup.lmp", "campaign_impact.lmp", "campaign_reset.lmp", "impact.lmp")
+    names = ("campaign_setup.lmp", "campaign_impact.lmp", "campaign_reset.lmp", "impact.lmp",
+             "liggghts_impact.lmp")
     return deck_hash("".join(template_path(n).read_text() for n in names))
 
 
@@ -261,14 +283,20 @@ def _run(config, out_dir, tasks, sample_meta, workers, progress, client) -> dict
 
     deck = campaign_deck_hash()
     n_threads = None
-    if client is None:
-        engine_meta = find_engine("python").describe()
-    else:  # the engine of the workers (the client needs no LAMMPS)
+    if client is not None:  # the engine of the workers (the client needs no LAMMPS)
         from . import dask_backend
 
         n_threads, engine_meta = dask_backend.check_workers(
             client, [m["folder"] for m in sample_meta.values()], __version__, deck)
-        engine_meta = engine_meta or find_engine("python").describe()  # no worker yet
+    if config.engine == "liggghts":
+        # LIGGGHTS runs as a program on this machine (or, on Dask, on the
+        # workers, which must have it at the same place): found here first,
+        # so that a missing install fails with its hint before any impact.
+        from ..engine.liggghts import find_liggghts
+
+        engine_meta = find_liggghts().describe()
+    elif client is None or not engine_meta:  # no Dask worker answered yet
+        engine_meta = find_engine("python").describe()
     database.write_metadata(out_dir, {
         **engine_meta, "campaign_engine": config.engine, "rockpipe_version": __version__,
         "deck_sha256": deck, "seeds": [m["seed"] for m in sample_meta.values()],

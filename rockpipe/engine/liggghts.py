@@ -1,0 +1,130 @@
+"""LIGGGHTS 3.8 as an external ``liggghts`` executable (the second DEM engine).
+
+LIGGGHTS is a LAMMPS fork with its own granular dialect and no Python
+package, so it only ever runs as a subprocess, like
+:class:`rockpipe.engine.external.ExternalEngine`. The executable is found
+in a fixed order (see :func:`find_liggghts`):
+
+1. the ``executable`` argument (a path or a name on the ``PATH``),
+2. the ``ROCKPIPE_LIGGGHTS`` environment variable,
+3. ``liggghts`` on the ``PATH`` (Debian's ``liggghts`` package,
+   ``./run.sh install-liggghts``).
+
+Decks for it are rendered from the ``lmp_inputs/liggghts_*.lmp.template``
+files (see :mod:`rockpipe.dem.liggghts_impact`); a LAMMPS deck does not run
+in LIGGGHTS and vice versa.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+from ..errors import EngineError, EngineNotFoundError
+from ..parsing import scan_log
+from ..rundir import RunFolder
+from .base import Engine
+from .external import describe_returncode
+
+#: Environment variable naming the LIGGGHTS executable (a path or a name).
+LIGGGHTS_ENV_VAR = "ROCKPIPE_LIGGGHTS"
+#: Name of the executable looked up on the PATH.
+LIGGGHTS_EXE = "liggghts"
+
+_HOW_TO_FIX = (
+    "Install it with  ./run.sh install-liggghts  (Debian's package: "
+    "apt-get install -y --no-install-recommends liggghts), or point "
+    f"{LIGGGHTS_ENV_VAR} at a liggghts executable.")
+
+_VERSION_RE = re.compile(r"LIGGGHTS \(Version ([^,)]+)")
+
+
+class LiggghtsEngine(Engine):
+    """Run LIGGGHTS decks with a ``liggghts`` executable in a subprocess."""
+
+    name = "liggghts-exe"
+
+    def __init__(self, executable: str | os.PathLike):
+        resolved = shutil.which(str(executable))
+        if resolved is None:
+            raise EngineNotFoundError(
+                f"LIGGGHTS executable {str(executable)!r} not found or not executable. {_HOW_TO_FIX}")
+        self.executable = Path(resolved).resolve()  # runs happen in their own folder
+
+    @functools.cached_property
+    def version(self) -> str:
+        """E.g. ``"LIGGGHTS-PUBLIC 3.8.0"`` (from the banner of ``liggghts -h``)."""
+        try:
+            out = subprocess.run([str(self.executable), "-h"], capture_output=True, text=True,
+                                 timeout=60, stdin=subprocess.DEVNULL).stdout
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise EngineNotFoundError(f"cannot run {self.executable}: {exc}") from exc
+        return parse_version(out)
+
+    def _execute(self, run: RunFolder) -> str:
+        argv = [str(self.executable), "-in", str(run.deck), "-log", str(run.log),
+                "-screen", "none", "-nocite"]
+        command = " ".join(argv)
+        try:
+            proc = subprocess.run(argv, cwd=run.path, capture_output=True, text=True,
+                                  stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            raise EngineError(f"cannot start LIGGGHTS: {exc}", command=command, folder=run.path) from exc
+        if proc.returncode != 0:
+            report = scan_log(run.log.read_text()) if run.log.is_file() else None
+            reason = report.errors[0] if report and report.errors else (proc.stderr.strip()[-500:] or "no message")
+            raise EngineError(f"LIGGGHTS {describe_returncode(proc.returncode)}: {reason}",
+                              command=command, folder=run.path,
+                              log_tail=report.last_lines if report else None)
+        return command
+
+
+def parse_version(banner: str) -> str:
+    """The version in a LIGGGHTS banner.
+
+    Examples
+    --------
+    >>> parse_version("LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0, compiled 2022-01-26)")
+    'LIGGGHTS-PUBLIC 3.8.0'
+    >>> parse_version("something else")
+    'LIGGGHTS (unknown version)'
+    """
+    match = _VERSION_RE.search(banner)
+    return match.group(1).strip() if match else "LIGGGHTS (unknown version)"
+
+
+def find_liggghts(executable: str | os.PathLike | LiggghtsEngine | None = None) -> LiggghtsEngine:
+    """Return the LIGGGHTS engine to use.
+
+    Parameters
+    ----------
+    executable : str, path or LiggghtsEngine, optional
+        A path or name of a ``liggghts`` executable, or an engine (returned
+        as is).
+
+    Raises
+    ------
+    EngineNotFoundError
+        When nothing in the order below works; the message says how to fix it.
+
+    Notes
+    -----
+    Order: the argument, then ``$ROCKPIPE_LIGGGHTS``, then ``liggghts`` on
+    the ``PATH``. Nothing else is guessed.
+    """
+    if isinstance(executable, LiggghtsEngine):
+        return executable
+    if executable:
+        return LiggghtsEngine(executable)
+    from_env = os.environ.get(LIGGGHTS_ENV_VAR)
+    if from_env:
+        return LiggghtsEngine(from_env)
+    on_path = shutil.which(LIGGGHTS_EXE)
+    if on_path:
+        return LiggghtsEngine(on_path)
+    raise EngineNotFoundError(f"no LIGGGHTS engine found ({LIGGGHTS_EXE!r} is not on the PATH and "
+                              f"{LIGGGHTS_ENV_VAR} is not set). {_HOW_TO_FIX}")

@@ -1,0 +1,270 @@
+"""LIGGGHTS as a second DEM engine: deck rendering (pure) and cross-engine checks.
+
+The cross-engine tests run the same impacts (same bed, same incident
+conditions, same start positions) with LAMMPS and with LIGGGHTS and compare
+the reflected components e_n = -v_re,y / v_in,y, v_re,x / V_in and
+R_b omega_re / V_in. They skip with a reason when either engine is absent.
+
+Tolerances (see docs/liggghts.md for the measurements behind them):
+
+* Paired: both engines implement the same contact law (Hertz, Mindlin
+  tangential stiffness with history, Coulomb friction, no damping, disc
+  masses and disc inertia), so most impacts agree to about 0.5 % of V_in
+  (measured: 16 of 20 within 0.05 V_in in every component, median paired
+  difference 0.001-0.003 V_in). A few multi-contact impacts diverge
+  (chaos: differences of 1e-12 in the force sums grow), so the paired test
+  asks for a majority (>= 60 %) within 0.05 V_in and a median difference
+  below 0.02 V_in, which a wrong mass, inertia, stiffness or friction
+  (all tried: 5-30 % effects) fails.
+* Distributions: the means over the impacts differ by less than 0.06
+  V_in per component. The between-impact standard deviation is 0.14 (e_n)
+  to 0.3 V_in (v_x), so a real bias of a third of it fails, while one
+  chaotic outlier among 12 impacts (at most 0.4 V_in / 12 = 0.035 V_in)
+  passes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import stat
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rockpipe.dem.datafile import write_bed
+from rockpipe.dem.impact import run_impact
+from rockpipe.dem.liggghts_impact import (LIGGGHTS_BED_FILE, NO_DAMPING_RESTITUTION, liggghts_contact_values,
+                                          liggghts_density, render_liggghts_impact, run_liggghts_impact,
+                                          write_liggghts_bed)
+from rockpipe.dem.sample import Sample
+from rockpipe.dem.settings import ContactLaw, ImpactSettings, RollingResistance, SampleSettings
+from rockpipe.engine.liggghts import LIGGGHTS_ENV_VAR, LiggghtsEngine, find_liggghts, parse_version
+from rockpipe.errors import EngineNotFoundError, InputError
+from rockpipe.rundir import RunFolder
+
+PAIRED_TOLERANCE = 0.05   # |difference| / V_in for one impact to "agree"
+PAIRED_MAJORITY = 0.6     # share of impacts that must agree
+MEDIAN_TOLERANCE = 0.02   # median |difference| / V_in
+MEAN_TOLERANCE = 0.06     # |difference of the means| / V_in
+
+
+# ---------------------------------------------------------------- pure tests
+
+@pytest.fixture
+def flat_sample(tmp_path):
+    """A hand-made disc sample (one row of grains on the floor): no engine needed."""
+    settings = SampleSettings(width_ratio=30.0)
+    radii = np.full(14, 0.3)
+    xs = 0.3 + 0.62 * np.arange(14)
+    atoms = pd.DataFrame({"id": np.arange(1, 15), "mol": np.arange(1, 15), "x": xs, "y": radii,
+                          "radius": radii, "mass": 2650.0 * math.pi * radii ** 2})
+    folder = tmp_path / "flat"
+    folder.mkdir()
+    write_bed(folder / "bed.data", atoms, (0.0, settings.width, 0.0, 2.0))
+    return Sample(folder=folder, settings=settings, porosity=0.5, n_grains=14, n_discs=14, mass_ratio=1.0,
+                  depth=0.6, timestep=2e-5, impact_points=np.array([3.0, 4.5, 6.0]))
+
+
+def test_deck_is_in_liggghts_dialect(flat_sample, tmp_path):
+    settings = ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=1)
+    deck, values, x = render_liggghts_impact(flat_sample, settings, RunFolder.create(tmp_path / "run"))
+    assert x == 4.5
+    lines = [line.split("#")[0].split() for line in deck.splitlines()]
+    commands = [tokens for tokens in lines if tokens]
+    first = {tokens[0]: i for i, tokens in reversed(list(enumerate(commands)))}
+    assert first["dimension"] < first["read_data"]  # read_data's 2D mass formula
+    assert ["dimension", "2"] in commands and ["hard_particles", "yes"] in commands
+    assert ["pair_style", "gran", "model", "hertz", "tangential", "history"] in commands
+    assert ["fix", "plane", "all", "enforce2d"] in commands
+    walls = [c for c in commands if c[:1] == ["fix"] and "wall/gran" in c]
+    assert [c[-2:] for c in walls] == [["xplane", "0.0"], ["xplane", "9.0"], ["yplane", "0.0"]]
+    assert all(c[3:9] == ["wall/gran", "model", "hertz", "tangential", "history", "primitive"] for c in walls)
+    props = {c[4]: c[5:] for c in commands if c[:1] == ["fix"] and c[3] == "property/global"}
+    contact = settings.contact
+    assert props["youngsModulus"] == ["peratomtype"] + [repr(contact.youngs_modulus)] * 2
+    assert props["poissonsRatio"] == ["peratomtype", "0.25", "0.25"]
+    assert props["coefficientRestitution"] == ["peratomtypepair", "2"] + ["1.0"] * 4
+    assert props["coefficientFriction"] == ["peratomtypepair", "2"] + [repr(math.tan(math.radians(30)))] * 4
+    assert not any(c[:1] == ["fix"] and "halt" in c for c in commands)  # LIGGGHTS has none
+    assert ["jump", "SELF", "chunk_loop"] in commands
+    assert not any(c[0] in ("set", "create_atoms", "change_box", "comm_modify") for c in commands)
+    assert "ROCKPIPE_END_OF_RUN" in deck and "{{" not in deck
+
+
+def test_chunks_cover_free_flight_and_max_time(flat_sample, tmp_path):
+    settings = ImpactSettings(point=0, free_flight=5e-3, output_every=7, max_time=0.3)
+    _, values, _ = render_liggghts_impact(flat_sample, settings, RunFolder.create(tmp_path / "run"))
+    chunk = values["chunk_steps"]
+    assert chunk % 7 == 0 and chunk * values["timestep"] >= 5e-3 > (chunk - 7) * values["timestep"]
+    assert values["max_chunks"] * chunk * values["timestep"] >= 0.3
+
+
+def test_bed_file_has_disc_masses_and_the_boulder(flat_sample, tmp_path):
+    run = RunFolder.create(tmp_path / "run")
+    settings = ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=1)
+    render_liggghts_impact(flat_sample, settings, run)
+    text = run.file(LIGGGHTS_BED_FILE).read_text()
+    assert "Molecules" not in text and "Atoms\n" in text and "Velocities" in text
+    atoms_block = text.split("Atoms\n\n")[1].split("\n\n")[0].splitlines()
+    assert len(atoms_block) == 15
+    grain = atoms_block[0].split()
+    assert len(grain) == 7 and float(grain[3]) == pytest.approx(2650.0)  # m / (pi r^2)
+    boulder = atoms_block[-1].split()
+    assert boulder[:3] == ["15", "2", "0.6"] and float(boulder[3]) == pytest.approx(2650.0)
+    velocities = text.split("Velocities\n\n")[1].splitlines()
+    vx, vy = settings.incident_velocity
+    last = [float(v) for v in velocities[-1].split()]
+    assert last == pytest.approx([15, vx, vy, 0.0, 0.0, 0.0, 3.0])
+    yhi = float(next(l for l in text.splitlines() if l.endswith("ylo yhi")).split()[1])
+    assert yhi > float(boulder[5]) + 0.3  # the boulder is inside the box
+
+
+def test_density_column_inverts_the_2d_formula():
+    mass = np.array([10.0, 20.0])
+    radius = np.array([0.2, 0.4])
+    assert liggghts_density(mass, radius) * math.pi * radius ** 2 == pytest.approx(mass)
+
+
+def test_contact_law_mapping():
+    values = liggghts_contact_values(ContactLaw())
+    assert values["restitution"] == NO_DAMPING_RESTITUTION == 1.0
+    assert values["youngs_modulus"] == pytest.approx(100e9)
+    assert liggghts_contact_values(ContactLaw(restitution=0.5))["restitution"] == 0.5
+    with pytest.raises(InputError, match="rolling"):
+        liggghts_contact_values(ContactLaw(rolling=RollingResistance()))
+
+
+def test_clump_beds_are_refused_with_a_reason(flat_sample, tmp_path):
+    clumpy = Sample(**{**flat_sample.__dict__, "settings": SampleSettings(grain_shape="clump", width_ratio=30.0),
+                       "_bed": None})
+    with pytest.raises(InputError, match="disc"):
+        render_liggghts_impact(clumpy, ImpactSettings(point=0), RunFolder.create(tmp_path / "run"))
+
+
+def _fake_liggghts(folder):
+    exe = folder / "liggghts"
+    exe.write_text("#!/bin/sh\necho 'LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0, compiled 2022-01-26)'\n")
+    exe.chmod(exe.stat().st_mode | stat.S_IXUSR)
+    return exe
+
+
+def test_find_liggghts_order(tmp_path, monkeypatch):
+    exe = _fake_liggghts(tmp_path)
+    monkeypatch.delenv(LIGGGHTS_ENV_VAR, raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    assert find_liggghts().executable == exe.resolve()  # on the PATH
+    assert find_liggghts().version == "LIGGGHTS-PUBLIC 3.8.0"
+    other = tmp_path / "other"
+    other.mkdir()
+    env_exe = _fake_liggghts(other)
+    monkeypatch.setenv(LIGGGHTS_ENV_VAR, str(env_exe))
+    assert find_liggghts().executable == env_exe.resolve()  # the variable beats the PATH
+    assert find_liggghts(str(exe)).executable == exe.resolve()  # the option beats both
+    engine = find_liggghts()
+    assert find_liggghts(engine) is engine
+    assert engine.describe() == {"engine": "liggghts-exe", "engine_version": "LIGGGHTS-PUBLIC 3.8.0"}
+
+
+def test_missing_liggghts_says_how_to_install(tmp_path, monkeypatch):
+    monkeypatch.delenv(LIGGGHTS_ENV_VAR, raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(EngineNotFoundError, match="install-liggghts"):
+        find_liggghts()
+    monkeypatch.setenv(LIGGGHTS_ENV_VAR, str(tmp_path / "nowhere" / "liggghts"))
+    with pytest.raises(EngineNotFoundError, match="not found"):
+        find_liggghts()
+
+
+def test_parse_version():
+    assert parse_version("LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0, compiled x)") == "LIGGGHTS-PUBLIC 3.8.0"
+
+
+# ---------------------------------------------------------- engine tests
+
+@pytest.fixture(scope="session")
+def liggghts():
+    try:
+        engine = find_liggghts()
+        engine.version  # noqa: B018 - runs it once
+        return engine
+    except EngineNotFoundError as exc:
+        pytest.skip(f"no LIGGGHTS engine: {exc}")
+
+
+def reflected(results) -> pd.DataFrame:
+    """e_n and the tangential and spin components scaled by V_in, one row per impact."""
+    return pd.DataFrame([{"e_n": -r.v_re[1] / r.v_in[1], "vx": r.v_re[0] / r.speed, "spin": r.v_re[2] / r.speed,
+                          "status": r.status} for r in results])
+
+
+def run_both(sample, engine, liggghts, folder, settings_list):
+    lmp = [run_impact(sample, s, folder / f"lammps{i}", engine=engine) for i, s in enumerate(settings_list)]
+    lig = [run_liggghts_impact(sample, s, folder / f"liggghts{i}", engine=liggghts)
+           for i, s in enumerate(settings_list)]
+    return reflected(lmp), reflected(lig)
+
+
+def assert_engines_agree(a: pd.DataFrame, b: pd.DataFrame):
+    assert (a["status"] == "ok").all() and (b["status"] == "ok").all()
+    diff = (a[["e_n", "vx", "spin"]] - b[["e_n", "vx", "spin"]]).abs()
+    summary = pd.DataFrame({"lammps_mean": a[["e_n", "vx", "spin"]].mean(),
+                            "liggghts_mean": b[["e_n", "vx", "spin"]].mean(),
+                            "median_abs_diff": diff.median()})
+    agreeing = float((diff.max(axis=1) <= PAIRED_TOLERANCE).mean())
+    message = f"\n{summary}\nshare of impacts agreeing within {PAIRED_TOLERANCE} V_in: {agreeing:.2f}"
+    assert agreeing >= PAIRED_MAJORITY, message
+    assert (diff.median() <= MEDIAN_TOLERANCE).all(), message
+    assert ((summary["lammps_mean"] - summary["liggghts_mean"]).abs() <= MEAN_TOLERANCE).all(), message
+
+
+@pytest.mark.engine
+def test_liggghts_impact_runs_and_records(disc_sample, liggghts, tmp_path):
+    r = run_liggghts_impact(disc_sample, ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=4), tmp_path)
+    assert r.status == "ok" and r.v_re[1] > 0 and r.n_contact_phases >= 1
+    assert r.metadata["engine"] == "liggghts-exe" and r.metadata["restitution_used"] == 1.0
+    for name in ("in.lmp", "log.lammps", "boulder.dump", "impact.json", LIGGGHTS_BED_FILE):
+        assert (tmp_path / name).is_file()
+
+
+@pytest.mark.engine
+def test_same_bed_same_reflections_in_both_engines(disc_sample, engine, liggghts, tmp_path):
+    settings = [ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=p) for p in range(0, 20, 2)]
+    settings += [ImpactSettings(speed=10.0, angle_deg=10.0, spin=0.0, point=p) for p in (5, 15)]
+    a, b = run_both(disc_sample, engine, liggghts, tmp_path, settings)
+    assert_engines_agree(a, b)
+
+
+@pytest.mark.slow
+@pytest.mark.engine
+def test_engines_agree_on_a_wider_bed_and_three_angles(engine, liggghts, tmp_path):
+    from rockpipe.dem.sample import generate_sample
+
+    sample = generate_sample(SampleSettings(width_ratio=60.0, seed=11), tmp_path / "bed", engine=engine,
+                             n_points=20)
+    for angle, spin in ((0.0, 0.0), (30.0, 3.0), (60.0, -5.0)):
+        settings = [ImpactSettings(speed=10.0, angle_deg=angle, spin=spin, point=p) for p in range(20)]
+        a, b = run_both(sample, engine, liggghts, tmp_path / f"angle{angle:g}", settings)
+        assert_engines_agree(a, b)
+
+
+def test_campaign_on_liggghts_records_the_engine(disc_sample, tmp_path):
+    """`engine = "liggghts"` runs a small campaign and says so in campaign.json."""
+    import json
+    import shutil
+
+    if shutil.which("liggghts") is None and not os.environ.get("ROCKPIPE_LIGGGHTS"):
+        pytest.skip("LIGGGHTS is not installed (./run.sh install-liggghts)")
+    from rockpipe.campaign.database import load_database
+    from rockpipe.cli import main
+
+    config = tmp_path / "c.toml"
+    config.write_text(f'[campaign]\nengine = "liggghts"\nn_points = 2\nworkers = 1\n'
+                      f'[samples]\nfolders = ["{disc_sample.folder}"]\n'
+                      '[grid]\nspeed = [10.0]\nangle_deg = [30.0]\nspin = [0.0]\n')
+    assert main(["dem", "campaign", str(config), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    table = load_database(tmp_path / "out")
+    assert len(table) == 2 and (table["status"] == "ok").all()
+    meta = json.loads((tmp_path / "out" / "campaign.json").read_text())
+    assert meta["engine"] == "liggghts-exe" and "3.8" in meta["engine_version"]
