@@ -59,7 +59,7 @@ class LiggghtsEngine(Engine):
     def version(self) -> str:
         """E.g. ``"LIGGGHTS-PUBLIC 3.8.0"`` (from the banner of ``liggghts -h``)."""
         try:
-            out = subprocess.run([str(self.executable), "-h"], capture_output=True, text=True,
+            out = subprocess.run([str(self.executable), "-log", "none", "-h"], capture_output=True, text=True,
                                  timeout=60, stdin=subprocess.DEVNULL).stdout
         except (OSError, subprocess.TimeoutExpired) as exc:
             raise EngineNotFoundError(f"cannot run {self.executable}: {exc}") from exc
