@@ -157,11 +157,11 @@ def test_failed_and_stuck_impacts_become_rows(disc_sample, engine, tmp_path):
         def run(self, settings):
             raise EngineError("LAMMPS failed: boom")
 
-    campaign_run._WORKERS[("failing", True)] = Failing()
+    campaign_run._WORKERS[("failing", "persistent")] = Failing()
     try:
         campaign_run.run_chunk({**task, "sample_folder": "failing", "config_id": "y/Rb1", "part_name": "f"})
     finally:
-        del campaign_run._WORKERS[("failing", True)]
+        del campaign_run._WORKERS[("failing", "persistent")]
     table = database.load_database(tmp_path)
     stuck = table[table["config_id"] == "x/Rb1"]
     assert list(stuck["status"]) == ["stuck", "stuck"] and stuck["reason"].str.contains("max_time").all()
