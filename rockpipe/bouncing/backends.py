@@ -1,0 +1,245 @@
+"""Stan backends: PyStan 3 (httpstan) and CmdStanPy.
+
+Both run NUTS and return the same :class:`SamplerResult`, so the rest of
+:mod:`rockpipe.bouncing` does not depend on the backend.
+
+Compilation caching
+-------------------
+* PyStan: httpstan caches every compiled model in its user cache folder
+  (``~/.cache/httpstan/<httpstan version>/models/<id>``), keyed by a hash of
+  the program code (``httpstan.models.calculate_model_name``). A second
+  ``stan.build`` of the same code, in this or any later process, finds the
+  model there and does not recompile (measured on the 2-core development
+  machine: ~60-90 s the first time, < 1 s afterwards; see docs/bouncing.md).
+  httpstan also caches a *fit* made with the same data, seed and sampler
+  arguments, and returns it without sampling again.
+* CmdStanPy: the program is copied into
+  ``~/.cache/rockpipe/cmdstan/<sha256 of the code>/`` and compiled there
+  once; later runs reuse the executable. The CmdStan installation is taken
+  from ``$CMDSTAN`` or cmdstanpy's default location; rockpipe never calls
+  ``cmdstanpy.install_cmdstan()``.
+
+``backend="auto"`` uses CmdStanPy when cmdstanpy is importable and a CmdStan
+installation is found, else PyStan.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import RockpipeError
+
+BACKENDS = ("auto", "pystan", "cmdstanpy")
+#: Sampler statistics of :class:`SamplerResult`, with the names ArviZ uses.
+STAT_NAMES = {"lp__": "lp", "accept_stat__": "acceptance_rate", "stepsize__": "step_size",
+              "treedepth__": "tree_depth", "n_leapfrog__": "n_steps", "divergent__": "diverging",
+              "energy__": "energy"}
+
+
+class BackendError(RockpipeError):
+    """No usable Stan backend, or the backend failed (compilation, sampling)."""
+
+
+def stan_dir() -> Path:
+    """Folder of the Stan programs (``$ROCKPIPE_STAN_DIR`` or ``<repo>/stan``)."""
+    env = os.environ.get("ROCKPIPE_STAN_DIR")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "stan"
+
+
+def program_code(name: str) -> str:
+    """Source of ``stan/<name>.stan``."""
+    path = stan_dir() / f"{name}.stan"
+    if not path.is_file():
+        raise BackendError(f"Stan program {path} not found (set ROCKPIPE_STAN_DIR to the folder of the .stan files)")
+    return path.read_text()
+
+
+@dataclass
+class SamplerResult:
+    """Draws of one NUTS run, backend-independent.
+
+    ``draws[name]`` has shape (chain, draw, *variable shape) for every
+    parameter, transformed parameter and generated quantity; ``stats`` holds
+    the sampler statistics (chain, draw) named as in :data:`STAT_NAMES`.
+    """
+
+    draws: dict[str, np.ndarray]
+    stats: dict[str, np.ndarray]
+    backend: str
+    stan_version: str
+    backend_version: str
+    max_treedepth: int
+    seed: int
+    timings: dict[str, float] = field(default_factory=dict)   # build_s, sample_s
+
+
+def available_backend(backend: str = "auto") -> str:
+    """The backend ``backend`` resolves to; raises BackendError if unusable."""
+    if backend not in BACKENDS:
+        raise BackendError(f"backend = {backend!r} is not allowed: expected one of {', '.join(BACKENDS)}")
+    if backend in ("auto", "cmdstanpy"):
+        found = find_cmdstan()
+        if found is not None:
+            return "cmdstanpy"
+        if backend == "cmdstanpy":
+            raise BackendError("backend 'cmdstanpy' needs the cmdstanpy package and a CmdStan installation "
+                               "($CMDSTAN or cmdstanpy's default folder); none was found")
+    try:
+        import stan  # noqa: F401
+    except ImportError as exc:
+        raise BackendError(f"PyStan is not importable ({exc}); install pystan>=3.10 or CmdStan + cmdstanpy") from exc
+    return "pystan"
+
+
+def find_cmdstan() -> str | None:
+    """Path of a CmdStan installation usable by cmdstanpy, or None (never installs)."""
+    try:
+        import cmdstanpy
+    except ImportError:
+        return None
+    env = os.environ.get("CMDSTAN")
+    if env and Path(env, "makefile").is_file():
+        return env
+    try:
+        return cmdstanpy.cmdstan_path()
+    except Exception:   # cmdstanpy raises ValueError when nothing is installed
+        return None
+
+
+def run_nuts(name: str, data: dict, *, chains: int = 4, warmup: int = 500, draws: int = 500,
+             seed: int = 1, max_treedepth: int = 10, adapt_delta: float = 0.8,
+             backend: str = "auto") -> SamplerResult:
+    """Compile (or reuse) ``stan/<name>.stan`` and run NUTS on ``data``."""
+    which = available_backend(backend)
+    code = program_code(name)
+    runner = _run_pystan if which == "pystan" else _run_cmdstanpy
+    return runner(code, data, chains=chains, warmup=warmup, draws=draws, seed=int(seed),
+                  max_treedepth=max_treedepth, adapt_delta=adapt_delta)
+
+
+# --------------------------------------------------------------------- PyStan
+
+def build_pystan(code: str, data: dict, seed: int = 1):
+    """``stan.build`` (httpstan reuses a cached compiled model)."""
+    import stan
+    try:
+        return stan.build(code, data=_plain_data(data), random_seed=int(seed))
+    except (ValueError, RuntimeError) as exc:
+        raise BackendError(f"PyStan could not build the model: {exc}") from exc
+
+
+def pystan_stan_version() -> str:
+    import httpstan
+    text = (Path(httpstan.__file__).parent / "include" / "stan" / "version.hpp").read_text()
+    parts = [re.search(rf"#define STAN_{k} (\d+)", text) for k in ("MAJOR", "MINOR", "PATCH")]
+    return ".".join(m.group(1) for m in parts) if all(parts) else "unknown"
+
+
+def _run_pystan(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt_delta) -> SamplerResult:
+    import httpstan
+    import stan
+
+    t0 = time.perf_counter()
+    model = build_pystan(code, data, seed)
+    t1 = time.perf_counter()
+    try:
+        fit = model.sample(num_chains=chains, num_samples=draws, num_warmup=warmup,
+                           max_depth=max_treedepth, delta=adapt_delta)
+    except RuntimeError as exc:
+        raise BackendError(f"PyStan sampling failed: {exc}") from exc
+    t2 = time.perf_counter()
+    out = {pname: _pystan_draws(fit, pname, dims, chains, draws) for pname, dims in zip(fit.param_names, fit.dims)}
+    stats = {}
+    for sname, arviz_name in STAT_NAMES.items():
+        if sname in fit.sample_and_sampler_param_names:
+            stats[arviz_name] = _pystan_draws(fit, sname, [], chains, draws)
+    _stats_types(stats)
+    return SamplerResult(draws=out, stats=stats, backend="pystan", stan_version=pystan_stan_version(),
+                         backend_version=f"pystan {stan.__version__}, httpstan {httpstan.__version__}",
+                         max_treedepth=max_treedepth, seed=seed,
+                         timings={"build_s": t1 - t0, "sample_s": t2 - t1})
+
+
+def _pystan_draws(fit, name: str, dims, chains: int, draws: int) -> np.ndarray:
+    """``fit[name]`` -> (chain, draw, *dims).
+
+    PyStan 3 returns (*dims, draws*chains) where the flat last axis is
+    draw-major with the chain index varying fastest (it reshapes its
+    (param, draw, chain) store in C order), i.e. flat index = d * chains + c.
+    """
+    flat = np.asarray(fit[name]).reshape(*dims, draws, chains)
+    return np.moveaxis(np.moveaxis(flat, -1, 0), -1, 1)        # (chain, draw, *dims)
+
+
+# ------------------------------------------------------------------ CmdStanPy
+
+def _run_cmdstanpy(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt_delta) -> SamplerResult:
+    import cmdstanpy
+
+    path = find_cmdstan()
+    if path is None:
+        raise BackendError("no CmdStan installation found")
+    cmdstanpy.set_cmdstan_path(path)
+    digest = hashlib.sha256(code.encode()).hexdigest()[:16]
+    folder = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rockpipe" / "cmdstan" / digest
+    folder.mkdir(parents=True, exist_ok=True)
+    stan_file = folder / "model.stan"
+    if not stan_file.exists():
+        stan_file.write_text(code)
+    t0 = time.perf_counter()
+    try:
+        model = cmdstanpy.CmdStanModel(stan_file=str(stan_file))   # reuses an up-to-date executable
+    except Exception as exc:
+        raise BackendError(f"CmdStan could not compile the model: {exc}") from exc
+    t1 = time.perf_counter()
+    try:
+        fit = model.sample(data=_plain_data(data), chains=chains, iter_warmup=warmup, iter_sampling=draws,
+                           seed=seed, max_treedepth=max_treedepth, adapt_delta=adapt_delta,
+                           show_progress=False)
+    except Exception as exc:
+        raise BackendError(f"CmdStan sampling failed: {exc}") from exc
+    t2 = time.perf_counter()
+    out = {}
+    for vname, arr in fit.stan_variables().items():
+        arr = np.asarray(arr)                            # (chains*draws, *dims), chain-major
+        out[vname] = arr.reshape(chains, draws, *arr.shape[1:])
+    stats = {}
+    method = fit.method_variables()
+    for sname, arviz_name in STAT_NAMES.items():
+        if sname in method:
+            # (draws, chains) or (draws, chains, 1) depending on the cmdstanpy version
+            stats[arviz_name] = np.asarray(method[sname]).T.reshape(chains, draws)
+    _stats_types(stats)
+    version = ".".join(map(str, cmdstanpy.cmdstan_version() or ())) or "unknown"
+    return SamplerResult(draws=out, stats=stats, backend="cmdstanpy", stan_version=version,
+                         backend_version=f"cmdstanpy {cmdstanpy.__version__}, CmdStan {version}",
+                         max_treedepth=max_treedepth, seed=seed,
+                         timings={"build_s": t1 - t0, "sample_s": t2 - t1})
+
+
+def _stats_types(stats: dict) -> None:
+    if "diverging" in stats:
+        stats["diverging"] = stats["diverging"].astype(bool)
+    for key in ("tree_depth", "n_steps"):
+        if key in stats:
+            stats[key] = stats[key].astype(np.int64)
+
+
+def _plain_data(data: dict) -> dict:
+    """numpy -> lists (both backends serialise data to JSON)."""
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, np.ndarray):
+            out[key] = value.tolist()
+        elif isinstance(value, np.generic):
+            out[key] = value.item()
+        else:
+            out[key] = value
+    return out
