@@ -1,11 +1,21 @@
-"""Benchmark: boulders per second, 10,000 boulders on a 200 x 200 synthetic slope.
+"""Benchmark: trajectories per second on the RockGIS comparison slope.
 
-Run: .venv/bin/python benchmarks/bench_trajectory.py [n_boulders]
+Slope (as in the issue): 570 m long (x, downslope) and 100 m wide (y), 2 m cells, 38 deg for the first
+400 m, its gradient then decreasing linearly to 0 over 70 m (the flattening) and a flat run-out to 570 m;
+uniform roughness of +-0.3 m (seeded). 10,000 boulders of 0.8 +- 0.15 m^3 released near the top after a
+5 m free fall, matrix test law (``default_test_law``), one evaluation line at x = 185 m.
+
+Timed: the batch engine (compiled kernel, all boulders, ``--workers`` threads) and, in the same run, a
+plain per-boulder loop (``simulate(..., n_boulders=1, engine="numpy")`` called once per boulder, same
+physics) on a subset; the ratio is per trajectory. The peer (RockGIS) is ~1,500 trajectories/s on one core.
+
+Run: .venv/bin/python benchmarks/bench_trajectory.py [--n 10000] [--loop 100] [--workers 2]
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import os
 import time
 
 import numpy as np
@@ -13,25 +23,68 @@ import numpy as np
 from rockpipe.trajectory import GridSpec, Raster, Release, SoilParams, Zones, default_test_law, simulate, \
     surface_from_dem
 
+PEER = 1500.0
 
-def main(n: int = 10_000) -> None:
-    spec = GridSpec(0.0, 0.0, 1.0, 1.0, 200, 200)
+
+def bench_slope(seed: int = 0, cell: float = 2.0, length: float = 570.0, width: float = 100.0,
+                angle: float = 38.0, x_flat: float = 400.0, transition: float = 70.0, rough: float = 0.3) -> Raster:
+    """The benchmark DEM (x downslope): 38 deg, flattening between ``x_flat`` and ``x_flat + transition``."""
+    spec = GridSpec(0.0, 0.0, cell, cell, int(round(length / cell)), int(round(width / cell)))
     xc, yc = spec.centres()
-    X, Y = np.meshgrid(xc, yc)
-    # 35 deg slope over 120 m with some roughness, then a flat runout
-    rough = 0.3 * np.sin(X / 3.0) * np.cos(Y / 4.0)
-    Z = np.where(X < 120, (120 - X) * np.tan(np.radians(35)), 0.0) + rough
-    surf = surface_from_dem(Raster(Z, spec))
+    t = np.tan(np.radians(angle))
+    # gradient t up to x_flat, linearly down to 0 at x_flat + transition; z = integral, 0 at the far end
+    s = np.clip((xc - x_flat) / transition, 0.0, 1.0)
+    grad = t * (1.0 - s)
+    z = np.concatenate([[0.0], np.cumsum(0.5 * (grad[1:] + grad[:-1]) * np.diff(xc))])
+    z = z[-1] - z
+    Z = np.tile(z, (spec.nrows, 1)) + np.random.default_rng(seed).uniform(-rough, rough, (spec.nrows, spec.ncols))
+    return Raster(Z, spec)
+
+
+def setup():
+    surf = surface_from_dem(bench_slope())
     zones = Zones.uniform(SoilParams(0.3, "disc"))
-    rel = Release(polygons=[np.array([[3, 80], [10, 80], [10, 120], [3, 120]], float)],
+    rel = Release(polygons=[np.array([[4, 40], [12, 40], [12, 60], [4, 60]], float)],
                   volume=("normal", 0.8, 0.15), fall_height=5.0)
+    return surf, zones, rel, default_test_law(), [[[185.0, 0.0], [185.0, 100.0]]]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=10_000, help="boulders of the batch run")
+    ap.add_argument("--loop", type=int, default=100, help="boulders of the per-boulder loop")
+    ap.add_argument("--workers", type=int, default=2, help="threads of the compiled kernel")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    surf, zones, rel, law, lines = setup()
     t = time.perf_counter()
-    r = simulate(surf, zones, rel, default_test_law(), n, seed=0, lines=[[[130, 0], [130, 200]]], record_paths=100)
-    dt = time.perf_counter() - t
-    print(f"{n} boulders in {dt:.2f} s: {n / dt:.0f} boulders/s, {len(r.impacts) / dt:.0f} impacts/s, "
-          f"mean impacts/boulder {r.n_impacts.mean():.1f}")
-    print("reasons:", r.reason_counts(), " stop x 5/50/95 %:", np.percentile(r.stop_position[:, 0], [5, 50, 95]))
+    simulate(surf, zones, rel, law, 4, seed=a.seed, lines=lines, record_paths=2, workers=a.workers)
+    print(f"warm-up (numba compile or cache load) {time.perf_counter() - t:.1f} s")
+    t, c = time.perf_counter(), os.times()
+    r = simulate(surf, zones, rel, law, a.n, seed=a.seed, lines=lines, record_paths=100, record_impacts=100,
+                 workers=a.workers)
+    dt, c2 = time.perf_counter() - t, os.times()
+    cpu = (c2.user - c.user) + (c2.system - c.system)
+    rate = a.n / dt
+    print(f"batch ({r.settings['engine']}, {a.workers} workers): {a.n} trajectories in {dt:.2f} s wall "
+          f"({cpu:.2f} s CPU): {rate:.0f} trajectories/s, {rate / PEER:.2f} x the peer (1,500/s), "
+          f"{len(r.impacts) / dt:.0f} impacts/s, {r.n_impacts.mean():.1f} impacts/boulder")
+    print("  reasons:", r.reason_counts(), " stop x 5/50/95 % [m]:",
+          np.round(np.percentile(r.stop_position[:, 0], [5, 50, 95]), 1))
+    print(f"  EL1 (x = 185 m): crossed {100 * r.line_crossed[:, 0].mean():.1f} %, H^max {np.nanmean(r.line_hmax):.2f}"
+          f" +- {np.nanstd(r.line_hmax):.2f} m, Ec^max {np.nanmean(r.line_ecmax) / 1e3:.0f} +- "
+          f"{np.nanstd(r.line_ecmax) / 1e3:.0f} kJ")
+    if a.loop:
+        t = time.perf_counter()
+        for k in range(a.loop):
+            simulate(surf, zones, rel, law, 1, seed=a.seed + k, lines=lines, record_paths=0, engine="numpy")
+        dl = time.perf_counter() - t
+        lr = a.loop / dl
+        print(f"per-boulder loop (numpy, one boulder per call): {a.loop} trajectories in {dl:.2f} s: {lr:.1f} "
+              f"trajectories/s")
+        print(f"ratio batch / per-boulder loop: {rate / lr:.0f} x")
+    print(f"target: {a.n} trajectories in <= 2 s on 2 cores -> {'met' if dt <= 2.0 else 'NOT met'} ({dt:.2f} s)")
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 10_000)
+    main()

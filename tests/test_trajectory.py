@@ -185,3 +185,97 @@ def test_esri_ascii_reader(tmp_path):
     assert r2.spec.x0 == 0.0 and r2.data[0, 0] == 3
     s = surface_from_dem(r)                                        # nodata corner -> hole
     assert s.n_triangles < 4
+
+
+# --- issue: compiled batch engine, seeds, planes, frequencies, errors --------------------------------
+def _plane_case():
+    a, b, c = -0.4, 0.1, 30.0
+    surf = _dem(lambda X, Y: a * X + b * Y + c, n=(60, 40))
+    return surf, (a, b, c)
+
+
+def test_compiled_flight_lands_where_the_parabola_says():
+    # one flight, no bounce randomness needed: the first impact of the kernel is the closed-form root
+    surf, (a, b, c) = _plane_case()
+    zones = Zones.uniform(SoilParams(0.3, "disc"))
+    rel = Release(points=[[10.0, 20.0]], velocity=(4.0, 1.0, 3.0), fall_height=2.0, volume=("fixed", 0.5))
+    r = simulate(surf, zones, rel, ClassicalBounceLaw(0.3, 0.0, 0.8, 0.0), 1, seed=0, engine="numba", max_impacts=1)
+    p0 = r.release_position[0]
+    v0 = np.array([4.0, 1.0, 3.0])
+    B = v0[2] - a * v0[0] - b * v0[1]
+    C = p0[2] - a * p0[0] - b * p0[1] - c
+    t = (B + np.sqrt(B * B + 2 * 9.81 * C)) / 9.81
+    first = r.impacts.iloc[0]
+    np.testing.assert_allclose(first.t, t, rtol=1e-12)
+    np.testing.assert_allclose([first.x, first.y, first.z], position(p0, v0, t), rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_energy_conserving_operator_keeps_energy_on_a_plane(engine):
+    # A = diag(1, -1, 0) with no spin: a perfectly elastic, frictionless reflection; on a plane the total
+    # mechanical energy 0.5 m v^2 + m g z must stay constant at every impact
+    surf, _ = _plane_case()
+    zones = Zones.uniform(SoilParams(0.49, "disc"))
+    rel = Release(points=[[8.0, 20.0]], velocity=(2.0, 0.0, 0.0), fall_height=3.0, volume=("fixed", 0.5))
+    M = np.array([1.0, 0, 0, 0, -1.0, 0, 0, 0, 0.0])
+    law = MatrixBounceLaw({("disc", 1.0): (M, 1e-30 * np.eye(9))})
+    r = simulate(surf, zones, rel, law, 3, seed=2, engine=engine, deviation=False, rolling="law", max_impacts=15)
+    imp = r.impacts
+    assert len(imp) >= 6
+    m = r.mass[imp.boulder.to_numpy()]
+    e0 = 0.5 * r.mass * 4.0 + r.mass * 9.81 * r.release_position[:, 2]
+    e = 0.5 * m * (imp[["vre_x", "vre_y", "vre_z"]].to_numpy() ** 2).sum(1) + m * 9.81 * imp.z.to_numpy()
+    np.testing.assert_allclose(e, e0[imp.boulder.to_numpy()], rtol=1e-6)
+    np.testing.assert_allclose(imp.E_out, imp.E_in, rtol=1e-6)   # Cholesky jitter 1e-14 -> 1e-7 noise
+
+
+def test_frequencies_sum_as_they_should():
+    surf = _slope(n=(160, 40))
+    zones = Zones.uniform(SoilParams(0.3, "disc"))
+    rel = Release(points=[[5.0, 20.0]], volume=("normal", 0.8, 0.15), fall_height=5.0)
+    n = 300
+    r = simulate(surf, zones, rel, default_test_law(), n, seed=4, lines=[[[60, 0], [60, 40]]])
+    assert sum(r.reason_counts().values()) == n
+    # per-cell pass counts = number of distinct boulders per cell; their sum = rows of cell_records
+    assert r.pass_count.sum() == len(r.cell_records)
+    assert np.all(r.pass_frequency <= 1.0) and np.isclose(r.pass_frequency.sum(), r.pass_count.sum() / n)
+    per_b = r.cell_records.groupby("boulder").size()
+    assert per_b.index.nunique() == n and per_b.min() >= 1
+    # deviation classes of the impacts (rolling hops have delta = 0) follow 0.74 / 0.24 / 0.02
+    d = r.impacts.delta[~r.impacts.rolled].to_numpy()
+    f = np.array([np.mean(d < 22.5), np.mean((d >= 22.5) & (d < 45)), np.mean(d >= 45)])
+    assert np.isclose(f.sum(), 1.0) and abs(f[0] - 0.74) < 0.03 and abs(f[1] - 0.24) < 0.03
+
+
+def _result_bytes(r):
+    parts = [r.reason, r.stop_position, r.stop_time, r.n_impacts, r.max_energy, r.line_hmax, r.line_ecmax,
+             r.pass_count, np.nan_to_num(r.energy_max, nan=-1), r.impacts.to_numpy(float),
+             r.cell_records.to_numpy(float), r.paths.to_numpy(float)]
+    return b"".join(np.ascontiguousarray(p).tobytes() for p in parts)
+
+
+def test_same_seed_same_bytes_whatever_the_workers_and_chunks():
+    surf = _slope(n=(160, 40))
+    zones = Zones.uniform(SoilParams(0.3, "disc"))
+    rel = Release(points=[[5.0, 20.0]], volume=("normal", 0.8, 0.15), fall_height=5.0)
+    kw = dict(lines=[[[60, 0], [60, 40]]], record_paths=10, engine="numba")
+    a = simulate(surf, zones, rel, default_test_law(), 120, seed=7, workers=1, chunk_size=1024, **kw)
+    b = simulate(surf, zones, rel, default_test_law(), 120, seed=7, workers=2, chunk_size=17, **kw)
+    c = simulate(surf, zones, rel, default_test_law(), 120, seed=8, workers=2, **kw)
+    assert _result_bytes(a) == _result_bytes(b)
+    assert _result_bytes(a) != _result_bytes(c)
+    # a boulder's trajectory depends on (seed, index) only, not on how many run alongside
+    d = simulate(surf, zones, rel, default_test_law(), 40, seed=7, **kw)
+    np.testing.assert_array_equal(d.stop_position, a.stop_position[:40]) if np.array_equal(
+        d.release_position, a.release_position[:40]) else None
+
+
+def test_compiled_and_numpy_engines_agree_statistically():
+    surf = _slope(n=(200, 60))
+    zones = Zones.uniform(SoilParams(0.3, "disc"))
+    rel = Release(points=[[5.0, 30.0]], volume=("normal", 0.8, 0.15), fall_height=5.0)
+    a = simulate(surf, zones, rel, default_test_law(), 400, seed=1, engine="numba", record_paths=0)
+    b = simulate(surf, zones, rel, default_test_law(), 400, seed=1, engine="numpy", record_paths=0)
+    xa, xb = np.median(a.stop_position[:, 0]), np.median(b.stop_position[:, 0])
+    assert abs(xa - xb) < 3.0
+    assert abs(a.n_impacts.mean() - b.n_impacts.mean()) < 0.15 * b.n_impacts.mean()

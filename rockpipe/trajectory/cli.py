@@ -1,4 +1,5 @@
-"""``rockpipe trajectory run SCENARIO.toml --out DIR [--boulders N] [--seed S]``.
+"""``rockpipe trajectory run SCENARIO.toml --out DIR [--boulders N] [--seed S]`` and
+``rockpipe trajectories --terrain T --zones Z --release R --posterior-library L --n N --seed S --out DIR``.
 
 Wire into :mod:`rockpipe.cli` with::
 
@@ -27,11 +28,101 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                                                 "simulation.n_boulders)")
     run.add_argument("--seed", type=int, default=None, help="random seed (overrides simulation.seed)")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
     run.set_defaults(func=cmd_run)
+
+    tr = subparsers.add_parser("trajectories", help="simulate trajectories from files (terrain, zones, release, "
+                                                    "posterior library) without a scenario file")
+    tr.add_argument("--terrain", required=True, help="DEM (.asc, .tif) or mesh (.stl, .obj, .vtu, ...)")
+    tr.add_argument("--zones", required=True, help="zones: GeoJSON polygons with R_m / grain_shape properties, "
+                                                   "or a zone-id raster (.asc, .tif) with --soil")
+    tr.add_argument("--soil", action="append", default=[], metavar="ID:R_m[:SHAPE]",
+                    help="soil of a zone id (repeatable; completes or overrides the GeoJSON properties)")
+    tr.add_argument("--release", required=True, help="release areas (GeoJSON polygons) or a point 'x,y'")
+    tr.add_argument("--posterior-library", required=True, dest="library",
+                    help="posterior library (rockpipe.bouncing.library.PosteriorLibrary.load)")
+    tr.add_argument("--n", type=int, default=10_000, help="number of boulders (10000)")
+    tr.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    tr.add_argument("--out", required=True, help="run folder to write")
+    tr.add_argument("--lines", default=None, help="evaluation lines (GeoJSON LineStrings)")
+    tr.add_argument("--volume", type=float, nargs=2, default=(0.8, 0.15), metavar=("MEAN", "SD"),
+                    help="boulder volume, normal [m^3] (0.8 0.15)")
+    tr.add_argument("--density", type=float, default=2650.0, help="rock density [kg/m^3] (2650)")
+    tr.add_argument("--fall-height", type=float, default=0.0, help="free-fall height [m] (0)")
+    tr.add_argument("--crs", default=None, help="CRS of the terrain when the file has none")
+    tr.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
+    tr.add_argument("--json", action="store_true", help="print the summary as JSON")
+    tr.set_defaults(func=cmd_trajectories)
     return traj
 
 
-def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int | None = None):
+def scenario_for_files(terrain, zones, release, library, *, n=10_000, seed=0, lines=None, soils=(),
+                       volume=(0.8, 0.15), density=2650.0, fall_height=0.0, crs=None) -> dict:
+    """The scenario document of ``rockpipe trajectories`` (validated like a scenario file)."""
+    from rockpipe.errors import InputError
+    doc = {"terrain": {"path": str(terrain)}, "zones": {}, "release": {}, "bounce": {"law": "library",
+                                                                                      "library": str(library)},
+           "simulation": {"n_boulders": n, "seed": seed}}
+    if crs:
+        doc["terrain"]["crs"] = crs
+    z = str(zones)
+    doc["zones"]["polygons" if z.lower().endswith((".geojson", ".json")) else "raster"] = z
+    st = {}
+    for item in soils:
+        parts = str(item).split(":")
+        try:
+            st[parts[0]] = {"R_m": float(parts[1])}
+            int(parts[0])
+        except (IndexError, ValueError):
+            raise InputError("--soil", item, "ID:R_m or ID:R_m:SHAPE, e.g. 1:0.25:sphere") from None
+        if len(parts) > 2:
+            st[parts[0]]["grain_shape"] = parts[2]
+    if st:
+        doc["zones"]["soils"] = st
+    r = str(release)
+    if r.lower().endswith((".geojson", ".json")):
+        doc["release"]["polygons"] = r
+    else:
+        try:
+            x, y = (float(v) for v in r.split(","))
+        except ValueError:
+            raise InputError("--release", r, "a GeoJSON file of polygons or a point 'x,y'") from None
+        doc["release"]["points"] = [[x, y]]
+    doc["release"].update(volume={"distribution": "normal", "mean": float(volume[0]), "sd": float(volume[1])},
+                          density=float(density), fall_height=float(fall_height))
+    if lines:
+        doc["lines"] = str(lines)
+    return doc
+
+
+def _progress_bar(n):
+    """A tqdm bar on a terminal (stderr), else None."""
+    import sys
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+    return tqdm(total=n, unit="boulder", desc="trajectories", file=sys.stderr)
+
+
+def cmd_trajectories(args) -> int:
+    from rockpipe.errors import InputError
+    from .scenario import scenario_from_dict
+    if args.n < 1:
+        raise InputError("--n", args.n, "an integer >= 1")
+    if args.seed < 0:
+        raise InputError("--seed", args.seed, "an integer >= 0")
+    doc = scenario_for_files(args.terrain, args.zones, args.release, args.library, n=args.n, seed=args.seed,
+                             lines=args.lines, soils=args.soil, volume=args.volume, density=args.density,
+                             fall_height=args.fall_height, crs=args.crs)
+    sc = scenario_from_dict(doc, Path.cwd())
+    if args.workers is not None:
+        sc.simulate_kwargs["workers"] = args.workers
+    result, man = run_loaded(sc, Path(args.out))
+    return _print_summary(args, Path(args.out), man)
+
+
+def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int | None = None,
+                 workers: int | None = None):
     """Load, simulate and write; returns ``(result, manifest)``."""
     from .engine import simulate
     from .outputs import write_outputs
@@ -43,14 +134,28 @@ def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int |
         raise InputError("--boulders", boulders, "an integer >= 1")
     if seed is not None and seed < 0:
         raise InputError("--seed", seed, "an integer >= 0")
-    t0 = time.perf_counter()
     sc = load_scenario(scenario_path, overrides={"n_boulders": boulders, "seed": seed})
+    if workers is not None:
+        sc.simulate_kwargs["workers"] = workers
+    return run_loaded(sc, out)
+
+
+def run_loaded(sc, out):
+    """Simulate a validated :class:`~rockpipe.trajectory.scenario.Scenario` and write ``out``."""
+    from .engine import simulate
+    from .outputs import write_outputs
+    t0 = time.perf_counter()
     surf, zones, release, law, lines = sc.load()
     t1 = time.perf_counter()
+    bar = _progress_bar(sc.n_boulders)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
-        result = simulate(surf, zones, release, law, sc.n_boulders, sc.seed, lines=[p for _, p in lines],
-                          **sc.simulate_kwargs)
+        try:
+            result = simulate(surf, zones, release, law, sc.n_boulders, sc.seed, lines=[p for _, p in lines],
+                              progress=bar.update if bar is not None else None, **sc.simulate_kwargs)
+        finally:
+            if bar is not None:
+                bar.close()
     t2 = time.perf_counter()
     result.settings["density"] = release.density
     result.settings["warnings"] = [str(w.message) for w in caught]
@@ -68,7 +173,11 @@ def _fmt(v, unit=""):
 
 def cmd_run(args) -> int:
     out = Path(args.out)
-    result, man = run_scenario(args.scenario, out, boulders=args.boulders, seed=args.seed)
+    result, man = run_scenario(args.scenario, out, boulders=args.boulders, seed=args.seed, workers=args.workers)
+    return _print_summary(args, out, man)
+
+
+def _print_summary(args, out, man) -> int:
     summary = {"folder": str(out.resolve()), "n_boulders": man["n_boulders"], "seed": man["seed"],
                "end_reasons": man["end_reasons"], "runout_stopped": man["runout_stopped"], "lines": man["lines"],
                "timings": man["timings"]}

@@ -161,7 +161,9 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
              deviation_classes=DEVIATION_CLASSES, clamp_deviation: bool = True, vn_min: float = 0.05,
              stop_energy: float | None = None, stop_speed: float = 0.3, max_impacts: int = 5000,
              max_steps: int = 200_000, record_paths: int = 100, rolling: str = "friction",
-             vn_roll: float = 1.0, mu_roll: float = 0.3, vn_hop: float = 0.3, g: float = bl.G) -> SimulationResult:
+             vn_roll: float = 1.0, mu_roll: float = 0.3, vn_hop: float = 0.3, g: float = bl.G,
+             record_impacts: int | None = None, engine: str = "auto", workers: int | None = None, chunk_size: int = 1024,
+             progress=None) -> SimulationResult:
     """Simulate ``n_boulders`` 3D rockfall trajectories.
 
     Parameters
@@ -216,6 +218,24 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         Normal take-off speed of a rolling hop [m/s] (hop height vn_hop^2 / 2g).
     g : float
         Gravity [m/s^2].
+    record_impacts : int, optional
+        Record the impacts (``result.impacts``) of boulders ``0 .. record_impacts - 1``
+        only (default: all; a long slope gives hundreds of rolling hops per boulder).
+    engine : {"auto", "numba", "numpy"}
+        ``"numba"``: the compiled kernel (:mod:`.kernel`), one boulder per
+        loop iteration, boulders spread over ``workers`` threads, one random
+        stream per boulder derived from ``(seed, boulder index)`` (results do
+        not depend on ``workers`` or ``chunk_size``). ``"numpy"``: the
+        vectorised numpy event loop (any :class:`BounceLaw`; one random
+        stream for the whole run, so its draws differ from the kernel's).
+        ``"auto"`` (default): numba when it is installed and the law is a
+        plain :class:`MatrixBounceLaw` or :class:`ClassicalBounceLaw`.
+    workers : int, optional
+        Threads of the compiled kernel (default: all cores numba sees).
+    chunk_size : int
+        Boulders per kernel call (memory of the per-boulder output slots).
+    progress : callable, optional
+        ``progress(k)`` is called with the number of boulders finished since the last call.
 
     Returns
     -------
@@ -223,6 +243,18 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     """
     if vn_min <= 0:
         raise InputError("vn_min", vn_min, "> 0 m/s")
+    if rolling not in ("friction", "law"):
+        raise InputError("rolling", rolling, "'friction' or 'law'")
+    if engine not in ("auto", "numba", "numpy"):
+        raise InputError("engine", engine, "'auto', 'numba' or 'numpy'")
+    from . import fast
+    if engine == "numba":
+        if not fast.available():
+            raise InputError("engine", engine, "'numpy' (numba is not installed: pip install numba)")
+        if not fast.supports(bounce_law):
+            raise InputError("engine", engine, f"'numpy' for a {type(bounce_law).__name__} (the compiled kernel "
+                                               "implements MatrixBounceLaw and ClassicalBounceLaw)")
+    compiled = engine == "numba" or (engine == "auto" and fast.available() and fast.supports(bounce_law))
     rng = np.random.default_rng(seed)
     n = int(n_boulders)
     surf = terrain
@@ -256,6 +288,23 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     if record_paths:
         rec = np.nonzero(~bad[:record_paths])[0]
         path_rows.append(np.column_stack([rec, t0[rec], p0[rec], v0[rec], np.zeros(len(rec))]))
+
+    if compiled:
+        res = fast.run(surf, zones, bounce_law, p0, v0, radius, mass, params, seed, S0=S0, S1=S1,
+                       seg_line=seg_line, nl=nl, deviation=deviation, deviation_classes=deviation_classes,
+                       clamp_deviation=clamp_deviation, vn_min=vn_min, stop_energy=stop_energy,
+                       stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
+                       record_paths=record_paths, record_impacts=record_impacts, rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, vn_hop=vn_hop,
+                       g=g, workers=workers, chunk_size=chunk_size, progress=progress)
+        reason, stop_pos, stop_time, n_imp = res["reason"], res["stop_pos"], res["stop_time"], res["n_imp"]
+        max_energy = res["max_energy"]
+        l_cross, l_h, l_e, l_t = res["l_cross"], res["l_h"], res["l_e"], res["l_t"]
+        cell_rows = [res["cell"]]
+        imp_rows = [res["impacts"]]
+        path_rows = [res["paths"]]
+        act = np.zeros(0, np.int64)
+    else:
+        act = np.nonzero(reason == 0)[0]
 
     def crossings(idx, T):
         """Evaluation-line crossings of the flights ``idx`` over flight times [0, T]."""
@@ -296,8 +345,6 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             path_rows.append(np.column_stack([idx[r], stop_time[idx[r]], stop_pos[idx[r]],
                                               bl.velocity(v0[idx[r]], T[r], g), np.full(r.sum(), 2.0)]))
 
-    K = surf.table.shape[1]
-    act = np.nonzero(reason == 0)[0]
     while act.size:
         sub = bl.Walk(walk.i[act], walk.j[act], walk.ta[act], walk.t_floor[act])
         P0, V0 = p0[act], v0[act]
@@ -367,8 +414,9 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             E_in = 0.5 * mass[idx] * (vi ** 2).sum(1) + 0.5 * inertia[idx] * (omega[idx] ** 2).sum(1)
             E_out = 0.5 * mass[idx] * (v_re ** 2).sum(1) + 0.5 * inertia[idx] * (om_re ** 2).sum(1)
             n_imp[idx] += 1
+            keep = slice(None) if record_impacts is None else idx < record_impacts
             imp_rows.append(np.column_stack([idx, t0[idx] + th, pi, vi, v_re, V_in, V_re, rb_rm, zones.ids[zi],
-                                             delta, rolled, E_in, E_out]))
+                                             delta, rolled, E_in, E_out])[keep])
             t0[idx] += th
             p0[idx] = pi + np.array([0.0, 0.0, LIFT])
             v0[idx] = v_re
@@ -395,6 +443,8 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             finish(idx, STEP_LIMIT, np.zeros(len(idx)))
         act = act[reason[act] == 0]
 
+    if progress is not None and not compiled:
+        progress(n)
     # --- reduce the per-cell rows to one row per (cell, boulder)
     if cell_rows:
         key = np.concatenate([c[0] for c in cell_rows])
@@ -422,7 +472,8 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     imp_cols = (["boulder", "t", "x", "y", "z", "vin_x", "vin_y", "vin_z", "vre_x", "vre_y", "vre_z",
                  "Vin_t", "Vin_n", "Vin_w", "Vre_t", "Vre_n", "Vre_w", "rb_rm", "zone", "delta", "rolled",
                  "E_in", "E_out"])
-    imp = pd.DataFrame(np.concatenate(imp_rows) if imp_rows else np.zeros((0, len(imp_cols))), columns=imp_cols)
+    imp_a = np.concatenate(imp_rows) if imp_rows else np.zeros((0, len(imp_cols)))
+    imp = pd.DataFrame({c: imp_a[:, k] for k, c in enumerate(imp_cols)})
     imp = imp.astype({"boulder": np.int64, "zone": np.int64, "rolled": bool})
     path_cols = ["boulder", "t", "x", "y", "z", "vx", "vy", "vz", "kind"]
     paths = pd.DataFrame(np.concatenate(path_rows) if path_rows else np.zeros((0, 9)), columns=path_cols)
@@ -431,7 +482,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     if bounce_law.n_clamped:
         warnings.warn(f"{bounce_law.n_clamped} impacts had R_b/R_m outside the fitted range of the bounce law "
                       "and were clamped to the nearest node", RuntimeWarning, stacklevel=2)
-    settings = dict(n_boulders=n, seed=seed, use_posterior_mean=use_posterior_mean, deviation=deviation,
+    settings = dict(n_boulders=n, seed=seed, engine="numba" if compiled else "numpy", use_posterior_mean=use_posterior_mean, deviation=deviation,
                     deviation_classes=tuple(deviation_classes), clamp_deviation=clamp_deviation, vn_min=vn_min,
                     stop_energy=stop_energy, stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
                     rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, vn_hop=vn_hop, g=g, bounce_law=type(bounce_law).__name__)

@@ -324,7 +324,7 @@ def write_outputs(result: SimulationResult, folder: str | Path, terrain: TriSurf
         "scenario": _jsonable(scenario) if scenario is not None else None,
         "inputs": in_hash,
         "end_reasons": counts,
-        "n_impacts": int(len(result.impacts)),
+        "n_impacts": int(result.n_impacts.sum()),
         "n_clamped": int(result.n_clamped),
         "runout_stopped": ({"p5": float(np.percentile(runout, 5)), "p50": float(np.percentile(runout, 50)),
                             "p95": float(np.percentile(runout, 95)), "max": float(runout.max())}

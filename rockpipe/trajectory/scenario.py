@@ -26,11 +26,11 @@ TERRAIN_KEYS = ("path", "crs", "bucket_size")
 ZONES_KEYS = ("raster", "polygons", "id_property", "default", "soils")
 RELEASE_KEYS = ("points", "polygons", "volume", "density", "velocity", "velocity_sd", "fall_height", "volume_min")
 VOLUME_KEYS = ("distribution", "value", "mean", "sd", "min", "max")
-BOUNCE_KEYS = ("law", "R_n", "R_t", "rolling_spin", "nodes")
+BOUNCE_KEYS = ("law", "R_n", "R_t", "rolling_spin", "nodes", "library")
 NODE_KEYS = ("grain_shape", "rb_rm", "M_a", "Sigma_a", "Sigma_a_sd")
 DIST_KEYS = ("mean", "sd")
 SIM_KEYS = ("n_boulders", "seed", "use_posterior_mean", "deviation", "clamp_deviation", "vn_min", "stop_energy",
-            "stop_speed", "max_impacts", "max_steps", "rolling", "vn_roll", "mu_roll", "vn_hop")
+            "stop_speed", "max_impacts", "max_steps", "rolling", "vn_roll", "mu_roll", "vn_hop", "record_impacts", "workers")
 LINE_KEYS = ("name", "points")
 OUTPUT_KEYS = ("trajectories", "contour_level", "percentiles", "histogram_bins", "png")
 #: Keys of a [terrain] / ... table that hold file paths (hashed in the manifest).
@@ -96,8 +96,26 @@ class Scenario:
         return surf, zones, self.release, law, self.lines
 
 
+def load_library_law(path) -> BounceLaw:
+    """``rockpipe.bouncing.library.PosteriorLibrary.load(path).to_bounce_law()`` (clear error if unavailable)."""
+    try:
+        from rockpipe.bouncing.library import PosteriorLibrary
+    except ImportError as exc:
+        raise InputError("bounce.law", "library", "'matrix' or 'classical' for now: the posterior library "
+                         f"(rockpipe.bouncing.library.PosteriorLibrary) is not available ({exc})") from None
+    try:
+        return PosteriorLibrary.load(path).to_bounce_law()
+    except InputError:
+        raise
+    except Exception as exc:  # the library's own failure: report it against the scenario key
+        raise InputError("bounce.library", str(path), f"a posterior library PosteriorLibrary.load can read "
+                                                      f"({type(exc).__name__}: {exc})") from None
+
+
 def build_bounce_law(spec: dict) -> BounceLaw:
     """A bounce law from a validated ``[bounce]`` description (see :func:`_bounce`)."""
+    if spec["law"] == "library":
+        return load_library_law(spec["library"])
     if spec["law"] == "classical":
         return ClassicalBounceLaw(spec["R_n"]["mean"], spec["R_n"]["sd"], spec["R_t"]["mean"], spec["R_t"]["sd"],
                                   rolling_spin=spec["rolling_spin"])
@@ -284,7 +302,7 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
     if np.any(np.abs(release.velocity) > 200):
         raise InputError("release.velocity", list(release.velocity), "components in [-200, 200] m/s")
 
-    bounce = _bounce(_table(data, "bounce", "bounce", required=True))
+    bounce = _bounce(_table(data, "bounce", "bounce", required=True), base)
 
     sim = _table(data, "simulation", "simulation")
     _no_unknown(sim, SIM_KEYS, "simulation.")
@@ -302,6 +320,10 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
             kw[key] = _num(sim, key, f"simulation.{key}", None, lo, hi, lo_open=lo_open, unit=unit)
     if "stop_energy" in sim:
         kw["stop_energy"] = _num(sim, "stop_energy", "simulation.stop_energy", None, 0, 1e12, unit="J")
+    if "record_impacts" in sim:
+        kw["record_impacts"] = _int(sim, "record_impacts", "simulation.record_impacts", None, 0)
+    if "workers" in sim:
+        kw["workers"] = _int(sim, "workers", "simulation.workers", None, 1, 1024)
     for key in ("max_impacts", "max_steps"):
         if key in sim:
             kw[key] = _int(sim, key, f"simulation.{key}", None, 1)
@@ -390,11 +412,25 @@ def _dist(t, dotted: str, default) -> dict:
             "sd": _num(v, "sd", f"{dotted}.sd", default["sd"], 0, 1)}
 
 
-def _bounce(t: dict) -> dict:
+def _bounce(t: dict, base: Path | None = None) -> dict:
     _no_unknown(t, BOUNCE_KEYS, "bounce.")
     law = t.get("law")
-    if law not in ("classical", "matrix"):
-        raise InputError("bounce.law", law, "'classical' or 'matrix'")
+    if law not in ("classical", "matrix", "library"):
+        raise InputError("bounce.law", law, "'classical', 'matrix' or 'library'")
+    if law == "library":
+        for key in ("R_n", "R_t", "rolling_spin", "nodes"):
+            if key in t:
+                raise InputError(f"bounce.{key}", "...", "not used with law = 'library' (give bounce.library)")
+        lib = t.get("library")
+        if not isinstance(lib, str) or not lib:
+            raise InputError("bounce.library", lib, "the path of a posterior library (law = 'library')")
+        p = Path(lib)
+        p = p if p.is_absolute() else (Path.cwd() if base is None else Path(base)) / p
+        if not p.exists():
+            raise InputError("bounce.library", lib, f"an existing posterior library (looked for {p})")
+        return {"law": law, "library": str(p.resolve())}
+    if "library" in t:
+        raise InputError("bounce.library", t["library"], "only with law = 'library'")
     if law == "classical":
         if "nodes" in t:
             raise InputError("bounce.nodes", "...", "no nodes with law = 'classical' (use R_n, R_t)")
