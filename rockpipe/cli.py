@@ -199,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .trajectory.cli import add_parser as add_trajectory_parser
     add_trajectory_parser(sub)
+    from .bouncing.cli import add_parser as add_fit_parser
+    add_fit_parser(sub)
     return parser
 
 
