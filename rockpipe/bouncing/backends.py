@@ -217,11 +217,27 @@ def _run_cmdstanpy(code, data, *, chains, warmup, draws, seed, max_treedepth, ad
             # (draws, chains) or (draws, chains, 1) depending on the cmdstanpy version
             stats[arviz_name] = np.asarray(method[sname]).T.reshape(chains, draws)
     _stats_types(stats)
-    version = ".".join(map(str, cmdstanpy.cmdstan_version() or ())) or "unknown"
+    version = cmdstan_version(path)
     return SamplerResult(draws=out, stats=stats, backend="cmdstanpy", stan_version=version,
                          backend_version=f"cmdstanpy {cmdstanpy.__version__}, CmdStan {version}",
                          max_treedepth=max_treedepth, seed=seed,
                          timings={"build_s": t1 - t0, "sample_s": t2 - t1})
+
+
+def cmdstan_version(path: str) -> str:
+    """Full CmdStan version ("2.27.0") from ``<path>/makefile``.
+
+    ``cmdstanpy.cmdstan_version()`` only gives (major, minor); the full
+    string matches what :func:`pystan_stan_version` reports.
+    """
+    try:
+        m = re.search(r"^CMDSTAN_VERSION\s*:?=\s*(\S+)", Path(path, "makefile").read_text(), re.M)
+    except OSError:
+        m = None
+    if m:
+        return m.group(1)
+    import cmdstanpy
+    return ".".join(map(str, cmdstanpy.cmdstan_version() or ())) or "unknown"
 
 
 def _stats_types(stats: dict) -> None:

@@ -47,7 +47,7 @@ from .backends import SamplerResult, program_code, run_nuts
 from .simulate import COEFFICIENTS
 
 AUTO_MIN_IMPACTS = 20
-MODELS = ("hierarchical", "hierarchical_impacts", "classical")
+MODELS = ("hierarchical", "hierarchical_impacts", "classical", "marginal")
 PARAMETRIZATIONS = ("centred", "non_centred", "auto")
 ROWS = ("x", "y", "w")
 COMPONENTS = ("vx", "vy", "Rw")
@@ -55,6 +55,7 @@ COMPONENTS = ("vx", "vy", "Rw")
 DIAGNOSTIC_VARS = {
     "hierarchical": ("M_a", "tau_a", "sigma", "Omega_a", "Omega", "A"),
     "hierarchical_impacts": ("M_a", "tau_a", "sigma", "Omega_a", "Omega", "A"),
+    "marginal": ("M_a", "tau_a", "sigma", "Omega_a", "Omega", "A"),
     "classical": ("mu_t", "mu_n", "sigma_t", "sigma_n", "s_x", "s_y", "R_t", "R_n"),
 }
 
@@ -95,14 +96,19 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
     ----------
     table : DataFrame
         Impact database (see :mod:`rockpipe.bouncing.data`).
-    model : {"hierarchical", "hierarchical_impacts", "classical"}
+    model : {"hierarchical", "hierarchical_impacts", "classical", "marginal"}
         ``hierarchical``: the stochastic bouncing model with sufficient
         statistics (fast); ``hierarchical_impacts``: the same model with the
         per-impact likelihood (slower; adds per-impact ``log_likelihood``);
-        ``classical``: random R_t, R_n per point (eq. 12).
+        ``classical``: random R_t, R_n per point (eq. 12);
+        ``marginal``: the hierarchical model with every A_p integrated out
+        in closed form (``hierarchical_marginal.stan``; NUTS samples only
+        M_a, Sigma_a, Sigma; A_p drawn exactly in generated quantities;
+        ``log_likelihood`` is then the per-point *marginal* log-likelihood
+        log p(y_p | M_a, Sigma_a, Sigma)). Fastest; no parametrization.
     parametrization : {"centred", "non_centred", "auto"}
         Hierarchical model only (see the module docstring for "auto").
-        ``hierarchical_impacts`` is centred only.
+        ``hierarchical_impacts`` is centred only; ``marginal`` takes only "auto".
     chains, warmup, draws, seed, max_treedepth, adapt_delta
         NUTS settings (``draws`` per chain).
     backend : {"auto", "pystan", "cmdstanpy"}
@@ -139,6 +145,11 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
             raise InputError("parametrization", parametrization, "'centred' or 'auto' for hierarchical_impacts")
         param, reason, program = "centred", "per-impact program is centred only", "hierarchical_impacts"
         stan_data = _data.impacts_data(imp, priors)
+    elif model == "marginal":
+        if parametrization != "auto":
+            raise InputError("parametrization", parametrization, "'auto' for the marginal model (A_p integrated out)")
+        param, reason, program = "marginal", "A_p integrated out analytically", "hierarchical_marginal"
+        stan_data = _data.suffstat_data(imp, priors)
     else:
         param, reason, program = "centred", "classical program is centred only", "classical"
         stan_data = _data.classical_data(imp)
@@ -205,7 +216,7 @@ def to_inference_data(result: SamplerResult, imp: _data.Impacts, model: str):
               "component": list(COMPONENTS), "component2": list(COMPONENTS),
               "impact": np.arange(len(imp.x))}
     posterior, dims, log_lik = {}, {}, {}
-    if model in ("hierarchical", "hierarchical_impacts"):
+    if model in ("hierarchical", "hierarchical_impacts", "marginal"):
         posterior["M_a"] = d["M_a"]
         posterior["M_A"] = d["M_a"].reshape(*d["M_a"].shape[:2], 3, 3)      # row-major
         posterior["tau_a"] = d["tau_a"]
@@ -232,7 +243,7 @@ def to_inference_data(result: SamplerResult, imp: _data.Impacts, model: str):
         log_lik["V_re"] = d["log_lik"]
     ll_dims = {}
     if log_lik:
-        ll_dims["V_re"] = ["point"] if "log_lik_point" in d and model == "hierarchical" else ["impact"]
+        ll_dims["V_re"] = ["point"] if "log_lik_point" in d and model in ("hierarchical", "marginal") else ["impact"]
     observed = {"V_re": imp.y}
     constant = {"V_in": imp.x, "point_of_impact": np.asarray(imp.point_labels)[imp.point_index],
                 "point_index": imp.point_index, "n_impacts": imp.counts}
