@@ -97,7 +97,9 @@ def _fit(out: Path, seed: int) -> dict:
 
     print("[3/3] fitting the hierarchical bouncing model in Stan (the first run compiles it, "
           "about a minute) ...", flush=True)
-    library = fit_library(out / "campaign", out / "library", chains=4, warmup=300, draws=300, seed=seed,
+    # the marginal model: A_p integrated out, so NUTS sees no funnel on few points
+    library = fit_library(out / "campaign", out / "library", model="marginal", chains=4, warmup=500,
+                          draws=1000, seed=seed,
                           progress=lambda message: print(f"      {message}", flush=True))
     if not len(library):
         return {"diagnostics_ok": False, "errors": library.errors, "M_a_mean": [], "figure7": None}
