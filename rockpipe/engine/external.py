@@ -62,18 +62,25 @@ class ExternalEngine(Engine):
         return "LAMMPS (unknown version)"
 
     def _execute(self, run: RunFolder) -> str:
-        argv = [str(self.executable), "-in", str(run.deck), "-log", str(run.log),
-                "-screen", "none", "-nocite"]
-        command = " ".join(argv)
-        try:
-            proc = subprocess.run(argv, cwd=run.path, capture_output=True, text=True,
-                                  stdin=subprocess.DEVNULL)
-        except OSError as exc:
-            raise EngineError(f"cannot start LAMMPS: {exc}", command=command, folder=run.path) from exc
-        if proc.returncode != 0:
-            report = scan_log(run.log.read_text()) if run.log.is_file() else None
-            reason = report.errors[0] if report and report.errors else (proc.stderr.strip()[-500:] or "no message")
-            raise EngineError(f"LAMMPS {describe_returncode(proc.returncode)}: {reason}",
-                              command=command, folder=run.path,
-                              log_tail=report.last_lines if report else None)
-        return command
+        return run_executable(self.executable, run, "LAMMPS")
+
+
+def run_executable(executable: Path, run: RunFolder, program: str) -> str:
+    """Run ``executable`` on the run's deck in its folder; return the command.
+
+    Shared by every engine that is a program (LAMMPS' ``lmp``, LIGGGHTS):
+    a non-zero return code becomes an :class:`EngineError` with the log's
+    first ``ERROR`` line (or the end of stderr), the command and the folder.
+    """
+    argv = [str(executable), "-in", str(run.deck), "-log", str(run.log), "-screen", "none", "-nocite"]
+    command = " ".join(argv)
+    try:
+        proc = subprocess.run(argv, cwd=run.path, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    except OSError as exc:
+        raise EngineError(f"cannot start {program}: {exc}", command=command, folder=run.path) from exc
+    if proc.returncode != 0:
+        report = scan_log(run.log.read_text()) if run.log.is_file() else None
+        reason = report.errors[0] if report and report.errors else (proc.stderr.strip()[-500:] or "no message")
+        raise EngineError(f"{program} {describe_returncode(proc.returncode)}: {reason}",
+                          command=command, folder=run.path, log_tail=report.last_lines if report else None)
+    return command

@@ -24,11 +24,10 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from ..errors import EngineError, EngineNotFoundError
-from ..parsing import scan_log
+from ..errors import EngineNotFoundError
 from ..rundir import RunFolder
 from .base import Engine
-from .external import describe_returncode
+from .external import run_executable
 
 #: Environment variable naming the LIGGGHTS executable (a path or a name).
 LIGGGHTS_ENV_VAR = "ROCKPIPE_LIGGGHTS"
@@ -66,21 +65,7 @@ class LiggghtsEngine(Engine):
         return parse_version(out)
 
     def _execute(self, run: RunFolder) -> str:
-        argv = [str(self.executable), "-in", str(run.deck), "-log", str(run.log),
-                "-screen", "none", "-nocite"]
-        command = " ".join(argv)
-        try:
-            proc = subprocess.run(argv, cwd=run.path, capture_output=True, text=True,
-                                  stdin=subprocess.DEVNULL)
-        except OSError as exc:
-            raise EngineError(f"cannot start LIGGGHTS: {exc}", command=command, folder=run.path) from exc
-        if proc.returncode != 0:
-            report = scan_log(run.log.read_text()) if run.log.is_file() else None
-            reason = report.errors[0] if report and report.errors else (proc.stderr.strip()[-500:] or "no message")
-            raise EngineError(f"LIGGGHTS {describe_returncode(proc.returncode)}: {reason}",
-                              command=command, folder=run.path,
-                              log_tail=report.last_lines if report else None)
-        return command
+        return run_executable(self.executable, run, "LIGGGHTS")
 
 
 def parse_version(banner: str) -> str:
