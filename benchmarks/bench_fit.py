@@ -1,25 +1,39 @@
-"""Benchmark of the three Stan programs of the hierarchical bouncing model.
+"""Benchmark of the hierarchical bouncing model: marginal vs per-impact likelihood.
 
-Simulates an impact database from known parameters (default 100 points x 150
-impacts = 15,000 impacts) and fits it, in the same run, with
+Simulates an impact database from known parameters (default 100 points x
+150 impacts = 15,000 impacts) and fits it, in the same run, with
 
 * ``impacts``  -- hierarchical_impacts.stan   (per-impact likelihood, centred)
-* ``suffstat`` -- hierarchical_suffstat.stan  (sufficient statistics, centred)
+* ``suffstat`` -- hierarchical_suffstat.stan  (sufficient statistics, centred; ``--with-suffstat``)
 * ``marginal`` -- hierarchical_marginal.stan  (A_p integrated out analytically)
 
-each with the same NUTS settings (default 4 chains x (500 warmup + 500
-draws)). Prints, per program: build and sampling wall time, min ESS_bulk over
-the 9 entries of M_a and the 45 distinct entries of Sigma_a, max R-hat over
-the same, divergences, ESS/s, and the ratios against the per-impact program
-(or against ``suffstat`` with ``--skip-per-impact``). Target: sampling <= 20 s
-with ESS_bulk >= 400 on every M_a and Sigma_a entry.
+Prints, per program: build and sampling wall time (compilation excluded
+from sampling; for the marginal program the numpy draws of A_p after NUTS
+are counted as sampling), min ESS_bulk and max R-hat over the 9 entries of M_a and the
+45 distinct entries of Sigma_a, divergences, ESS/s, and the ESS/s ratio
+against the per-impact program. The per-impact program is slow (about 0.1-
+0.2 s per iteration here), so it runs shorter (``--ref-warmup``,
+``--ref-draws``): the comparison is by ESS per second of sampling.
+
+Target (issue 4): marginal sampling <= 20 s with ESS_bulk >= 400 on every
+M_a and Sigma_a entry, R-hat < 1.01 and no divergences.
+
+Design of the simulated table (``--design``): ``grid`` (default) gives every
+point the same Table-2 grid of incident conditions, as an impact campaign
+does (150 impacts = the full grid); ``random`` draws each impact's
+condition at random (every point then has its own S_xx, and the marginal
+program factorises one 9x9 matrix per point instead of one in all).
+
+The machine is shared: the load (``uptime``) is printed before and after
+each fit; compare programs only within one run.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_fit.py                     # full (the per-impact fit is slow)
-    .venv/bin/python benchmarks/bench_fit.py --skip-per-impact   # suffstat vs marginal
-    .venv/bin/python benchmarks/bench_fit.py --quick             # 30 x 50 impacts, 4 x (300+300)
-    .venv/bin/python benchmarks/bench_fit.py --backend cmdstanpy # CmdStan ($CMDSTAN)
+    .venv/bin/python benchmarks/bench_fit.py                      # campaign design, with per-impact
+    .venv/bin/python benchmarks/bench_fit.py --design random
+    .venv/bin/python benchmarks/bench_fit.py --skip-per-impact    # marginal only
+    .venv/bin/python benchmarks/bench_fit.py --quick              # 30 x 50 impacts
+    .venv/bin/python benchmarks/bench_fit.py --backend cmdstanpy  # CmdStan ($CMDSTAN)
     .venv/bin/python benchmarks/bench_fit.py --json out.json
 
 httpstan caches a fit made with the same data, seed and settings (a repeat
@@ -31,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 
@@ -41,12 +56,18 @@ PROGRAMS = {"impacts": "hierarchical_impacts", "suffstat": "hierarchical_suffsta
 MODEL_OF = {"impacts": "hierarchical_impacts", "suffstat": "hierarchical", "marginal": "marginal"}
 
 
-def measure(name, table, args, seed):
+def load() -> str:
+    """1-, 5- and 15-minute load averages, and the number of cores."""
+    one, five, fifteen = os.getloadavg()
+    return f"load {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores"
+
+
+def measure(name, table, settings, seed, backend):
     import arviz as az
     from rockpipe.bouncing import fit_bouncing_model
 
-    kw = dict(chains=args.chains, warmup=args.warmup, draws=args.draws, seed=seed, backend=args.backend,
-              on_failure="ignore")
+    kw = dict(chains=settings["chains"], warmup=settings["warmup"], draws=settings["draws"], seed=seed,
+              backend=backend, adapt_delta=settings["adapt_delta"], on_failure="ignore")
     if name == "suffstat":
         kw["parametrization"] = "centred"
     t0 = time.perf_counter()
@@ -60,10 +81,12 @@ def measure(name, table, args, seed):
     tril = np.tril_indices(9)
     ess_vals = np.concatenate([ess["M_a"].values, ess["Sigma_a"].values[tril]])
     rhat_vals = np.concatenate([rhat["M_a"].values, rhat["Sigma_a"].values[tril]])
-    sample_s = float(idata.attrs["sampling_seconds"])
+    # the marginal model draws A_p in numpy after sampling: counted with the sampling
+    a_draw_s = float(idata.attrs.get("A_draw_seconds", 0.0))
+    sample_s = float(idata.attrs["sampling_seconds"]) + a_draw_s
     diag = json.loads(idata.attrs["diagnostics"])
-    return {"program": PROGRAMS[name], "build_s": float(idata.attrs["build_seconds"]), "sample_s": sample_s,
-            "total_s": total, "min_ess_bulk": float(ess_vals.min()),
+    return {"program": PROGRAMS[name], **settings, "build_s": float(idata.attrs["build_seconds"]),
+            "sample_s": sample_s, "nuts_s": sample_s - a_draw_s, "A_draw_s": a_draw_s, "total_s": total, "min_ess_bulk": float(ess_vals.min()),
             "min_ess_bulk_M_a": float(ess["M_a"].values.min()),
             "min_ess_bulk_Sigma_a": float(ess["Sigma_a"].values[tril].min()),
             "max_rhat": float(rhat_vals.max()), "divergences": int(diag.get("divergences", 0)),
@@ -77,49 +100,63 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--impacts", type=int, default=150, help="impacts per point")
-    ap.add_argument("--chains", type=int, default=4)
-    ap.add_argument("--warmup", type=int, default=500)
+    ap.add_argument("--design", default="grid", choices=("grid", "random"),
+                    help="incident conditions: the campaign grid at every point, or random")
+    ap.add_argument("--chains", type=int, default=4, help="marginal (and suffstat) program")
+    ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--draws", type=int, default=500)
-    ap.add_argument("--quick", action="store_true", help="30 points x 50 impacts, 4 chains x (300+300)")
+    ap.add_argument("--adapt-delta", type=float, default=0.8)
+    ap.add_argument("--ref-chains", type=int, default=2, help="per-impact program")
+    ap.add_argument("--ref-warmup", type=int, default=150)
+    ap.add_argument("--ref-draws", type=int, default=150)
+    ap.add_argument("--quick", action="store_true", help="30 points x 50 impacts")
     ap.add_argument("--skip-per-impact", action="store_true", help="do not fit the slow per-impact program")
-    ap.add_argument("--only", choices=sorted(PROGRAMS), action="append", help="fit only these programs")
+    ap.add_argument("--with-suffstat", action="store_true", help="also fit the centred sufficient-statistics program")
     ap.add_argument("--backend", default="pystan", choices=("pystan", "cmdstanpy", "auto"))
     ap.add_argument("--seed", type=int, default=None, help="NUTS seed (default: fresh, printed)")
     ap.add_argument("--data-seed", type=int, default=2024)
     ap.add_argument("--json", help="write the results there")
     args = ap.parse_args(argv)
     if args.quick:
-        args.points, args.impacts, args.warmup, args.draws = 30, 50, 300, 300
+        args.points, args.impacts = 30, 50
     seed = args.seed if args.seed is not None else int(time.time()) % 2_000_000_000
 
     from rockpipe.bouncing.simulate import simulate_table
-    table, truth = simulate_table(args.points, args.impacts, seed=args.data_seed)
-    names = args.only or [n for n in ("impacts", "suffstat", "marginal")
-                          if not (n == "impacts" and args.skip_per_impact)]
-    print(f"database: {args.points} points x {args.impacts} impacts = {len(table)} impacts; "
-          f"{args.chains} chains x ({args.warmup} + {args.draws}); backend {args.backend}; NUTS seed {seed}",
-          flush=True)
+    table, truth = simulate_table(args.points, args.impacts, seed=args.data_seed, design=args.design)
+    names = (["impacts"] if not args.skip_per_impact else []) + (["suffstat"] if args.with_suffstat else []) \
+        + ["marginal"]
+    main_settings = {"chains": args.chains, "warmup": args.warmup, "draws": args.draws,
+                     "adapt_delta": args.adapt_delta}
+    ref_settings = {"chains": args.ref_chains, "warmup": args.ref_warmup, "draws": args.ref_draws,
+                    "adapt_delta": args.adapt_delta}
+    print(f"database: {args.points} points x {args.impacts} impacts = {len(table)} impacts, design {args.design}; "
+          f"backend {args.backend}; NUTS seed {seed}", flush=True)
     results = {}
     for name in names:
-        print(f"fitting {name} ({PROGRAMS[name]}.stan) ...", flush=True)
-        results[name] = r = measure(name, table, args, seed)
-        print(f"  build {r['build_s']:.1f} s, sampling {r['sample_s']:.1f} s, min ESS_bulk {r['min_ess_bulk']:.0f} "
+        st = ref_settings if name == "impacts" else main_settings
+        print(f"fitting {name} ({PROGRAMS[name]}.stan), {st['chains']} chains x ({st['warmup']} + {st['draws']}), "
+              f"adapt_delta {st['adapt_delta']}; {load()} ...", flush=True)
+        results[name] = r = measure(name, table, st, seed, args.backend)
+        r["load_after"] = load()
+        print(f"  build {r['build_s']:.1f} s, sampling {r['sample_s']:.1f} s (NUTS {r['nuts_s']:.1f} s + "
+              f"A_p draws {r['A_draw_s']:.1f} s), min ESS_bulk {r['min_ess_bulk']:.0f} "
               f"(M_a {r['min_ess_bulk_M_a']:.0f}, Sigma_a {r['min_ess_bulk_Sigma_a']:.0f}), "
-              f"ESS/s {r['ess_per_s']:.1f}, max R-hat {r['max_rhat']:.3f}, divergences {r['divergences']}, "
-              f"mean tree depth {r['mean_tree_depth']:.1f}", flush=True)
+              f"ESS/s {r['ess_per_s']:.2f}, max R-hat {r['max_rhat']:.4f}, divergences {r['divergences']}, "
+              f"mean tree depth {r['mean_tree_depth']:.2f}; after: {r['load_after']}", flush=True)
     ref = "impacts" if "impacts" in results else names[0]
     print()
-    print(f"{'program':<10} {'sample_s':>9} {'minESS':>7} {'ESS/s':>8} {'time ratio':>11} {'ESS/s ratio':>12}  "
-          f"target (<=20 s, ESS>=400)")
+    print(f"{'program':<10} {'runs':>14} {'sample_s':>9} {'minESS':>7} {'maxRhat':>8} {'div':>4} {'ESS/s':>8} "
+          f"{'ESS/s ratio':>12}  target (<=20 s, ESS>=400, R-hat<1.01, 0 div)")
     for name, r in results.items():
-        tr = results[ref]["sample_s"] / r["sample_s"]
         er = r["ess_per_s"] / results[ref]["ess_per_s"]
-        ok = r["sample_s"] <= 20 and r["min_ess_bulk"] >= 400
-        r["speedup_vs_" + ref] = tr
+        ok = r["sample_s"] <= 20 and r["min_ess_bulk"] >= 400 and r["max_rhat"] < 1.01 and r["divergences"] == 0
         r["ess_per_s_ratio_vs_" + ref] = er
-        print(f"{name:<10} {r['sample_s']:>9.1f} {r['min_ess_bulk']:>7.0f} {r['ess_per_s']:>8.1f} "
-              f"{tr:>10.1f}x {er:>11.1f}x  {'met' if ok else 'NOT met'}")
-    print(f"(ratios: {ref} time / program time, program ESS/s / {ref} ESS/s)")
+        r["target_met"] = bool(ok)
+        runs = f"{r['chains']}x({r['warmup']}+{r['draws']})"
+        print(f"{name:<10} {runs:>14} {r['sample_s']:>9.1f} {r['min_ess_bulk']:>7.0f} {r['max_rhat']:>8.4f} "
+              f"{r['divergences']:>4d} {r['ess_per_s']:>8.2f} {er:>11.1f}x  "
+              f"{('met' if ok else 'NOT met') if name != 'impacts' else '-'}")
+    print(f"(ESS/s ratio: program ESS/s / {ref} ESS/s, min ESS_bulk over M_a and Sigma_a per second of sampling)")
     err = {n: float(np.abs(np.asarray(r["M_a_mean"]) - truth["M_a"]).max()) for n, r in results.items()}
     print("max |posterior mean M_a - true M_a|: " + ", ".join(f"{n} {e:.3f}" for n, e in err.items()))
     if args.json:

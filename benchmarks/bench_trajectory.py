@@ -9,12 +9,17 @@ Timed: the batch engine (compiled kernel, all boulders, ``--workers`` threads) a
 plain per-boulder loop (``simulate(..., n_boulders=1, engine="numpy")`` called once per boulder, same
 physics) on a subset; the ratio is per trajectory. The peer (RockGIS) is ~1,500 trajectories/s on one core.
 
-Run: .venv/bin/python benchmarks/bench_trajectory.py [--n 10000] [--loop 100] [--workers 2]
+Also printed: the machine load (``os.getloadavg``, other processes share the cores: the wall time is only
+meaningful next to it), the CPU time of the batch run, whether the numba compile came from the on-disk cache,
+and the physics summary (impacts and events per boulder, end reasons, runout, H^max / Ec^max at the line).
+
+Run: .venv/bin/python benchmarks/bench_trajectory.py [--n 10000] [--loop 100] [--workers 2] [--repeat 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
 import os
 import time
 
@@ -49,31 +54,47 @@ def setup():
     return surf, zones, rel, default_test_law(), [[[185.0, 0.0], [185.0, 100.0]]]
 
 
+def _load() -> str:
+    return "load average %.2f %.2f %.2f" % os.getloadavg()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000, help="boulders of the batch run")
     ap.add_argument("--loop", type=int, default=100, help="boulders of the per-boulder loop")
     ap.add_argument("--workers", type=int, default=2, help="threads of the compiled kernel")
+    ap.add_argument("--repeat", type=int, default=3, help="batch runs (the fastest is reported)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
+    import rockpipe.trajectory.kernel as kn
+    cached = bool(glob.glob(os.path.join(os.path.dirname(kn.__file__), "__pycache__", "kernel.run_chunk*.nbi")))
     surf, zones, rel, law, lines = setup()
+    print(f"before: {_load()}")
     t = time.perf_counter()
     simulate(surf, zones, rel, law, 4, seed=a.seed, lines=lines, record_paths=2, workers=a.workers)
-    print(f"warm-up (numba compile or cache load) {time.perf_counter() - t:.1f} s")
-    t, c = time.perf_counter(), os.times()
-    r = simulate(surf, zones, rel, law, a.n, seed=a.seed, lines=lines, record_paths=100, record_impacts=100,
-                 workers=a.workers)
-    dt, c2 = time.perf_counter() - t, os.times()
-    cpu = (c2.user - c.user) + (c2.system - c.system)
+    print(f"warm-up {time.perf_counter() - t:.1f} s ({'numba cache found: loaded, not compiled' if cached else 'numba compile (no cache yet; cached for the next run)'})")
+    best = None
+    for _ in range(max(a.repeat, 1)):
+        t, c = time.perf_counter(), os.times()
+        r = simulate(surf, zones, rel, law, a.n, seed=a.seed, lines=lines, record_paths=100, record_impacts=100,
+                     workers=a.workers)
+        dt, c2 = time.perf_counter() - t, os.times()
+        cpu = (c2.user - c.user) + (c2.system - c.system)
+        print(f"  batch run: {dt:.2f} s wall, {cpu:.2f} s CPU ({_load()})")
+        if best is None or dt < best[0]:
+            best = (dt, cpu)
+    dt, cpu = best
     rate = a.n / dt
     print(f"batch ({r.settings['engine']}, {a.workers} workers): {a.n} trajectories in {dt:.2f} s wall "
-          f"({cpu:.2f} s CPU): {rate:.0f} trajectories/s, {rate / PEER:.2f} x the peer (1,500/s), "
-          f"{len(r.impacts) / dt:.0f} impacts/s, {r.n_impacts.mean():.1f} impacts/boulder")
-    print("  reasons:", r.reason_counts(), " stop x 5/50/95 % [m]:",
-          np.round(np.percentile(r.stop_position[:, 0], [5, 50, 95]), 1))
+          f"({cpu:.2f} s CPU): {rate:.0f} trajectories/s, {rate / PEER:.2f} x the peer (RockGIS, 1,500/s on one core)")
+    print(f"  {r.n_impacts.mean():.1f} impacts/boulder (bounces and rolling onsets), {r.n_steps.mean():.0f} events/boulder "
+          f"(flight cell steps and rolling steps)")
+    ro = r.reason == 1
+    print("  reasons:", r.reason_counts(), " stop x of stopped boulders 5/50/95 % [m]:",
+          np.round(np.percentile(r.stop_position[ro, 0], [5, 50, 95]), 1))
     print(f"  EL1 (x = 185 m): crossed {100 * r.line_crossed[:, 0].mean():.1f} %, H^max {np.nanmean(r.line_hmax):.2f}"
           f" +- {np.nanstd(r.line_hmax):.2f} m, Ec^max {np.nanmean(r.line_ecmax) / 1e3:.0f} +- "
-          f"{np.nanstd(r.line_ecmax) / 1e3:.0f} kJ")
+          f"{np.nanstd(r.line_ecmax) / 1e3:.0f} kJ; max energy along the path {r.max_energy.mean() / 1e3:.0f} kJ")
     if a.loop:
         t = time.perf_counter()
         for k in range(a.loop):
@@ -81,9 +102,10 @@ def main() -> None:
         dl = time.perf_counter() - t
         lr = a.loop / dl
         print(f"per-boulder loop (numpy, one boulder per call): {a.loop} trajectories in {dl:.2f} s: {lr:.1f} "
-              f"trajectories/s")
+              f"trajectories/s ({_load()})")
         print(f"ratio batch / per-boulder loop: {rate / lr:.0f} x")
-    print(f"target: {a.n} trajectories in <= 2 s on 2 cores -> {'met' if dt <= 2.0 else 'NOT met'} ({dt:.2f} s)")
+    print(f"target: {a.n} trajectories in <= 2 s on 2 cores -> {'met' if dt <= 2.0 else 'NOT met'} ({dt:.2f} s wall; "
+          f"{_load()})")
 
 
 if __name__ == "__main__":

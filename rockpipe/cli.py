@@ -98,13 +98,6 @@ def _cmd_campaign(args) -> int:
     return report(summary)
 
 
-def _cmd_demo(args) -> int:
-    from .demo import run_demo
-
-    run_demo(Path(args.out), engine=args.engine, quick=args.quick)
-    return 0
-
-
 def _cmd_calibrate(args) -> int:
     from .calibration import FIGURE_FILE, REPORT_FILE, calibrate
 
@@ -134,11 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="show progress messages")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="the main job: build a bed, run impacts, write a table")
-    demo.add_argument("--out", default="rockpipe-demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--quick", action="store_true", help="a smaller bed and fewer impacts")
-    _add_engine(demo)
-    demo.set_defaults(func=_cmd_demo)
+    from .demo import add_parser as add_demo_parser  # the main job (rockpipe/demo.py owns its options)
+    add_demo_parser(sub)
 
     calib = sub.add_parser("calibrate", help="calibrate the soil porosity against impact recordings "
                                              "(paper 2.2-2.3, Figure 6)")
@@ -199,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .trajectory.cli import add_parser as add_trajectory_parser
     add_trajectory_parser(sub)
+    from .diagnose.cli import add_parser as add_diagnose_parser
+    add_diagnose_parser(sub)
+    from .validation.cli import add_parser as add_validation_parser
+    add_validation_parser(sub)
     from .bouncing.cli import add_parser as add_fit_parser
     add_fit_parser(sub)
     return parser

@@ -3,7 +3,8 @@
 // Same model and priors as hierarchical_suffstat.stan; NUTS only sees
 // M_a, tau_a, L_a, sigma, L_e (9 + 9 + 36 + 3 + 3 = 60 unconstrained
 // coordinates, whatever the number of points). The A_p are drawn exactly
-// from their conditional posterior in generated quantities.
+// from their conditional posterior, in generated quantities (generate_A = 1)
+// or by rockpipe.bouncing.marginal after sampling (same formulas).
 //
 // Model (row-major vec, a = vec(A) = (a_xx a_xy a_xw a_yx ... a_ww)):
 //     a_p       ~ N(M_a, Sigma_a)
@@ -50,7 +51,24 @@
 // Points with n_p < 3 or a near-singular S_xx (e.g. no spin in any impact)
 // use the whitened form above. Both forms are exact and equal.
 //
-// Conditional posterior (exact, used in generated quantities):
+// Design groups. Points whose impacts have the same incident velocities
+// (same multiset of V_in, hence the same S_xx and G) share C_g = Sigma_a +
+// Sigma kron G_g, so the regular points of a group g (m_g points, mean
+// least-squares operator abar_g, scatter Q_g = sum_p (a_hat_p - abar_g)
+// (a_hat_p - abar_g)' = R_g R_g') contribute
+//     sum_p log N(a_hat_p | M_a, C_g)
+//       = -m_g/2 (9 log(2 pi) + log|C_g|)
+//         - 1/2 (|L_C^-1 R_g|_F^2 + m_g |L_C^-1 (abar_g - M_a)|^2)
+// with a single 9x9 Cholesky factorisation L_C of C_g per group. An impact
+// campaign gives every point the same grid of incident conditions (paper
+// Table 2), i.e. one group: the cost of a log-density evaluation then no
+// longer grows with the number of points. With random incident conditions
+// every point is its own group (K = P). The groups come from the data
+// (`design`, rockpipe.bouncing.data.design_groups); transformed data
+// rejects a grouping whose members do not have identical S_xx and n.
+//
+// Conditional posterior (exact, used in generated quantities and in
+// rockpipe/bouncing/marginal.py):
 //     a_p | y, M_a, Sigma_a, Sigma ~ N(K^-1 b, K^-1)
 //     i.e. u | ... ~ N(B^-1 g, B^-1):  u = L_B^-T (L_B^-1 g + z), z ~ N(0, I),
 //     a_p = M_a + L u.
@@ -104,6 +122,19 @@ functions {
     return cholesky_decompose(B);
   }
 
+  // 1 if the two matrices are identical (no abs()/fabs(): the first is not
+  // in stanc 2.27 for matrices, the second was removed in 2.33).
+  int same_matrix(matrix U, matrix W) {
+    for (i in 1:rows(U)) {
+      for (j in 1:cols(U)) {
+        if (U[i, j] != W[i, j]) {
+          return 0;
+        }
+      }
+    }
+    return 1;
+  }
+
   // g = L' vec(Sigma^-1 (S_yx - M_A S_xx)) (row-major vec = to_vector of
   // the transpose).
   vector whitened_score(matrix L_Sigma_a, matrix Sigma_inv, matrix M_A,
@@ -118,6 +149,9 @@ data {
   array[P] matrix[3, 3] S_xx;      // sum_k V_in V_in'
   array[P] matrix[3, 3] S_yx;      // sum_k V_re V_in'
   array[P] matrix[3, 3] S_yy;      // sum_k V_re V_re'
+  int<lower=1, upper=P> K;         // number of design groups (see the header)
+  array[P] int<lower=1, upper=K> design;   // design group of each point
+  int<lower=0, upper=1> generate_A;        // 1: draw A_p and log_lik_point here
   // Prior settings (see docs/bouncing.md).
   vector[9] M_a_prior_mean;        // prior mean of M_a
   real<lower=0> M_a_prior_sd;      // prior sd of every entry of M_a
@@ -130,41 +164,86 @@ data {
 transformed data {
   // Per-point least-squares quantities (see the header), for the fast form.
   array[P] int regular;            // 1: n_p >= 3 and S_xx well conditioned
-  array[P] matrix[3, 3] G;         // S_xx^-1 (regular points; else 0)
-  array[P] vector[9] a_hat;        // row-major vec(S_yx S_xx^-1)
-  // to_vector(Sigma kron G_p) = KG[p] * to_vector(Sigma) (column-major vecs):
-  // one data-by-parameter product per point instead of 81 scalar products.
-  array[P] matrix[81, 9] KG;
+  array[P] vector[9] a_hat;        // row-major vec(S_yx S_xx^-1) (regular points; else 0)
+  // Per design group g: its first point, number of regular members m_g,
+  // mean abar_g and scatter factor R_g of their a_hat (R_g R_g' = Q_g).
+  array[K] int first;
+  array[K] int m;
+  array[K] vector[9] a_bar;
+  array[K] matrix[9, 9] R_Q;
+  // to_vector(Sigma kron G_g) = KG[g] * to_vector(Sigma) (column-major vecs):
+  // one data-by-parameter product per group instead of 81 scalar products.
+  array[K] matrix[81, 9] KG;
+  array[K] matrix[3, 3] G;         // S_xx^-1 of the group (regular groups; else 0)
   matrix[3, 3] E_sum = rep_matrix(0, 3, 3);   // sum of the residual scatters
   real n_reg_minus_3 = 0;          // sum over regular points of n_p - 3
   real lp_const = 0;               // data-only part of the log-likelihood
+  for (g in 1:K) {
+    first[g] = 0;
+    m[g] = 0;
+  }
   for (p in 1:P) {
-    vector[3] ev = eigenvalues_sym(S_xx[p]);  // ascending
-    regular[p] = n[p] >= 3 && ev[3] > 0 && ev[1] > 1e-8 * ev[3];
-    G[p] = rep_matrix(0, 3, 3);
-    a_hat[p] = rep_vector(0, 9);
-    if (regular[p]) {
-      matrix[3, 3] Gi = inverse_spd(S_xx[p]);
-      matrix[3, 3] E;
-      G[p] = 0.5 * (Gi + Gi');
-      a_hat[p] = to_vector((S_yx[p] * G[p])');
-      E = S_yy[p] - S_yx[p] * G[p] * S_yx[p]';
-      E_sum += 0.5 * (E + E');
-      n_reg_minus_3 += n[p] - 3;
-      KG[p] = rep_matrix(0, 81, 9);
-      for (r in 1:3) {
-        for (c in 1:3) {
-          for (i in 1:3) {
-            for (j in 1:3) {
-              // (Sigma kron G)[3(r-1)+i, 3(c-1)+j] = Sigma[r, c] G[i, j]
-              KG[p][3 * (r - 1) + i + 9 * (3 * (c - 1) + j - 1), r + 3 * (c - 1)] = G[p][i, j];
+    int g = design[p];
+    if (first[g] == 0) {
+      vector[3] ev = eigenvalues_sym(S_xx[p]);  // ascending
+      first[g] = p;
+      G[g] = rep_matrix(0, 3, 3);
+      KG[g] = rep_matrix(0, 81, 9);
+      if (n[p] >= 3 && ev[3] > 0 && ev[1] > 1e-8 * ev[3]) {
+        matrix[3, 3] Gi = inverse_spd(S_xx[p]);
+        G[g] = 0.5 * (Gi + Gi');
+        for (r in 1:3) {
+          for (c in 1:3) {
+            for (i in 1:3) {
+              for (j in 1:3) {
+                // (Sigma kron G)[3(r-1)+i, 3(c-1)+j] = Sigma[r, c] G[i, j]
+                KG[g][3 * (r - 1) + i + 9 * (3 * (c - 1) + j - 1), r + 3 * (c - 1)] = G[g][i, j];
+              }
             }
           }
         }
       }
+    } else if (n[p] != n[first[g]] || !same_matrix(S_xx[p], S_xx[first[g]])) {
+      reject("design: points ", first[g], " and ", p, " are in one design group but have different n or S_xx");
+    }
+  }
+  for (p in 1:P) {
+    int g = design[p];
+    regular[p] = !same_matrix(G[g], rep_matrix(0, 3, 3));
+    a_hat[p] = rep_vector(0, 9);
+    if (regular[p]) {
+      matrix[3, 3] E = S_yy[p] - S_yx[p] * G[g] * S_yx[p]';
+      a_hat[p] = to_vector((S_yx[p] * G[g])');
+      E_sum += 0.5 * (E + E');
+      n_reg_minus_3 += n[p] - 3;
       lp_const += -0.5 * (3 * n[p] - 9) * log(2 * pi()) - 1.5 * log_determinant(S_xx[p]);
+      m[g] += 1;
+    }
+  }
+  for (g in 1:K) {
+    matrix[9, 9] Q = rep_matrix(0, 9, 9);
+    a_bar[g] = rep_vector(0, 9);
+    for (p in 1:P) {
+      if (design[p] == g && regular[p]) {
+        a_bar[g] += a_hat[p] / m[g];
+      }
+    }
+    for (p in 1:P) {
+      if (design[p] == g && regular[p]) {
+        Q += (a_hat[p] - a_bar[g]) * (a_hat[p] - a_bar[g])';
+      }
+    }
+    // Q is positive semi-definite, of rank < m_g (0 for a single point):
+    // a factor from its eigen-decomposition, clipping round-off negatives.
+    if (m[g] > 1) {
+      Q = 0.5 * (Q + Q');
+      vector[9] lambda = eigenvalues_sym(Q);
+      for (i in 1:9) {
+        lambda[i] = lambda[i] > 0 ? sqrt(lambda[i]) : 0;
+      }
+      R_Q[g] = diag_post_multiply(eigenvectors_sym(Q), lambda);
     } else {
-      KG[p] = rep_matrix(0, 81, 9);
+      R_Q[g] = rep_matrix(0, 9, 9);
     }
   }
 }
@@ -192,18 +271,28 @@ model {
   sigma ~ normal(0, sigma_prior_sd);      // half-normal
   L_e ~ lkj_corr_cholesky(lkj_eta);
 
-  // Marginal likelihood, one closed-form term per point: the Sigma-only
-  // parts of the regular points summed, then a_hat_p ~ N(M_a, Sigma_a +
-  // Sigma kron G_p); the other points in the whitened form.
+  // Marginal likelihood in closed form: the Sigma-only parts of the
+  // regular points summed, then a_hat_p ~ N(M_a, Sigma_a + Sigma kron G_g)
+  // for the regular points of each design group g (one factorisation per
+  // group); the other points one by one in the whitened form.
   {
     matrix[9, 9] Sigma_a = multiply_lower_tri_self_transpose(L_Sigma_a);
     vector[9] vec_Sigma = to_vector(multiply_lower_tri_self_transpose(L_Sigma));
     target += lp_const - 0.5 * n_reg_minus_3 * log_det_Sigma - 0.5 * sum(Sigma_inv .* E_sum);
+    for (g in 1:K) {
+      if (m[g] > 0) {
+        matrix[9, 9] L_C = cholesky_decompose(Sigma_a + to_matrix(KG[g] * vec_Sigma, 9, 9));
+        if (m[g] == 1) {
+          target += multi_normal_cholesky_lpdf(a_bar[g] | M_a, L_C);
+        } else {
+          target += -m[g] * (4.5 * log(2 * pi()) + sum(log(diagonal(L_C))))
+                    - 0.5 * (dot_self(to_vector(mdivide_left_tri_low(L_C, R_Q[g])))
+                             + m[g] * dot_self(mdivide_left_tri_low(L_C, a_bar[g] - M_a)));
+        }
+      }
+    }
     for (p in 1:P) {
-      if (regular[p]) {
-        target += multi_normal_cholesky_lpdf(a_hat[p] | M_a,
-                    cholesky_decompose(Sigma_a + to_matrix(KG[p] * vec_Sigma, 9, 9)));
-      } else {
+      if (!regular[p]) {
         matrix[9, 9] L_B = whitened_chol(L_Sigma_a, Sigma_inv, S_xx[p]);
         vector[9] w = mdivide_left_tri_low(L_B, whitened_score(L_Sigma_a, Sigma_inv, M_A, S_xx[p], S_yx[p]));
         target += suffstat_loglik(M_A, S_xx[p], S_yx[p], S_yy[p], n[p], Sigma_inv, log_det_Sigma)
@@ -214,25 +303,30 @@ model {
 }
 
 generated quantities {
-  // Covariance and correlation matrices of vec(A) and of the residual.
-  matrix[9, 9] Sigma_a = multiply_lower_tri_self_transpose(diag_pre_multiply(tau_a, L_a));
-  matrix[9, 9] Omega_a = multiply_lower_tri_self_transpose(L_a);
-  matrix[3, 3] Sigma = multiply_lower_tri_self_transpose(diag_pre_multiply(sigma, L_e));
-  matrix[3, 3] Omega = multiply_lower_tri_self_transpose(L_e);
-  // vec(A_p), drawn exactly from p(a_p | y_p, M_a, Sigma_a, Sigma).
-  array[P] vector[9] a;
-  // Marginal log-likelihood of each point, log p(y_p | M_a, Sigma_a, Sigma)
-  // (A_p integrated out: the integrand for leave-one-point-out LOO). NB: the
-  // centred programs store log p(y_p | A_p, Sigma) under the same name.
-  vector[P] log_lik_point;
-  {
+  // vec(A_p), drawn exactly from p(a_p | y_p, M_a, Sigma_a, Sigma), and the
+  // marginal log-likelihood of each point, log p(y_p | M_a, Sigma_a, Sigma)
+  // (A_p integrated out: the integrand for leave-one-point-out LOO; NB: the
+  // centred programs store log p(y_p | A_p, Sigma) under the same name).
+  // Only with generate_A = 1: PyStan spends more time decoding these
+  // 10 P values per draw than NUTS spends sampling, so rockpipe's default
+  // (generate_A = 0) draws the same conditional in numpy after sampling
+  // (rockpipe.bouncing.marginal). Sigma_a, Omega_a, Sigma, Omega are
+  // likewise computed from tau_a, L_a, sigma, L_e outside Stan.
+  array[generate_A ? P : 0] vector[9] a;
+  vector[generate_A ? P : 0] log_lik_point;
+  if (generate_A) {
     matrix[9, 9] L_Sigma_a = diag_pre_multiply(tau_a, L_a);
     matrix[3, 3] L_Sigma = diag_pre_multiply(sigma, L_e);
     matrix[3, 3] Sigma_inv = chol2inv(L_Sigma);
     real log_det_Sigma = 2 * sum(log(diagonal(L_Sigma)));
     matrix[3, 3] M_A = vec_to_A(M_a);
+    // B depends on the point through S_xx only: one factorisation per group.
+    array[K] matrix[9, 9] L_B_group;
+    for (g in 1:K) {
+      L_B_group[g] = whitened_chol(L_Sigma_a, Sigma_inv, S_xx[first[g]]);
+    }
     for (p in 1:P) {
-      matrix[9, 9] L_B = whitened_chol(L_Sigma_a, Sigma_inv, S_xx[p]);
+      matrix[9, 9] L_B = L_B_group[design[p]];
       vector[9] w = mdivide_left_tri_low(L_B, whitened_score(L_Sigma_a, Sigma_inv, M_A, S_xx[p], S_yx[p]));
       vector[9] z;
       vector[9] u;

@@ -11,49 +11,17 @@ classical programs are exercised by the @slow tests.
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pandas as pd
 import pytest
 from scipy import stats
 
+from bouncing_data import build, in_interval, pystan_ok  # noqa: F401  (pystan_ok is a fixture)
 from rockpipe.bouncing import data as D
 from rockpipe.bouncing.fit import choose_parametrization
 from rockpipe.bouncing.simulate import simulate_classical_table, simulate_table
 from rockpipe.errors import InputError
-
-
-# ------------------------------------------------------------------ helpers
-
-@pytest.fixture(scope="module")
-def pystan_ok():
-    """Skip unless PyStan is importable and a C++ compiler is present."""
-    try:
-        import stan  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"pystan not importable: {exc}")
-    import os
-    cxx = os.environ.get("CXX", "g++")
-    if shutil.which(cxx) is None and shutil.which("c++") is None:
-        pytest.skip(f"no C++ compiler ({cxx}) on PATH: PyStan cannot build models")
-    return True
-
-
-def build(name, data, seed=1):
-    from rockpipe.bouncing.backends import BackendError, build_pystan, program_code
-    try:
-        return build_pystan(program_code(name), data, seed)
-    except BackendError as exc:
-        if "compil" in str(exc).lower():
-            pytest.skip(f"PyStan cannot build {name}: {exc}")
-        raise
-
-
-def in_interval(post, name, true, prob=0.9):
-    lo, hi = (1 - prob) / 2, 1 - (1 - prob) / 2
-    q = post[name].quantile([lo, hi], dim=("chain", "draw")).values
-    return (np.asarray(true) >= q[0]) & (np.asarray(true) <= q[1])
 
 
 # -------------------------------------------------------- data (no Stan)
@@ -297,3 +265,32 @@ def test_pystan_draw_order():
     out = _pystan_draws(FakeFit(), "m", [2, 2], chains, draws)
     assert out.shape == (chains, draws, 2, 2)
     assert out[2, 3, 0, 0] == 203 and out[1, 0, 1, 0] == pytest.approx(100.1)
+
+
+def test_figure7_resolves_narrow_and_wide_coefficients(monkeypatch, tmp_path):
+    """Each density curve of Figure 7 has many points across its own peak (no jagged curves)."""
+    from rockpipe.bouncing import plots
+
+    rng = np.random.default_rng(0)
+
+    class FakeLibrary:            # what figure7 reads: .index and .draws(config_id)
+        index = {"narrow": {"grain_shape": "disc", "rb_rm": 1.0}, "wide": {"grain_shape": "clump", "rb_rm": 1.0}}
+
+        def draws(self, cid):
+            sd = 0.002 if cid == "narrow" else 0.5
+            M = rng.normal(0.3, sd / 10, (200, 9))
+            S = np.broadcast_to(np.eye(9) * sd ** 2, (200, 9, 9)).copy()
+            return M, S
+
+    captured = {}
+    monkeypatch.setattr(plots, "_save", lambda fig, plt, out: captured.setdefault("fig", fig))
+    plots.figure7(FakeLibrary(), ["narrow", "wide"], tmp_path / "f7.png")
+    axes = captured["fig"].axes
+    for ax in axes[:9]:
+        for line in ax.get_lines():
+            x, y = line.get_xdata(), line.get_ydata()
+            assert (y > 0.5 * y.max()).sum() >= 40, line.get_label()     # points within the half-maximum
+            # smooth: no big jumps between neighbouring points
+            assert np.abs(np.diff(y)).max() < 0.05 * y.max(), line.get_label()
+            # the curve integrates to ~1 over its own grid
+            assert np.trapezoid(y, x) == pytest.approx(1.0, abs=0.01)

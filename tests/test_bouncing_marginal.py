@@ -21,12 +21,12 @@ Posterior agreement with the centred program is @slow.
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 from scipy import stats
 
+from bouncing_data import FIXED_PRIORS, build, pystan_ok, simulated  # noqa: F401  (pystan_ok is a fixture)
 from rockpipe.bouncing import data as D
 from rockpipe.bouncing.simulate import simulate_table
 from rockpipe.errors import InputError
@@ -133,6 +133,55 @@ def test_closed_form_equals_monte_carlo_integral():
         assert abs(closed - mc) < 5 * mc_se + 1e-3, (closed, mc, mc_se)
 
 
+def test_design_groups_follow_the_incident_conditions():
+    """Same multiset of V_in (any order) -> same group and bitwise-equal S_xx; else its own group."""
+    df, _ = simulate_table(4, np.array([12, 12, 12, 5]), seed=1, design="grid")
+    # shuffle the impacts of point 1: its design is the same set in another order
+    rows = df.index[df["point"] == 1]
+    df.loc[rows] = df.loc[rows].sample(frac=1.0, random_state=0).to_numpy()
+    imp = D.select_impacts(df)
+    design, S_xx = D.design_groups(imp)
+    assert design.tolist() == [1, 1, 1, 2]
+    assert np.array_equal(S_xx[0], S_xx[1]) and np.array_equal(S_xx[0], S_xx[2])
+    np.testing.assert_allclose(S_xx, D.sufficient_statistics(imp)["S_xx"], rtol=1e-12)
+    rnd = D.marginal_data(D.select_impacts(simulate_table(5, 10, seed=2)[0]))
+    assert rnd["K"] == 5 and rnd["design"].tolist() == [1, 2, 3, 4, 5]
+    with pytest.raises(InputError):
+        simulate_table(3, 4, design="latin")
+
+
+def test_numpy_conditional_draws_follow_the_conditional():
+    """rockpipe.bouncing.marginal (the default A_p draws): conditional mean/covariance and
+    marginal log-likelihood equal the closed forms, for grouped and single-point designs."""
+    from rockpipe.bouncing.marginal import conditional_draws, covariances
+    rng = np.random.default_rng(7)
+    df, _ = simulate_table(5, np.array([12, 12, 12, 2, 30]), seed=13, design="grid")
+    d = D.marginal_data(D.select_impacts(df))
+    M_a, Sigma_a, Sigma = random_hyper(rng)
+    tau, sig = np.sqrt(np.diag(Sigma_a)), np.sqrt(np.diag(Sigma))
+    L_a, L_e = np.linalg.cholesky(Sigma_a / np.outer(tau, tau)), np.linalg.cholesky(Sigma / np.outer(sig, sig))
+    n_draws = 6000
+    rep = lambda x: np.broadcast_to(x, (n_draws, *np.shape(x))).copy()  # noqa: E731
+    cov = covariances(rep(tau), rep(L_a), rep(sig), rep(L_e))
+    np.testing.assert_allclose(cov["Sigma_a"][0], Sigma_a, atol=1e-12)
+    np.testing.assert_allclose(cov["Sigma"][0], Sigma, atol=1e-12)
+    a, ll = conditional_draws(rep(M_a), rep(tau), rep(L_a), rep(sig), rep(L_e), d["S_xx"], d["S_yx"], d["S_yy"],
+                              d["n"], d["design"], np.random.default_rng(1))
+    for p in range(d["P"]):
+        mean, cv = conditional(d["S_xx"][p], d["S_yx"][p], M_a, Sigma_a, Sigma)
+        sd = np.sqrt(np.diag(cv))
+        z = (a[:, p].mean(0) - mean) / (sd / np.sqrt(n_draws))
+        assert np.all(np.abs(z) < 4.5), (p, z)
+        np.testing.assert_allclose(np.cov(a[:, p].T), cv, rtol=0.1, atol=0.1 * np.outer(sd, sd).max())
+        np.testing.assert_allclose(ll[:, p], marginal_loglik_closed_form(
+            d["S_xx"][p], d["S_yx"][p], d["S_yy"][p], int(d["n"][p]), M_a, Sigma_a, Sigma), rtol=1e-9)
+    # same seed, same numbers
+    a2, _ = conditional_draws(rep(M_a)[:50], rep(tau)[:50], rep(L_a)[:50], rep(sig)[:50], rep(L_e)[:50],
+                              d["S_xx"], d["S_yx"], d["S_yy"], d["n"], d["design"], np.random.default_rng(1),
+                              chunk=7)
+    np.testing.assert_array_equal(a2, a[:50])
+
+
 def test_marginal_model_name_and_parametrization():
     from rockpipe.bouncing import fit_bouncing_model
     from rockpipe.bouncing.fit import DIAGNOSTIC_VARS, MODELS
@@ -145,31 +194,7 @@ def test_marginal_model_name_and_parametrization():
 
 # ------------------------------------------------------------------ Stan
 
-@pytest.fixture(scope="module")
-def pystan_ok():
-    try:
-        import stan  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"pystan not importable: {exc}")
-    import os
-    cxx = os.environ.get("CXX", "g++")
-    if shutil.which(cxx) is None and shutil.which("c++") is None:
-        pytest.skip(f"no C++ compiler ({cxx}) on PATH: PyStan cannot build models")
-    return True
-
-
-def build(name, data, seed=1):
-    from rockpipe.bouncing.backends import BackendError, build_pystan, program_code
-    try:
-        return build_pystan(program_code(name), data, seed)
-    except BackendError as exc:
-        if "compil" in str(exc).lower():
-            pytest.skip(f"PyStan cannot build {name}: {exc}")
-        raise
-
-
-#: Fixed prior settings (the default sigma_prior_sd depends on the data).
-PRIORS = D.Priors(sigma_prior_sd=0.7)
+PRIORS = FIXED_PRIORS
 P_SMALL = 4
 
 
@@ -190,12 +215,27 @@ def _hyper_from(model, u):
 
 @pytest.fixture(scope="module")
 def models(pystan_ok):
+    # d1, d2: random incident conditions (one design group per point), with
+    # points of 2 and 3 impacts (the whitened per-point form) and more;
+    # d3: the campaign design (same grid at every point): a group of three
+    # regular points, a group of two irregular ones (2 impacts) and one alone.
     df1, _ = simulate_table(P_SMALL, np.array([3, 6, 10, 25]), seed=11)
     df2, _ = simulate_table(P_SMALL, np.array([2, 8, 8, 40]), seed=12)
-    d1 = D.suffstat_data(D.select_impacts(df1), PRIORS)
-    d2 = D.suffstat_data(D.select_impacts(df2), PRIORS)
-    return {"d1": d1, "d2": d2, "m1": build("hierarchical_marginal", d1),
-            "m2": build("hierarchical_marginal", d2), "c1": build("hierarchical_suffstat", d1)}
+    df3, _ = simulate_table(6, np.array([12, 12, 12, 2, 2, 30]), seed=13, design="grid")
+    d1, d2, d3 = (D.marginal_data(D.select_impacts(df), PRIORS, generate_A=True) for df in (df1, df2, df3))
+    assert d1["K"] == P_SMALL and d3["K"] == 3
+    return {"d1": d1, "d2": d2, "d3": d3, "m1": build("hierarchical_marginal", d1),
+            "m2": build("hierarchical_marginal", d2), "m3": build("hierarchical_marginal", d3),
+            "c1": build("hierarchical_suffstat", D.suffstat_data(D.select_impacts(df1), PRIORS))}
+
+
+def test_marginal_rejects_an_inconsistent_design(models):
+    """Points put in one group with different S_xx: transformed data refuses the data."""
+    from rockpipe.bouncing.backends import BackendError, build_pystan, program_code
+    d = dict(models["d1"], K=1, design=np.ones(P_SMALL, dtype=int))
+    with pytest.raises((BackendError, RuntimeError, ValueError), match="design"):
+        m = build_pystan(program_code("hierarchical_marginal"), d)
+        m.log_prob(np.zeros(60).tolist())
 
 
 def _numpy_total(d, M_a, Sigma_a, Sigma):
@@ -205,17 +245,19 @@ def _numpy_total(d, M_a, Sigma_a, Sigma):
 
 def test_stan_marginal_log_density_matches_numpy(models):
     """lp(theta; data1) - lp(theta; data2) = numpy closed form difference (priors cancel)."""
-    m1, m2 = models["m1"], models["m2"]
     rng = np.random.default_rng(3)
-    for _ in range(6):
-        u = rng.normal(0, 0.6, 60)
-        u[9:18] = rng.normal(-2.0, 0.5, 9)          # log tau_a around 0.14
-        M_a, Sigma_a, Sigma = _hyper_from(m1, u)
-        expected = _numpy_total(models["d1"], M_a, Sigma_a, Sigma) - _numpy_total(models["d2"], M_a, Sigma_a, Sigma)
-        got = m1.log_prob(u.tolist()) - m2.log_prob(u.tolist())
-        assert got == pytest.approx(expected, rel=1e-8, abs=1e-7)
-        g1, g2 = np.asarray(m1.grad_log_prob(u.tolist())), np.asarray(m2.grad_log_prob(u.tolist()))
-        assert np.all(np.isfinite(g1)) and np.all(np.isfinite(g2))
+    for a, b in (("1", "2"), ("3", "2")):          # random designs; grouped (grid) design
+        ma, mb = models["m" + a], models["m" + b]
+        for _ in range(6):
+            u = rng.normal(0, 0.6, 60)
+            u[9:18] = rng.normal(-2.0, 0.5, 9)          # log tau_a around 0.14
+            M_a, Sigma_a, Sigma = _hyper_from(ma, u)
+            expected = (_numpy_total(models["d" + a], M_a, Sigma_a, Sigma)
+                        - _numpy_total(models["d" + b], M_a, Sigma_a, Sigma))
+            got = ma.log_prob(u.tolist()) - mb.log_prob(u.tolist())
+            assert got == pytest.approx(expected, rel=1e-8, abs=1e-7), (a, b)
+            ga, gb = np.asarray(ma.grad_log_prob(u.tolist())), np.asarray(mb.grad_log_prob(u.tolist()))
+            assert np.all(np.isfinite(ga)) and np.all(np.isfinite(gb))
 
 
 def test_bayes_rule_links_marginal_and_centred_programs(models):
@@ -238,10 +280,11 @@ def test_bayes_rule_links_marginal_and_centred_programs(models):
         assert lhs == pytest.approx(rhs, rel=1e-7, abs=1e-6)
 
 
-def test_generated_a_follow_the_conditional(models):
+@pytest.mark.parametrize("which", ["1", "3"])
+def test_generated_a_follow_the_conditional(models, which):
     """fixed_param at one theta: the drawn a_p have the conditional mean and covariance;
-    log_lik_point is the marginal log-likelihood."""
-    m1, d = models["m1"], models["d1"]
+    log_lik_point is the marginal log-likelihood (random and grouped designs)."""
+    m1, d = models["m" + which], models["d" + which]
     u = np.zeros(60)
     u[9:18] = -2.0
     M_a, Sigma_a, Sigma = _hyper_from(m1, u)
@@ -252,7 +295,7 @@ def test_generated_a_follow_the_conditional(models):
     fit = m1.fixed_param(num_chains=1, num_samples=4000, init=[init])
     a = np.asarray(fit["a"])                       # (P, 9, draws)
     ll = np.asarray(fit["log_lik_point"])          # (P, draws)
-    for p in range(P_SMALL):
+    for p in range(d["P"]):
         mean, cov = conditional(d["S_xx"][p], d["S_yx"][p], M_a, Sigma_a, Sigma)
         sd = np.sqrt(np.diag(cov))
         z = (a[p].mean(axis=-1) - mean) / (sd / np.sqrt(a.shape[-1]))
@@ -281,3 +324,30 @@ def test_marginal_and_centred_posteriors_agree(pystan_ok):
         assert (diff < 4.5 * se + 1e-4).all(), (name, diff.max(), se.max())
     report = json.loads(m.attrs["diagnostics"])
     assert report["divergences"] == 0
+
+
+def test_marginal_fit_recovers_parameters_and_draws_A_reproducibly(pystan_ok):
+    """Fast end-to-end fit of the marginal model (campaign design, 30 points x 40 impacts):
+    true M_a, tau_a, sigma inside their 90% intervals at the expected rate; A_p near the truth;
+    the numpy A_p draws are reproducible from the recorded seed."""
+    from bouncing_data import in_interval
+    from rockpipe.bouncing import fit_bouncing_model
+    sim = simulated(30, 40, seed=102, design="grid")
+    kw = dict(model="marginal", chains=2, warmup=300, draws=400, seed=7, backend="pystan", on_failure="warn")
+    idata = fit_bouncing_model(sim["table"], **kw)
+    post, true = idata.posterior, sim["true"]
+    inside = np.concatenate([in_interval(post, n, true[n]) for n in ("M_a", "tau_a", "sigma")])
+    assert inside.mean() >= 0.8, inside
+    err = np.abs(post["A"].mean(("chain", "draw")).values - true["A"])
+    assert np.median(err) < 0.05
+    assert post["A"].dims == ("chain", "draw", "point", "row", "col")
+    assert idata.log_likelihood["V_re"].dims == ("chain", "draw", "point")
+    assert idata.attrs["A_draws"] == "numpy" and json.loads(idata.attrs["A_draw_seed"])[0] == 7
+    np.testing.assert_allclose(post["Sigma_a"].values, post["Sigma_a"].values.swapaxes(-1, -2))
+    report = json.loads(idata.attrs["diagnostics"])
+    assert report["divergences"] == 0
+    # Same seed -> same numbers (httpstan returns the cached NUTS draws; A is redrawn in numpy).
+    again = fit_bouncing_model(sim["table"], **kw)
+    np.testing.assert_array_equal(again.posterior["A"].values, post["A"].values)
+    with pytest.raises(InputError):
+        fit_bouncing_model(sim["table"], model="marginal", marginal_A="R")

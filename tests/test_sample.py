@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from rockpipe.dem.sample import Sample, generate_sample, grain_table
+from rockpipe.dem.sample import (BEDROCK_TYPE, Sample, generate_sample, grain_table, mean_surface_level,
+                                 with_bedrock)
 from rockpipe.dem.settings import SampleSettings
 from rockpipe.errors import InputError, SampleError
 
@@ -112,3 +113,50 @@ print "ROCKPIPE_END_OF_RUN"
     for body, *principal in entries:
         # principal moments come unordered: the z axis is one of them in 2D
         assert min(abs(float(p) / expected[int(body)] - 1) for p in principal) < 1e-9
+
+
+# -- bedrock under a shallow layer ---------------------------------------------------
+def test_with_bedrock_freezes_the_grains_below_the_layer(disc_sample, tmp_path):
+    derived = with_bedrock(disc_sample, 3.0, tmp_path / "rock")
+    parent, bed = disc_sample.bed(), derived.bed()
+    np.testing.assert_array_equal(bed[["id", "mol", "x", "y", "radius", "mass"]].to_numpy(),
+                                  parent[["id", "mol", "x", "y", "radius", "mass"]].to_numpy())
+    level = mean_surface_level(parent, disc_sample.settings.width)
+    grains = grain_table(bed).join(bed.groupby("mol")["type"].first())
+    deep = grains["y"] < level - 3.0 * disc_sample.settings.mean_radius
+    assert deep.any() and (~deep).any()
+    assert (grains.loc[deep, "type"] == BEDROCK_TYPE).all() and (grains.loc[~deep, "type"] == 1).all()
+    frozen = bed["type"] == BEDROCK_TYPE
+    assert (bed.loc[frozen, ["vx", "vy", "omegaz"]].to_numpy() == 0).all()
+    # the mobile grains keep their (tiny) settled velocities: the data file round-trips
+    np.testing.assert_array_equal(bed.loc[~frozen, "vx"], parent.loc[~frozen, "vx"])
+    loaded = Sample.load(derived.folder)
+    assert loaded.settings.bedrock_depth_ratio == 3.0
+    assert loaded.metadata["n_frozen_grains"] == int(deep.sum())
+
+
+def test_bedrock_depth_outside_the_bed_is_an_input_error(disc_sample, tmp_path):
+    with pytest.raises(InputError, match="bedrock_depth_ratio"):
+        with_bedrock(disc_sample, 20.0, tmp_path)
+
+
+def test_generated_bedrock_sample_equals_the_derived_one(engine, tmp_path):
+    """The option of generate_sample freezes after settling: same bed as with_bedrock."""
+    plain = generate_sample(SampleSettings(width_ratio=12.0, depth_ratio=5.0, seed=2), tmp_path / "plain",
+                            engine=engine, n_points=5)
+    rock = generate_sample(SampleSettings(width_ratio=12.0, depth_ratio=5.0, seed=2, bedrock_depth_ratio=2.0),
+                           tmp_path / "rock", engine=engine, n_points=5)
+    derived = with_bedrock(plain, 2.0, tmp_path / "derived")
+    assert (rock.folder / "bed.data").read_text() == (derived.folder / "bed.data").read_text()
+    assert rock.metadata["n_frozen_grains"] == derived.metadata["n_frozen_grains"] > 0
+
+
+@pytest.mark.slow
+def test_rolling_resistance_at_deposition_gives_a_looser_bed(engine, tmp_path):
+    """Frictional discs saturate near 0.20; rolling resistance loosens further."""
+    dense = generate_sample(SampleSettings(width_ratio=40.0, seed=1), tmp_path / "dense", engine=engine,
+                            n_points=5)
+    loose = generate_sample(SampleSettings(width_ratio=40.0, seed=1, generation_friction_deg=30.0,
+                                           generation_rolling_friction=1.0), tmp_path / "loose",
+                            engine=engine, n_points=5)
+    assert loose.porosity > dense.porosity + 0.05

@@ -49,6 +49,9 @@ def test_bad_impact_input_names_parameter_and_range(kwargs, parameter, allowed):
     ({"aspect_ratio_range": (2.0, 1.5)}, "aspect_ratio_range[1]"),
     ({"contact": ContactLaw(restitution=1.5)}, "restitution"),
     ({"contact": ContactLaw(poisson_ratio=0.7)}, "poisson_ratio"),
+    ({"generation_rolling_friction": -0.1}, "generation_rolling_friction"),
+    ({"bedrock_depth_ratio": 0.2}, "bedrock_depth_ratio"),
+    ({"bedrock_depth_ratio": 13.0}, "bedrock_depth_ratio"),  # deeper than the bed (H = 12.5 R_m)
 ])
 def test_bad_sample_input_names_parameter(kwargs, parameter):
     with pytest.raises(InputError, match=parameter.replace("[", r"\[").replace("]", r"\]")):
@@ -63,3 +66,18 @@ def test_incident_velocity_follows_eqs_6_7():
 def test_settings_round_trip_through_dict():
     s = SampleSettings(grain_shape="clump", seed=4, contact=ContactLaw(restitution=0.5))
     assert SampleSettings.from_dict(s.to_dict()) == s
+    b = SampleSettings(bedrock_depth_ratio=3.0, generation_rolling_friction=0.2)
+    assert SampleSettings.from_dict(b.to_dict()) == b
+
+
+def test_bedrock_range_names_the_bed_depth():
+    with pytest.raises(InputError, match=r"bedrock_depth_ratio.*\[0.5, 6.0\]"):
+        SampleSettings(depth_ratio=6.0, bedrock_depth_ratio=7.0).validate()
+    SampleSettings(depth_ratio=6.0, bedrock_depth_ratio=6.0).validate()  # the whole bed: allowed
+
+
+def test_older_sample_settings_without_the_new_keys_still_load():
+    data = SampleSettings().to_dict()
+    del data["bedrock_depth_ratio"], data["generation_rolling_friction"]
+    s = SampleSettings.from_dict(data)
+    assert s.bedrock_depth_ratio is None and s.generation_rolling_friction == 0.0

@@ -241,7 +241,7 @@ def test_frequencies_sum_as_they_should():
     assert np.all(r.pass_frequency <= 1.0) and np.isclose(r.pass_frequency.sum(), r.pass_count.sum() / n)
     per_b = r.cell_records.groupby("boulder").size()
     assert per_b.index.nunique() == n and per_b.min() >= 1
-    # deviation classes of the impacts (rolling hops have delta = 0) follow 0.74 / 0.24 / 0.02
+    # deviation classes of the bounces (rolling onsets have delta = 0) follow 0.74 / 0.24 / 0.02
     d = r.impacts.delta[~r.impacts.rolled].to_numpy()
     f = np.array([np.mean(d < 22.5), np.mean((d >= 22.5) & (d < 45)), np.mean(d >= 45)])
     assert np.isclose(f.sum(), 1.0) and abs(f[0] - 0.74) < 0.03 and abs(f[1] - 0.24) < 0.03

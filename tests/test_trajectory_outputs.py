@@ -266,7 +266,7 @@ def test_stop_points_geojson_and_csv(run):
     assert doc["crs"]["properties"]["name"] == "EPSG:2056"
     import pandas as pd
     st = pd.read_csv(out / "stops.csv")
-    assert len(st) == 200 and set(st.reason) <= {"stopped", "left_terrain", "step_limit", "invalid_start"}
+    assert len(st) == 200 and set(st.reason) <= {"stopped", "left_terrain", "step_limit", "hole"}
 
 
 def test_vtk_trajectories_readable(run):

@@ -25,6 +25,7 @@ installation is found, else PyStan.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import re
@@ -126,11 +127,37 @@ def run_nuts(name: str, data: dict, *, chains: int = 4, warmup: int = 500, draws
 
 # --------------------------------------------------------------------- PyStan
 
+#: Longest wait for PyStan to compile a model [s]. PyStan's HTTP client
+#: (aiohttp) gives up after its default 5 minutes; a compilation on the
+#: shared 2-core machine took 9 min under load, and the abandoned build then
+#: left httpstan's cache without its ``stderr.log`` (every later build of
+#: that program failed until it was repaired).
+BUILD_TIMEOUT_S = 3600.0
+
+
+@contextlib.contextmanager
+def _http_timeout(seconds: float):
+    """Raise aiohttp's default client timeout (read when PyStan opens its session)."""
+    import aiohttp
+    import aiohttp.client as client
+    old = client.DEFAULT_TIMEOUT
+    client.DEFAULT_TIMEOUT = aiohttp.ClientTimeout(total=seconds, sock_connect=30)
+    try:
+        yield
+    finally:
+        client.DEFAULT_TIMEOUT = old
+
+
 def build_pystan(code: str, data: dict, seed: int = 1):
     """``stan.build`` (httpstan reuses a cached compiled model)."""
+    import asyncio
+
     import stan
     try:
-        return stan.build(code, data=_plain_data(data), random_seed=int(seed))
+        with _http_timeout(BUILD_TIMEOUT_S):
+            return stan.build(code, data=_plain_data(data), random_seed=int(seed))
+    except asyncio.TimeoutError as exc:
+        raise BackendError(f"PyStan did not finish compiling the model within {BUILD_TIMEOUT_S:.0f} s") from exc
     except (ValueError, RuntimeError) as exc:
         raise BackendError(f"PyStan could not build the model: {exc}") from exc
 

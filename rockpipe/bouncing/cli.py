@@ -41,7 +41,7 @@ def add_parser(subparsers) -> tuple[argparse.ArgumentParser, argparse.ArgumentPa
     fit.add_argument("--out", required=True, help="posterior netCDF file, or the library folder with --library")
     fit.add_argument("--config-id", default=None, help="configuration to fit when the database has several")
     fit.add_argument("--model", default="hierarchical", choices=["hierarchical", "hierarchical_impacts",
-                                                                 "classical"])
+                                                                 "classical", "marginal"])
     fit.add_argument("--parametrization", default="auto", choices=["auto", "centred", "non_centred"])
     fit.add_argument("--backend", default="auto", choices=["auto", "pystan", "cmdstanpy"])
     fit.add_argument("--chains", type=int, default=4)

@@ -192,6 +192,54 @@ def suffstat_data(imp: Impacts, priors: Priors | None = None) -> dict:
             "S_yy": ss["S_yy"], **(priors or Priors()).to_data(imp)}
 
 
+def design_groups(imp: Impacts) -> tuple[np.ndarray, np.ndarray]:
+    """Group the points by their set of incident velocities (their *design*).
+
+    Two points whose impacts have the same multiset of V_in rows (bitwise)
+    have the same S_xx, hence, in the marginal model, the same covariance
+    Sigma_a + Sigma kron S_xx^-1 of their least-squares operators: the
+    program factorises it once per group. A campaign gives every point the
+    same grid of incident conditions (paper Table 2), so its points form one
+    group; a table with random incident conditions has one group per point.
+
+    Returns
+    -------
+    design : ndarray (P,)
+        1-based group of each point.
+    S_xx : ndarray (P, 3, 3)
+        sum_k x x' of each point, computed from the group's rows in one
+        canonical (sorted) order, so that the members of a group have
+        bitwise-identical matrices.
+    """
+    keys: dict[bytes, int] = {}
+    design = np.empty(imp.n_points, dtype=int)
+    S_xx = np.empty((imp.n_points, 3, 3))
+    canonical: list[np.ndarray] = []
+    for p in range(imp.n_points):
+        x = imp.x[imp.point_index == p]
+        x = np.ascontiguousarray(x[np.lexsort(x.T[::-1])], dtype="<f8")   # rows sorted: order-free key
+        key = x.tobytes()
+        if key not in keys:
+            keys[key] = len(keys)
+            canonical.append(x.T @ x)
+        design[p] = keys[key] + 1
+        S_xx[p] = canonical[keys[key]]
+    return design, S_xx
+
+
+def marginal_data(imp: Impacts, priors: Priors | None = None, *, generate_A: bool = False) -> dict:
+    """Data of ``hierarchical_marginal.stan``: :func:`suffstat_data` plus the design groups.
+
+    ``generate_A``: draw A_p and the per-point log-likelihood in the Stan
+    program's generated quantities (slow to decode with PyStan) instead of
+    in numpy after sampling (:mod:`rockpipe.bouncing.marginal`).
+    """
+    out = suffstat_data(imp, priors)
+    design, S_xx = design_groups(imp)
+    out.update({"K": int(design.max()), "design": design, "S_xx": S_xx, "generate_A": int(bool(generate_A))})
+    return out
+
+
 def impacts_data(imp: Impacts, priors: Priors | None = None) -> dict:
     """Data of ``hierarchical_impacts.stan``."""
     return {"P": imp.n_points, "N": len(imp.x), "point": imp.point_index + 1, "x": imp.x, "y": imp.y,

@@ -35,6 +35,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import time
 import warnings
 from pathlib import Path
 
@@ -43,6 +44,7 @@ import pandas as pd
 
 from ..errors import InputError, RockpipeError
 from . import data as _data
+from . import marginal as _marginal
 from .backends import SamplerResult, program_code, run_nuts
 from .simulate import COEFFICIENTS
 
@@ -89,7 +91,7 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
                        adapt_delta: float = 0.9, max_rhat: float = 1.01, min_ess: float = 400,
                        max_divergences: int = 0, max_treedepth_fraction: float = 0.01,
                        min_bfmi: float = 0.3, on_failure: str = "raise",
-                       output: str | Path | None = None):
+                       output: str | Path | None = None, marginal_A: str = "numpy"):
     """Fit a bouncing model to the ``status == "ok"`` impacts of ``table``.
 
     Parameters
@@ -122,6 +124,12 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         in ``idata.attrs["diagnostics"]`` in every case.
     output : path, optional
         Write the InferenceData there (netCDF, h5netcdf engine).
+    marginal_A : {"numpy", "stan"}
+        Marginal model only: where the exact conditional draws of A_p (and
+        the per-point marginal log-likelihood) are made -- in numpy after
+        sampling (:mod:`rockpipe.bouncing.marginal`, seed ``[seed, 10]``,
+        default: PyStan decodes the 10 P values per draw of the Stan version
+        more slowly than it samples) or in the program's generated quantities.
 
     Returns
     -------
@@ -148,14 +156,21 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
     elif model == "marginal":
         if parametrization != "auto":
             raise InputError("parametrization", parametrization, "'auto' for the marginal model (A_p integrated out)")
+        if marginal_A not in ("numpy", "stan"):
+            raise InputError("marginal_A", marginal_A, "'numpy' or 'stan'")
         param, reason, program = "marginal", "A_p integrated out analytically", "hierarchical_marginal"
-        stan_data = _data.suffstat_data(imp, priors)
+        stan_data = _data.marginal_data(imp, priors, generate_A=marginal_A == "stan")
     else:
         param, reason, program = "centred", "classical program is centred only", "classical"
         stan_data = _data.classical_data(imp)
 
     result = run_nuts(program, stan_data, chains=chains, warmup=warmup, draws=draws, seed=seed,
                       max_treedepth=max_treedepth, adapt_delta=adapt_delta, backend=backend)
+    a_draw_s = None
+    if model == "marginal" and not stan_data["generate_A"]:
+        t0 = time.perf_counter()
+        _draw_marginal_A(result, stan_data, seed)
+        a_draw_s = time.perf_counter() - t0
     idata = to_inference_data(result, imp, model)
     code = program_code(program)
     prior_data = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in stan_data.items()
@@ -175,6 +190,11 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         "sampling_seconds": float(result.timings.get("sample_s", np.nan)),
         "created_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     })
+    if model == "marginal":
+        idata.attrs["A_draws"] = "numpy" if a_draw_s is not None else "stan"
+        if a_draw_s is not None:
+            idata.attrs["A_draw_seconds"] = float(a_draw_s)
+            idata.attrs["A_draw_seed"] = json.dumps([int(seed), _marginal.RNG_STREAM])
     report = check_diagnostics(idata, DIAGNOSTIC_VARS[model], max_rhat=max_rhat, min_ess=min_ess,
                                max_divergences=max_divergences, max_treedepth=max_treedepth,
                                max_treedepth_fraction=max_treedepth_fraction, min_bfmi=min_bfmi)
@@ -206,6 +226,20 @@ def load(path: str | Path):
 
 # ------------------------------------------------------------------ packing
 
+def _draw_marginal_A(result: SamplerResult, stan_data: dict, seed: int) -> None:
+    """Add the exact conditional draws ``a`` and ``log_lik_point`` to ``result.draws`` (numpy)."""
+    d = result.draws
+    chains, draws = d["M_a"].shape[:2]
+    flat = {k: d[k].reshape(chains * draws, *d[k].shape[2:]) for k in ("M_a", "tau_a", "L_a", "sigma", "L_e")}
+    rng = np.random.default_rng([int(seed), _marginal.RNG_STREAM])
+    a, ll = _marginal.conditional_draws(flat["M_a"], flat["tau_a"], flat["L_a"], flat["sigma"], flat["L_e"],
+                                        np.asarray(stan_data["S_xx"]), np.asarray(stan_data["S_yx"]),
+                                        np.asarray(stan_data["S_yy"]), np.asarray(stan_data["n"]),
+                                        np.asarray(stan_data["design"]), rng)
+    d["a"] = a.reshape(chains, draws, *a.shape[1:])
+    d["log_lik_point"] = ll.reshape(chains, draws, -1)
+
+
 def to_inference_data(result: SamplerResult, imp: _data.Impacts, model: str):
     """Draws -> InferenceData with named dims and the observed data."""
     import arviz as az
@@ -216,6 +250,8 @@ def to_inference_data(result: SamplerResult, imp: _data.Impacts, model: str):
               "component": list(COMPONENTS), "component2": list(COMPONENTS),
               "impact": np.arange(len(imp.x))}
     posterior, dims, log_lik = {}, {}, {}
+    if model in ("hierarchical", "hierarchical_impacts", "marginal") and "Sigma_a" not in d:
+        d = {**d, **_marginal.covariances(d["tau_a"], d["L_a"], d["sigma"], d["L_e"])}
     if model in ("hierarchical", "hierarchical_impacts", "marginal"):
         posterior["M_a"] = d["M_a"]
         posterior["M_A"] = d["M_a"].reshape(*d["M_a"].shape[:2], 3, 3)      # row-major

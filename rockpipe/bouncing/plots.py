@@ -4,7 +4,9 @@
   two (or more) configurations, e.g. discs vs clumps: the posterior
   predictive density of a_i for a new impact point, i.e. the mixture over
   posterior draws of N(m_i, s_i) with m_i = M_a[i], s_i = sqrt(Sigma_a[i, i]),
-  drawn as curves, one panel per coefficient.
+  drawn as curves, one panel per coefficient; each curve is evaluated on a
+  grid spanning its own range (:func:`density_grid`), so narrow and wide
+  coefficients are equally smooth.
 * :func:`figure8` / :func:`figure9` -- m_i and s_i against R_b/R_m across
   the library (posterior median and central interval), one panel per
   coefficient, one line per (grain shape, porosity).
@@ -42,6 +44,21 @@ def predictive_density(M: np.ndarray, S: np.ndarray, grid: np.ndarray, i: int) -
     return (np.exp(-0.5 * ((grid[None] - m) / s) ** 2) / (s * np.sqrt(2 * np.pi))).mean(0)
 
 
+def density_grid(M: np.ndarray, S: np.ndarray, i: int, n: int = 400, width: float = 5.0) -> np.ndarray:
+    """Grid for the density of a_i adapted to this mixture's own range.
+
+    Spans [min_s(M_i - width s_i), max_s(M_i + width s_i)] over the draws s,
+    so a narrow coefficient gets all ``n`` points across its own peak (one
+    grid shared by configurations of very different widths leaves the
+    narrow curve with a handful of points: jagged).
+    """
+    s = np.sqrt(np.maximum(S[:, i, i], 0.0))
+    lo, hi = float((M[:, i] - width * s).min()), float((M[:, i] + width * s).max())
+    if not hi > lo:                                  # degenerate (s = 0 and one value)
+        lo, hi = lo - 1e-6, hi + 1e-6
+    return np.linspace(lo, hi, n)
+
+
 def figure7(library, config_ids, out: str | Path, *, labels=None, max_draws: int = 400) -> Path:
     """Figure 7: predictive distribution of each a_i for the given configurations."""
     plt = _plt()
@@ -55,10 +72,8 @@ def figure7(library, config_ids, out: str | Path, *, labels=None, max_draws: int
         draws.append((M[::step], S[::step]))
     fig, axes = _grid(plt, "Distribution of the coefficients of A (posterior predictive, new impact point)")
     for i, (ax, name) in enumerate(zip(axes, COEFFICIENTS)):
-        lo = min((M[:, i] - 4 * np.sqrt(S[:, i, i])).min() for M, S in draws)
-        hi = max((M[:, i] + 4 * np.sqrt(S[:, i, i])).max() for M, S in draws)
-        grid = np.linspace(lo, hi, 300)
         for (M, S), lab in zip(draws, labels):
+            grid = density_grid(M, S, i)                  # each curve on its own range
             ax.plot(grid, predictive_density(M, S, grid, i), label=lab)
         ax.set_xlabel(LABELS[name])
         ax.set_ylabel("density")

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from ..errors import InputError
+
 #: Names of the 9 entries of vec(A), row-major.
 COEFFICIENTS = ("a_xx", "a_xy", "a_xw", "a_yx", "a_yy", "a_yw", "a_wx", "a_wy", "a_ww")
 
@@ -63,14 +65,35 @@ def incident_velocities(n: int, rng: np.random.Generator, radius: float = 1.0) -
     return np.column_stack([V * np.sin(alpha), -V * np.cos(alpha), radius * omega])
 
 
+def grid_velocities(n: int, radius: float = 1.0) -> np.ndarray:
+    """The first ``n`` incident velocities of the Table 2 grid, repeated if ``n`` > 150.
+
+    The grid is the campaign's (every speed x angle x spin, spin fastest);
+    :func:`simulate_table` with ``design="grid"`` gives it to every point, as
+    an impact campaign does.
+    """
+    V, alpha, omega = (np.array(v, dtype=float).ravel() for v in np.meshgrid(
+        TABLE2_V, np.deg2rad(TABLE2_ALPHA), TABLE2_OMEGA, indexing="ij"))
+    full = np.column_stack([V * np.sin(alpha), -V * np.cos(alpha), radius * omega])
+    return np.tile(full, (-(-n // len(full)), 1))[:n]
+
+
 def simulate_table(n_points: int = 30, n_impacts: int | np.ndarray = 40, *,
                    truth: TrueParameters | None = None, seed: int = 0,
-                   config_id: str = "sim", sample_id: str = "sim") -> tuple[pd.DataFrame, dict]:
+                   config_id: str = "sim", sample_id: str = "sim",
+                   design: str = "random") -> tuple[pd.DataFrame, dict]:
     """Simulate an impact table from the hierarchical model.
+
+    ``design="random"``: each impact's incident condition is drawn from the
+    Table 2 values; ``"grid"``: every point gets the same conditions, the
+    Table 2 grid in order (:func:`grid_velocities`; 150 impacts = the full
+    grid once), as in an impact campaign.
 
     Returns the table (status "ok" everywhere) and the true values: ``M_a``,
     ``tau_a``, ``Sigma_a``, ``sigma``, ``Sigma`` and ``A`` (points x 3 x 3).
     """
+    if design not in ("random", "grid"):
+        raise InputError("design", design, "'random' or 'grid'")
     truth = truth or default_true_parameters()
     rng = np.random.default_rng(seed)
     counts = np.broadcast_to(np.asarray(n_impacts, dtype=int), (n_points,))
@@ -78,7 +101,7 @@ def simulate_table(n_points: int = 30, n_impacts: int | np.ndarray = 40, *,
     A = a.reshape(n_points, 3, 3)                      # row-major
     rows = []
     for p in range(n_points):
-        x = incident_velocities(int(counts[p]), rng)
+        x = incident_velocities(int(counts[p]), rng) if design == "random" else grid_velocities(int(counts[p]))
         e = rng.multivariate_normal(np.zeros(3), truth.Sigma, size=len(x))
         y = x @ A[p].T + e
         for xi, yi in zip(x, y):

@@ -26,19 +26,28 @@ def density_for_mass(mass, radius):
 
 
 def write_bed(path: str | Path, atoms: pd.DataFrame, box: tuple[float, float, float, float],
-              n_types: int = 2, title: str = "rockpipe bed") -> Path:
+              n_types: int = 2, title: str = "rockpipe bed", *, velocities: bool = False) -> Path:
     """Write ``atoms`` (columns id, mol, x, y, radius, mass) as a data file.
 
     ``box`` is (xlo, xhi, ylo, yhi) [m]; z spans [-0.5, 0.5] (unit thickness).
+    An optional ``type`` column gives the atom types (1 otherwise: soil;
+    type 3 marks frozen bedrock grains). With ``velocities`` the columns vx,
+    vy [m/s] and omegaz [rad/s] are written as a Velocities section, so that
+    a bed read with :func:`read_bed` is written back unchanged.
     """
     path = Path(path)
     xlo, xhi, ylo, yhi = box
     dens = density_for_mass(atoms["mass"], atoms["radius"])
+    types = atoms["type"] if "type" in atoms.columns else pd.Series(1, index=atoms.index)
     lines = [title, "", f"{len(atoms)} atoms", f"{n_types} atom types", "",
              f"{float(xlo)!r} {float(xhi)!r} xlo xhi", f"{float(ylo)!r} {float(yhi)!r} ylo yhi", "-0.5 0.5 zlo zhi", "",
              "Atoms # sphere", ""]
-    for i, d, rho, x, y in zip(atoms["id"], 2.0 * atoms["radius"], dens, atoms["x"], atoms["y"]):
-        lines.append(f"{int(i)} 1 {float(d)!r} {float(rho)!r} {float(x)!r} {float(y)!r} 0.0")
+    for i, t, d, rho, x, y in zip(atoms["id"], types, 2.0 * atoms["radius"], dens, atoms["x"], atoms["y"]):
+        lines.append(f"{int(i)} {int(t)} {float(d)!r} {float(rho)!r} {float(x)!r} {float(y)!r} 0.0")
+    if velocities:
+        lines += ["", "Velocities", ""]
+        lines += [f"{int(i)} {float(vx)!r} {float(vy)!r} 0.0 0.0 0.0 {float(w)!r}"
+                  for i, vx, vy, w in zip(atoms["id"], atoms["vx"], atoms["vy"], atoms["omegaz"])]
     lines += ["", "Molecules", ""]
     lines += [f"{int(i)} {int(m)}" for i, m in zip(atoms["id"], atoms["mol"])]
     path.write_text("\n".join(lines) + "\n")

@@ -25,7 +25,7 @@ from ..rundir import RunFolder
 from ..templates import deck_hash, render
 from . import geometry
 from .datafile import read_bed, write_bed, write_rigid_bodies
-from .settings import SampleSettings
+from .settings import RollingResistance, SampleSettings
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +42,8 @@ WALL_MARGIN = 0.2
 GENERATION_DAMPING = 0.5
 #: Settled depth aimed at before the cut, as a multiple of H.
 OVERFILL = 1.2
+#: Atom types: mobile soil grains, the boulder, frozen bedrock grains.
+SOIL_TYPE, BOULDER_TYPE, BEDROCK_TYPE = 1, 2, 3
 
 
 def draw_grains(settings: SampleSettings, n: int, rng: np.random.Generator) -> list[tuple[float, np.ndarray]]:
@@ -187,7 +189,7 @@ class Sample:
         """
         path = self.folder / RIGID_FILE
         if not path.is_file():
-            write_rigid_bodies(path, self._read_bed()[0], self.settings.contact.density)
+            write_rigid_bodies(path, mobile_grains(self._read_bed()[0]), self.settings.contact.density)
         return path
 
     def box(self) -> tuple[float, float, float, float]:
@@ -280,13 +282,18 @@ def generate_sample(settings: SampleSettings, folder: str | Path, *, engine: str
     kept = cut_to_depth(deposited, settings.depth)
     settle = _settle(engine, RunFolder.create(folder.file("settle")), kept, box, settings, dt, threshold,
                      folder.file(BED_FILE))
-    bed, _ = read_bed(folder.file(BED_FILE))
+    bed, bed_box = read_bed(folder.file(BED_FILE))
+    if settings.bedrock_depth_ratio is not None:
+        bed = freeze_bedrock(bed, settings.bedrock_depth_ratio * settings.mean_radius, settings.width)
+        write_bed(folder.file(BED_FILE), bed, bed_box, n_types=3, velocities=True)
     if settings.grain_shape == "clump":
-        write_rigid_bodies(folder.file(RIGID_FILE), bed, settings.contact.density)
+        write_rigid_bodies(folder.file(RIGID_FILE), mobile_grains(bed), settings.contact.density)
     measured = measure(bed, settings)
     if measured["depth"] < 0.8 * settings.depth:
         raise SampleError(f"the settled sample is {measured['depth']:.3f} m deep, short of H = "
                           f"{settings.depth:.3f} m: increase OVERFILL or check the deposition")
+    if settings.bedrock_depth_ratio is not None:
+        measured["n_frozen_grains"] = int(bed.loc[bed["type"] == BEDROCK_TYPE, "mol"].nunique())
     metadata = {
         **engine.describe(), "log_version": settle["report"].version, "rockpipe_version": __version__,
         "deck_sha256": deck_hash(settle["deck"]), "deposit_deck_sha256": deck_hash(deposit["deck"]),
@@ -295,16 +302,87 @@ def generate_sample(settings: SampleSettings, folder: str | Path, *, engine: str
         "final_kinetic_energy": settle["final_ke"], "ke_threshold": threshold,
         "porosity_window": measured.pop("porosity_window"),
     }
+    if "n_frozen_grains" in measured:
+        metadata["n_frozen_grains"] = measured.pop("n_frozen_grains")
     sample = Sample(folder=folder.path, settings=settings, timestep=dt, impact_points=points,
                     metadata=metadata, **measured)
     folder.write_json(SAMPLE_FILE, sample.to_dict())
     return sample
 
 
+def mean_surface_level(atoms: pd.DataFrame, width: float, n: int = 400) -> float:
+    """Mean height [m] of the top of the grains over the width clear of the walls."""
+    xs = np.linspace(WALL_MARGIN * width, (1 - WALL_MARGIN) * width, n)
+    return float(np.mean(geometry.surface_height(xs, atoms["x"], atoms["y"], atoms["radius"])))
+
+
+def mobile_grains(atoms: pd.DataFrame) -> pd.DataFrame:
+    """The atoms that move during an impact (everything but frozen bedrock)."""
+    if "type" not in atoms.columns:
+        return atoms
+    return atoms[atoms["type"] != BEDROCK_TYPE]
+
+
+def freeze_bedrock(atoms: pd.DataFrame, layer_depth: float, width: float) -> pd.DataFrame:
+    """Turn the grains deeper than ``layer_depth`` [m] below the surface into bedrock.
+
+    A grain (a whole clump) whose centre of mass lies more than
+    ``layer_depth`` below :func:`mean_surface_level` gets atom type
+    :data:`BEDROCK_TYPE` and zero velocity: the impact decks integrate only
+    type 1, so these grains form a rigid, rough base under a granular layer
+    of thickness ``layer_depth``. Positions are not changed.
+    """
+    level = mean_surface_level(atoms, width)
+    grains = grain_table(atoms)
+    deep = grains.index[grains["y"] < level - layer_depth]
+    out = atoms.copy()
+    frozen = out["mol"].isin(deep)
+    out["type"] = np.where(frozen, BEDROCK_TYPE, out.get("type", SOIL_TYPE))
+    for column in ("vx", "vy", "omegaz"):
+        if column in out.columns:
+            out.loc[frozen, column] = 0.0
+    return out
+
+
+def with_bedrock(sample: Sample, bedrock_depth_ratio: float, folder: str | Path) -> Sample:
+    """A copy of ``sample`` in ``folder`` with bedrock under a layer d = ratio x R_m.
+
+    The same bed as :func:`generate_sample` with
+    ``SampleSettings.bedrock_depth_ratio`` would give for the same settings
+    and seed (freezing happens after the last settling), without running
+    the deposition again: the surface is the parent's, grain for grain.
+    """
+    settings = SampleSettings.from_dict({**sample.settings.to_dict(), "bedrock_depth_ratio": bedrock_depth_ratio})
+    settings.validate()
+    if sample.settings.bedrock_depth_ratio is not None:
+        raise InputError("sample", str(sample.folder), "a sample without bedrock")
+    run = RunFolder.create(folder)
+    bed, box = read_bed(sample.bed_file)
+    bed = freeze_bedrock(bed, bedrock_depth_ratio * settings.mean_radius, settings.width)
+    write_bed(run.file(BED_FILE), bed, box, n_types=3, velocities=True)
+    if settings.grain_shape == "clump":
+        write_rigid_bodies(run.file(RIGID_FILE), mobile_grains(bed), settings.contact.density)
+    metadata = {**sample.metadata, "parent_sample": str(sample.folder),
+                "n_frozen_grains": int(bed.loc[bed["type"] == BEDROCK_TYPE, "mol"].nunique())}
+    derived = Sample(folder=run.path, settings=settings, porosity=sample.porosity, n_grains=sample.n_grains,
+                     n_discs=sample.n_discs, mass_ratio=sample.mass_ratio, depth=sample.depth,
+                     timestep=sample.timestep, impact_points=sample.impact_points.copy(), metadata=metadata)
+    run.write_json(SAMPLE_FILE, derived.to_dict())
+    return derived
+
+
 def cut_to_depth(atoms: pd.DataFrame, depth: float) -> pd.DataFrame:
     """Remove every grain with a disc centre above ``depth`` [m] (whole clumps)."""
     above = atoms.loc[atoms["y"] > depth, "mol"].unique()
     return atoms[~atoms["mol"].isin(above)].reset_index(drop=True)
+
+
+def generation_rolling(settings: SampleSettings) -> str:
+    """The ``rolling sds`` clause of the deposition contact law ('' for none)."""
+    if settings.generation_rolling_friction <= 0.0:
+        return ""
+    r = RollingResistance(friction=settings.generation_rolling_friction)
+    return f" rolling sds {float(r.stiffness)!r} {float(r.damping)!r} {float(r.friction)!r}"
 
 
 def _settle(engine: Engine, run: RunFolder, atoms: pd.DataFrame, box: tuple, settings: SampleSettings,
@@ -323,6 +401,7 @@ def _settle(engine: Engine, run: RunFolder, atoms: pd.DataFrame, box: tuple, set
         "youngs_modulus": c.youngs_modulus, "poisson_ratio": c.poisson_ratio,
         "generation_damping": GENERATION_DAMPING,
         "generation_mu": math.tan(math.radians(settings.generation_friction_deg)),
+        "generation_rolling": generation_rolling(settings),
         "width": settings.width, "integrator": integrator, "ke_threshold": threshold,
         "min_steps": int(0.05 / dt), "check_every": 500, "thermo_every": 5000,
         "max_steps": int(settings.max_settle_time / dt),

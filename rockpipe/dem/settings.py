@@ -143,6 +143,18 @@ class SampleSettings:
         Sample width / R_m [-]. Wide beds give steadier statistics.
     generation_friction_deg : float
         Friction angle during deposition [deg]: the porosity control.
+    generation_rolling_friction : float
+        Rolling friction coefficient mu_roll during deposition only [-]
+        (``rolling sds``, k_roll and gamma_roll of :class:`RollingResistance`);
+        0 (default) for none. Frictional discs saturate near porosity 0.21;
+        rolling resistance at deposition gives looser beds.
+    bedrock_depth_ratio : float or None
+        Depth d / R_m of the granular layer over a rigid bedrock [-]: every
+        grain whose centre of mass lies more than d below the mean surface
+        level is frozen (atom type 3, never integrated, velocity zero) once
+        the bed has settled, so the same seed gives the same bed geometry
+        with or without bedrock. ``None`` (default): the whole bed is mobile
+        over the flat base wall.
     aspect_ratio_range : tuple of float
         Range of clump length/width L/w, drawn uniformly [-].
     seed : int
@@ -165,6 +177,8 @@ class SampleSettings:
     depth_ratio: float = 12.5
     width_ratio: float = 150.0
     generation_friction_deg: float = 0.0
+    generation_rolling_friction: float = 0.0
+    bedrock_depth_ratio: float | None = None
     aspect_ratio_range: tuple[float, float] = (1.0, 4.0)
     seed: int = 1
     timestep_fraction: float = 0.15
@@ -180,6 +194,9 @@ class SampleSettings:
         _check_range("depth_ratio", self.depth_ratio, 2.0, 100.0)
         _check_range("width_ratio", self.width_ratio, 10.0, 2000.0)
         _check_range("generation_friction_deg", self.generation_friction_deg, 0.0, 90.0, high_open=True)
+        _check_range("generation_rolling_friction", self.generation_rolling_friction, 0.0, 2.0)
+        if self.bedrock_depth_ratio is not None:
+            _check_range("bedrock_depth_ratio", self.bedrock_depth_ratio, 0.5, self.depth_ratio)
         low, high = self.aspect_ratio_range
         _check_range("aspect_ratio_range[0]", low, 1.0, 10.0)
         _check_range("aspect_ratio_range[1]", high, low, 10.0)
@@ -222,7 +239,7 @@ class SampleSettings:
 
     @classmethod
     def from_dict(cls, data: dict) -> "SampleSettings":
-        data = dict(data)
+        data = dict(data)  # older sample.json files lack the newer keys: defaults apply
         contact = ContactLaw.from_dict(data.pop("contact", {}))
         if "aspect_ratio_range" in data:
             data["aspect_ratio_range"] = tuple(data["aspect_ratio_range"])

@@ -29,6 +29,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help="random seed (overrides simulation.seed)")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
+    run.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="run the boulder chunks on this Dask scheduler (tcp://host:port); same results")
     run.set_defaults(func=cmd_run)
 
     tr = subparsers.add_parser("trajectories", help="simulate trajectories from files (terrain, zones, release, "
@@ -51,6 +53,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     tr.add_argument("--fall-height", type=float, default=0.0, help="free-fall height [m] (0)")
     tr.add_argument("--crs", default=None, help="CRS of the terrain when the file has none")
     tr.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
+    tr.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="run the boulder chunks on this Dask scheduler (tcp://host:port); same results")
     tr.add_argument("--json", action="store_true", help="print the summary as JSON")
     tr.set_defaults(func=cmd_trajectories)
     return traj
@@ -117,12 +121,14 @@ def cmd_trajectories(args) -> int:
     sc = scenario_from_dict(doc, Path.cwd())
     if args.workers is not None:
         sc.simulate_kwargs["workers"] = args.workers
+    if getattr(args, "scheduler", None):
+        sc.simulate_kwargs["scheduler"] = args.scheduler
     result, man = run_loaded(sc, Path(args.out))
     return _print_summary(args, Path(args.out), man)
 
 
 def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int | None = None,
-                 workers: int | None = None):
+                 workers: int | None = None, scheduler: str | None = None):
     """Load, simulate and write; returns ``(result, manifest)``."""
     from .engine import simulate
     from .outputs import write_outputs
@@ -137,6 +143,8 @@ def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int |
     sc = load_scenario(scenario_path, overrides={"n_boulders": boulders, "seed": seed})
     if workers is not None:
         sc.simulate_kwargs["workers"] = workers
+    if scheduler:
+        sc.simulate_kwargs["scheduler"] = scheduler
     return run_loaded(sc, out)
 
 
@@ -173,7 +181,8 @@ def _fmt(v, unit=""):
 
 def cmd_run(args) -> int:
     out = Path(args.out)
-    result, man = run_scenario(args.scenario, out, boulders=args.boulders, seed=args.seed, workers=args.workers)
+    result, man = run_scenario(args.scenario, out, boulders=args.boulders, seed=args.seed, workers=args.workers,
+                               scheduler=getattr(args, "scheduler", None))
     return _print_summary(args, out, man)
 
 

@@ -26,8 +26,8 @@ from .terrain import TriSurface
 from .zones import Release, Zones
 
 #: Stop reasons (index = code stored in :attr:`SimulationResult.reason`).
-REASONS = ("active", "stopped", "left_terrain", "step_limit", "invalid_start")
-STOPPED, LEFT, STEP_LIMIT, INVALID = 1, 2, 3, 4
+REASONS = ("active", "stopped", "left_terrain", "step_limit", "invalid_start", "hole")
+STOPPED, LEFT, STEP_LIMIT, INVALID, HOLE = 1, 2, 3, 4, 5
 #: Vertical lift of the launch point after an impact [m] (keeps it above its own triangle).
 LIFT = 1e-6
 
@@ -51,7 +51,7 @@ class SimulationResult:
     radius, mass : ndarray
         Boulder radius [m] and mass [kg].
     n_impacts : ndarray of int
-        Impacts per boulder.
+        Impacts per boulder (bounces and rolling onsets).
     max_energy : ndarray
         Maximum translational kinetic energy along the path [J].
     impacts : pandas.DataFrame
@@ -69,7 +69,7 @@ class SimulationResult:
     energy_max, height_max : ndarray (nrows, ncols)
         Maximum translational kinetic energy [J] and passing height [m] per cell (NaN = never passed).
     cell_records : pandas.DataFrame
-        One row per (cell, boulder): cell (flat index j*ncols+i), boulder,
+        One row per (cell, boulder), sorted by boulder then cell: cell (flat index j*ncols+i), boulder,
         energy [J], height [m] (maxima of that boulder in that cell), for
         means and percentiles (:func:`cell_statistics`).
     line_crossed, line_hmax, line_ecmax, line_first_time : ndarray (n, n_lines)
@@ -79,6 +79,8 @@ class SimulationResult:
         Impacts whose R_b/R_m was clamped to the fitted range of the law.
     settings : dict
         Run settings.
+    n_steps : ndarray of int
+        Events per boulder (flight cell steps and rolling steps) [-].
     """
 
     seed: int
@@ -103,6 +105,7 @@ class SimulationResult:
     line_first_time: np.ndarray
     n_clamped: int
     settings: dict = field(default_factory=dict)
+    n_steps: np.ndarray | None = None
 
     @property
     def n_boulders(self) -> int:
@@ -156,14 +159,110 @@ def _line_segments(lines):
     return np.concatenate(s0), np.concatenate(s1), np.concatenate(ids)
 
 
+def _scheduler_address(scheduler) -> str:
+    addr = getattr(getattr(scheduler, "scheduler", None), "address", None)
+    return str(addr if addr is not None else scheduler)
+
+
+def _release_key(release: Release) -> str:
+    return "release.polygons" if release.polygons else "release.points"
+
+
+def _extent_text(surf: TriSurface) -> str:
+    v = surf.vertices
+    return (f"terrain x in [{v[:, 0].min():.6g}, {v[:, 0].max():.6g}] m, y in [{v[:, 1].min():.6g}, "
+            f"{v[:, 1].max():.6g}] m")
+
+
+def check_release(release: Release, surf: TriSurface) -> None:
+    """Raise :class:`InputError` if a release point or a release-area vertex is off the terrain or on a hole.
+
+    The message names the release parameter and the terrain's extent (the area covered by the
+    triangles: between the outer cell centres of a DEM).
+    """
+    if release.polygons:
+        pts = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in release.polygons])
+        inside = np.isfinite(surf.height_at(pts[:, 0], pts[:, 1]))
+        if not inside.all():
+            k = int(np.nonzero(~inside)[0][0])
+            raise InputError("release.polygons", [float(c) for c in pts[k]],
+                             f"polygon vertices on the terrain ({_extent_text(surf)}, not on a nodata hole)")
+    elif release.points is not None:
+        pts = np.atleast_2d(np.asarray(release.points, float))
+        ok = np.isfinite(surf.height_at(pts[:, 0], pts[:, 1]))
+        if not ok.all():
+            k = int(np.nonzero(~ok)[0][0])
+            raise InputError("release.points", [float(c) for c in pts[k]],
+                             f"points on the terrain ({_extent_text(surf)}, not on a nodata hole)")
+
+
+def _fell_through_hole(surf: TriSurface, reason, stop_pos) -> np.ndarray:
+    """Boulders that left through a nodata hole: ended at the floor level inside the vertices' xy box."""
+    z_floor = surf.z_min - bl.FLOOR_MARGIN
+    v = surf.vertices
+    p = stop_pos
+    with np.errstate(invalid="ignore"):
+        return ((reason == LEFT) & (np.abs(p[:, 2] - z_floor) < 1e-6)
+                & (p[:, 0] > v[:, 0].min()) & (p[:, 0] < v[:, 0].max())
+                & (p[:, 1] > v[:, 1].min()) & (p[:, 1] < v[:, 1].max()))
+
+
+class _NumpyRoller:
+    """Rolling phases of the numpy engine through the kernel's :func:`~.kernel.roll` (same physics)."""
+
+    def __init__(self, surf, zones, S0, S1, seg_line, nl, vn_min, vn_roll, mu_roll, max_steps, g):
+        from . import fast
+        from . import kernel as kn
+        self.kn = kn
+        b = surf.buckets
+        zk = fast._zone_arrays(zones)
+        zmu, zdiss, _ = fast._ext_arrays(None, surf, zones, mu_roll)
+        self.ncols = int(b.ncols)
+        self.ter = (np.ascontiguousarray(surf.table, np.int64), np.ascontiguousarray(surf.plane),
+                    np.ascontiguousarray(surf.p0), np.ascontiguousarray(surf.minv),
+                    np.ascontiguousarray(surf.normals), np.ascontiguousarray(surf.neighbours, np.int64),
+                    np.array([b.x0, b.y0, b.dx, b.dy], float), int(b.ncols), int(b.nrows))
+        self.zon = zk + (int(zones.default_index), zmu, zdiss)
+        self.forest = (np.full(1, -1, np.int64), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+        self.lin = (np.ascontiguousarray(S0, float), np.ascontiguousarray(S1, float),
+                    np.asarray(seg_line, np.int64))
+        self.nl = nl
+        self.prm = (float(vn_min), float(vn_roll), int(max_steps))
+        self.g = float(g)
+        self.state = np.zeros(4, np.uint64)             # no random draw without forests
+
+    def run(self, b, p, v, om, tri, t, R, m, steps, rec):
+        """Roll boulder ``b`` in place (``p``, ``v``, ``om``); returns code, time, steps, cells, lines, paths, E max."""
+        cap = 2048
+        while True:
+            pp, vv, oo = p.copy(), v.copy(), om.copy()
+            st = np.array([float(t)])
+            cnt = np.array([0, 0, steps], np.int64)
+            lines = (np.zeros((1, self.nl), bool), np.full((1, self.nl), np.nan), np.full((1, self.nl), np.nan),
+                     np.full((1, self.nl), np.nan))
+            cb, cE, cH = np.empty((1, cap), np.int64), np.empty((1, cap)), np.empty((1, cap))
+            pb = np.empty((1, cap if rec else 0, self.kn.N_PATH_COLS))
+            code = self.kn.roll(0, b, self.state.copy(), pp, vv, oo, tri, st, float(R), float(m), *self.ter,
+                                *self.zon, *self.forest, np.zeros(1), *self.lin, *self.prm, bool(rec), self.g,
+                                cnt, *lines, cb, cE, cH, pb)
+            if cnt[0] <= cap and cnt[1] <= pb.shape[1]:
+                break
+            cap = int(max(cnt[0], cnt[1])) + 1
+        p[:], v[:], om[:] = pp, vv, oo
+        nc = int(cnt[0])
+        cells = (cb[0, :nc].astype(np.int64), cE[0, :nc].copy(), cH[0, :nc].copy())
+        return (int(code), float(st[0]), int(cnt[2]), cells, tuple(x[0] for x in lines), pb[0, :cnt[1]].copy(),
+                float(cE[0, :nc].max(initial=0.0)))
+
+
 def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: BounceLaw, n_boulders: int,
              seed: int = 0, *, lines=None, use_posterior_mean: bool = False, deviation: bool = True,
              deviation_classes=DEVIATION_CLASSES, clamp_deviation: bool = True, vn_min: float = 0.05,
              stop_energy: float | None = None, stop_speed: float = 0.3, max_impacts: int = 5000,
              max_steps: int = 200_000, record_paths: int = 100, rolling: str = "friction",
-             vn_roll: float = 1.0, mu_roll: float = 0.3, vn_hop: float = 0.3, g: float = bl.G,
+             vn_roll: float = 1.0, mu_roll: float = 0.3, vn_hop: float | None = None, g: float = bl.G,
              record_impacts: int | None = None, engine: str = "auto", workers: int | None = None, chunk_size: int = 1024,
-             progress=None) -> SimulationResult:
+             progress=None, extensions=None, scheduler=None) -> SimulationResult:
     """Simulate ``n_boulders`` 3D rockfall trajectories.
 
     Parameters
@@ -204,18 +303,23 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     record_paths : int
         Record path samples of boulders ``0 .. record_paths - 1``.
     rolling : {"friction", "law"}
-        Contacts with ``|v_n_in| < vn_roll`` [m/s]: ``"law"`` applies the
-        bounce law as at any impact (plus the minimum hop); ``"friction"``
-        treats them as rolling: ``v_t_re = max(v_t_in - mu_roll g n_z dt, 0)``
-        with ``dt`` the duration of the preceding hop [s], ``v_n_re = vn_hop``,
-        spin of rolling without slip, scaled so the total kinetic energy
-        does not increase.
+        Contacts with ``|v_n_in| < vn_roll`` [m/s]: ``"friction"`` (default)
+        starts a rolling phase (:func:`rockpipe.trajectory.kernel.roll`):
+        the sphere reaches rolling without slip keeping its angular momentum
+        about the contact point, then moves along the facets with the
+        constant acceleration ``5/7 g (sin(slope) - mu_roll cos(slope))``
+        per facet (Kirkby & Statham), back to flight when the next facet
+        falls away (``v . n > vn_min``) or a concave contact is harder than
+        ``vn_roll``, stopped when the speed reaches zero where friction
+        holds. ``"law"`` applies the bounce law as at any impact.
     vn_roll : float
-        Incident normal speed below which a contact is rolling [m/s].
+        Incident normal speed below which a contact starts rolling [m/s].
     mu_roll : float
-        Rolling-resistance coefficient (tangent of the rolling friction angle) [-].
-    vn_hop : float
-        Normal take-off speed of a rolling hop [m/s] (hop height vn_hop^2 / 2g).
+        Rolling-resistance coefficient (tangent of the rolling friction angle) [-], the default of the
+        zones; a zone's soil may set its own (``SoilParams.extra["mu_roll"]``).
+    vn_hop : None
+        Unused (the rolling hops it parametrised were replaced by the rolling phase); accepted so
+        that old scenarios still load.
     g : float
         Gravity [m/s^2].
     record_impacts : int, optional
@@ -231,11 +335,18 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         ``"auto"`` (default): numba when it is installed and the law is a
         plain :class:`MatrixBounceLaw` or :class:`ClassicalBounceLaw`.
     workers : int, optional
-        Threads of the compiled kernel (default: all cores numba sees).
+        Threads of the compiled kernel (default: all cores numba sees; per Dask worker process with
+        ``scheduler``).
     chunk_size : int
         Boulders per kernel call (memory of the per-boulder output slots).
     progress : callable, optional
         ``progress(k)`` is called with the number of boulders finished since the last call.
+    extensions : Extensions, optional
+        Optional mechanisms (:mod:`rockpipe.trajectory.extensions`: air drag, forests, zone
+        dissipation); compiled kernel only. None (default) changes nothing.
+    scheduler : distributed.Client or str, optional
+        Run the chunks of ``chunk_size`` boulders as Dask tasks on this client / scheduler address
+        (compiled kernel); same bytes as the local run for the same seed.
 
     Returns
     -------
@@ -247,20 +358,34 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         raise InputError("rolling", rolling, "'friction' or 'law'")
     if engine not in ("auto", "numba", "numpy"):
         raise InputError("engine", engine, "'auto', 'numba' or 'numpy'")
+    if not (0 <= mu_roll <= 10):
+        raise InputError("mu_roll", mu_roll, "a rolling resistance in [0, 10]")
     from . import fast
-    if engine == "numba":
+    from .extensions import Extensions
+    if extensions is not None and not isinstance(extensions, Extensions):
+        raise InputError("extensions", repr(extensions), "an Extensions object or None")
+    ext_on = extensions is not None and extensions.active
+    if engine == "numba" or ext_on or scheduler is not None:
+        why = ("engine" if engine == "numba" else "extensions" if ext_on else "scheduler")
         if not fast.available():
-            raise InputError("engine", engine, "'numpy' (numba is not installed: pip install numba)")
+            raise InputError(why, engine if why == "engine" else "on",
+                             "'numpy' engine without extensions or scheduler (numba is not installed: pip install numba)")
         if not fast.supports(bounce_law):
-            raise InputError("engine", engine, f"'numpy' for a {type(bounce_law).__name__} (the compiled kernel "
-                                               "implements MatrixBounceLaw and ClassicalBounceLaw)")
+            raise InputError(why, engine if why == "engine" else "on",
+                             f"'numpy' engine for a {type(bounce_law).__name__} without extensions or scheduler "
+                             "(the compiled kernel implements MatrixBounceLaw and ClassicalBounceLaw)")
+        if engine == "numpy":
+            raise InputError("engine", engine, "'numba' or 'auto' with extensions or a scheduler")
     compiled = engine == "numba" or (engine == "auto" and fast.available() and fast.supports(bounce_law))
     rng = np.random.default_rng(seed)
     n = int(n_boulders)
+    if n < 1:
+        raise InputError("n_boulders", n_boulders, "an integer >= 1")
     surf = terrain
     grid = surf.buckets
     ncell = grid.ncols * grid.nrows
     bounce_law.n_clamped = 0
+    check_release(release, surf)
     pos, vel, radius, mass = release.initial_state(surf, n, rng)
     inertia = 0.4 * mass * radius ** 2
     params = bounce_law.draw_parameters(rng, n, use_posterior_mean)
@@ -275,9 +400,9 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     max_energy = 0.5 * mass * (vel ** 2).sum(1)
     walk, on = bl.start_walk(surf, p0, v0, g)
     bad = ~on | ~np.isfinite(p0[:, 2])
-    reason[bad] = INVALID
-    stop_pos[bad] = p0[bad]
-    stop_time[bad] = 0.0
+    if bad.any():                       # check_release samples the release; this is a last guard
+        raise InputError(_release_key(release), f"{int(bad.sum())} of {n} start points off the terrain",
+                         f"start points on the terrain ({_extent_text(surf)}, not on a nodata hole)")
     S0, S1, seg_line = _line_segments(lines)
     nl = int(seg_line.max()) + 1 if seg_line.size else 0
     l_cross = np.zeros((n, nl), bool)
@@ -294,9 +419,11 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                        seg_line=seg_line, nl=nl, deviation=deviation, deviation_classes=deviation_classes,
                        clamp_deviation=clamp_deviation, vn_min=vn_min, stop_energy=stop_energy,
                        stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
-                       record_paths=record_paths, record_impacts=record_impacts, rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, vn_hop=vn_hop,
-                       g=g, workers=workers, chunk_size=chunk_size, progress=progress)
+                       record_paths=record_paths, record_impacts=record_impacts, rolling=rolling, vn_roll=vn_roll,
+                       mu_roll=mu_roll, g=g, workers=workers, chunk_size=chunk_size, progress=progress,
+                       extensions=extensions if ext_on else None, scheduler=scheduler)
         reason, stop_pos, stop_time, n_imp = res["reason"], res["stop_pos"], res["stop_time"], res["n_imp"]
+        steps = res["n_steps"]
         max_energy = res["max_energy"]
         l_cross, l_h, l_e, l_t = res["l_cross"], res["l_h"], res["l_e"], res["l_t"]
         cell_rows = [res["cell"]]
@@ -305,6 +432,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         act = np.zeros(0, np.int64)
     else:
         act = np.nonzero(reason == 0)[0]
+        roller = _NumpyRoller(surf, zones, S0, S1, seg_line, nl, vn_min, vn_roll, mu_roll, max_steps, g)
 
     def crossings(idx, T):
         """Evaluation-line crossings of the flights ``idx`` over flight times [0, T]."""
@@ -392,25 +520,16 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             delta = sample_deviation(len(idx), rng, deviation_classes) if deviation else np.zeros(len(idx))
             v_re, om_re, V_in, V_re, rolled = reflect(vi, omega[idx], nrm, A, radius[idx], delta, rng,
                                                       vn_min=vn_min, clamp=clamp_deviation)
-            if rolling == "friction":
-                roll = np.abs(V_in[:, 1]) < vn_roll
-                if roll.any():
-                    tdir, vt_in, _ = incident_frame(vi[roll], nrm[roll])
-                    vt_new = np.maximum(vt_in - mu_roll * g * nrm[roll, 2] * th[roll], 0.0)
-                    v_re[roll] = vt_new[:, None] * tdir + vn_hop * nrm[roll]
-                    om_re[roll] = (-vt_new / radius[idx[roll]])[:, None] * np.cross(tdir, nrm[roll])
-                    V_re[roll] = np.column_stack([vt_new, np.full(roll.sum(), vn_hop), -vt_new])
-                    delta[roll] = 0.0
-                    rolled = rolled | roll
-                    ri = idx[roll]
-                    e_in = 0.5 * mass[ri] * (vi[roll] ** 2).sum(1) + 0.5 * inertia[ri] * (omega[ri] ** 2).sum(1)
-                    e_out = 0.5 * mass[ri] * (v_re[roll] ** 2).sum(1) + 0.5 * inertia[ri] * (om_re[roll] ** 2).sum(1)
-                    f = np.sqrt(np.minimum(1.0, e_in / np.maximum(e_out, 1e-300)))
-                    v_re[roll] *= f[:, None]
-                    om_re[roll] *= f[:, None]
-                    V_re[roll] *= f[:, None]
-            elif rolling != "law":
-                raise InputError("rolling", rolling, "'friction' or 'law'")
+            roll = (np.abs(V_in[:, 1]) < vn_roll) if rolling == "friction" else np.zeros(len(idx), bool)
+            if roll.any():
+                # rolling onset: rolling without slip, angular momentum about the contact point kept
+                tdir, vt_in, _ = incident_frame(vi[roll], nrm[roll])
+                vr = np.maximum((vt_in - 0.4 * V_in[roll, 2]) / 1.4, 0.0)
+                v_re[roll] = vr[:, None] * tdir
+                om_re[roll] = (-vr / radius[idx[roll]])[:, None] * np.cross(tdir, nrm[roll])
+                V_re[roll] = np.column_stack([vr, np.zeros(roll.sum()), -vr])
+                delta[roll] = 0.0
+                rolled = rolled | roll
             E_in = 0.5 * mass[idx] * (vi ** 2).sum(1) + 0.5 * inertia[idx] * (omega[idx] ** 2).sum(1)
             E_out = 0.5 * mass[idx] * (v_re ** 2).sum(1) + 0.5 * inertia[idx] * (om_re ** 2).sum(1)
             n_imp[idx] += 1
@@ -422,14 +541,34 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             v0[idx] = v_re
             omega[idx] = om_re
             thr = stop_energy if stop_energy is not None else 0.5 * mass[idx] * stop_speed ** 2
-            # a rolling hop's own normal take-off speed does not keep a boulder going
-            E_chk = E_out - np.where(rolled & (rolling == "friction"),
-                                     0.5 * mass[idx] * np.einsum("ij,ij->i", v_re, nrm) ** 2, 0.0)
-            stop = E_chk < thr
+            stop = (E_out < thr) & ~roll
             if stop.any():
                 s_idx = idx[stop]
                 finish(s_idx, STOPPED, np.zeros(len(s_idx)))
-            go = idx[~stop]
+            # rolling phases: the same compiled routine as the kernel, one boulder at a time
+            for q in np.nonzero(roll)[0]:
+                bq = int(idx[q])
+                p0[bq] = pi[q]
+                code, T, nst, cells_q, lines_q, path_q, E_hi = roller.run(
+                    bq, p0[bq], v0[bq], omega[bq], int(tri[hit][q]), t0[bq], radius[bq], mass[bq],
+                    int(steps[bq]), bq < record_paths)
+                t0[bq] = T
+                steps[bq] = nst
+                cell_rows.append((cells_q[0] * n + bq, cells_q[1], cells_q[2]))
+                max_energy[bq] = max(max_energy[bq], E_hi)
+                if nl:
+                    lc, lh, le, lt = lines_q
+                    l_cross[bq] |= lc
+                    l_h[bq] = np.fmax(l_h[bq], lh)
+                    l_e[bq] = np.fmax(l_e[bq], le)
+                    l_t[bq] = np.fmin(l_t[bq], lt)
+                if len(path_q):
+                    path_rows.append(path_q)
+                if code != 0:
+                    finish(np.array([bq]), {1: STOPPED, 2: LEFT, 3: STEP_LIMIT}[code], np.zeros(1))
+                else:
+                    p0[bq, 2] += LIFT                                   # take-off: a new flight
+            go = idx[reason[idx] == 0]
             if go.size:
                 w2, _ = bl.start_walk(surf, p0[go], v0[go], g)
                 walk.i[go], walk.j[go], walk.ta[go], walk.t_floor[go] = w2.i, w2.j, w2.ta, w2.t_floor
@@ -445,11 +584,15 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
 
     if progress is not None and not compiled:
         progress(n)
-    # --- reduce the per-cell rows to one row per (cell, boulder)
+    reason = np.asarray(reason).copy()
+    reason[_fell_through_hole(surf, reason, stop_pos)] = HOLE
+    # --- reduce the per-cell rows to one row per (boulder, cell): sorted boulder-major, because the rows
+    # already come grouped by boulder, the stable sort only has to order each boulder's few hundred cells
     if cell_rows:
         key = np.concatenate([c[0] for c in cell_rows])
         E = np.concatenate([c[1] for c in cell_rows])
         H = np.concatenate([c[2] for c in cell_rows])
+        key = (key % n) * ncell + key // n
         order = np.argsort(key, kind="stable")
         key, E, H = key[order], E[order], H[order]
         start = np.r_[0, np.nonzero(np.diff(key))[0] + 1]
@@ -459,8 +602,8 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     else:
         ukey = np.zeros(0, np.int64)
         Em = Hm = np.zeros(0)
-    cells, boulders = ukey // n, ukey % n
-    cell_df = pd.DataFrame({"cell": cells, "boulder": boulders, "energy": Em, "height": Hm})
+    cells, boulders = ukey % ncell, ukey // ncell
+    cell_df = pd.DataFrame({"cell": cells, "boulder": boulders, "energy": Em, "height": Hm}, copy=False)
     pass_count = np.bincount(cells, minlength=ncell).reshape(grid.nrows, grid.ncols)
     e_max = np.full(ncell, -np.inf)
     h_max = np.full(ncell, -np.inf)
@@ -485,11 +628,13 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     settings = dict(n_boulders=n, seed=seed, engine="numba" if compiled else "numpy", use_posterior_mean=use_posterior_mean, deviation=deviation,
                     deviation_classes=tuple(deviation_classes), clamp_deviation=clamp_deviation, vn_min=vn_min,
                     stop_energy=stop_energy, stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
-                    rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, vn_hop=vn_hop, g=g, bounce_law=type(bounce_law).__name__)
+                    rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, g=g, bounce_law=type(bounce_law).__name__,
+                    extensions=extensions.to_dict() if ext_on else None,
+                    scheduler=None if scheduler is None else _scheduler_address(scheduler))
     return SimulationResult(seed=seed, reason=reason, stop_position=stop_pos, stop_time=stop_time,
                             release_position=pos, radius=radius, mass=mass, n_impacts=n_imp,
                             max_energy=max_energy, impacts=imp, paths=paths, cell_grid=grid,
                             pass_count=pass_count, energy_max=e_max.reshape(grid.nrows, grid.ncols),
                             height_max=h_max.reshape(grid.nrows, grid.ncols), cell_records=cell_df,
                             line_crossed=l_cross, line_hmax=l_h, line_ecmax=l_e, line_first_time=l_t,
-                            n_clamped=int(bounce_law.n_clamped), settings=settings)
+                            n_clamped=int(bounce_law.n_clamped), settings=settings, n_steps=np.asarray(steps))

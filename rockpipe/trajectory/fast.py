@@ -7,6 +7,8 @@ is installed and the bounce law is a :class:`MatrixBounceLaw` or :class:`Classic
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from rockpipe.errors import InputError
@@ -76,10 +78,142 @@ def _zone_arrays(zones):
     return 1, np.array([s.x0, s.y0, s.dx, s.dy], float), int(s.ncols), int(s.nrows), idx
 
 
+def _ext_arrays(ext, surf, zones, mu_roll):
+    """Per-zone rolling resistance and dissipation, drag constant and forest arrays of the kernel."""
+    from .extensions import forest_index
+    zmu = np.array([float(s.extra.get("mu_roll", mu_roll)) for s in zones.soils], float)
+    bad = (zmu < 0) | (zmu > 10) | ~np.isfinite(zmu)
+    if bad.any():
+        zi = int(np.nonzero(bad)[0][0])
+        raise InputError(f"zones.soils.{zones.ids[zi]}.mu_roll", float(zmu[zi]), "a rolling resistance in [0, 10]")
+    zdiss = np.zeros(len(zones.ids))
+    drag_c = 0.0
+    fidx = np.full(1, -1, np.int64)
+    f = np.zeros((4, 0))
+    if ext is not None:
+        for zd in ext.zone_dissipation:
+            if zd.zone not in set(zones.ids.tolist()):
+                raise InputError("extensions.zone_dissipation.zone", zd.zone, f"one of the zone ids {list(zones.ids)}")
+            zdiss[int(np.searchsorted(zones.ids, zd.zone))] = zd.factor
+        if ext.air_drag is not None:
+            drag_c = 0.5 * ext.air_drag.air_density * ext.air_drag.drag_coefficient * np.pi
+        if ext.forests:
+            fidx = forest_index(ext.forests, surf.buckets)
+            f = np.array([[fo.stem_density / 1e4, fo.mean_dbh, fo.tree_height, fo.energy_loss]
+                          for fo in ext.forests], float).T.copy()
+    return zmu, zdiss, (float(drag_c), fidx, f[0].copy(), f[1].copy(), f[2].copy(), f[3].copy())
+
+
+def pack(surf, zones, law, *, S0, S1, seg_line, deviation, deviation_classes, clamp_deviation, vn_min, stop_energy,
+         stop_speed, max_impacts, max_steps, record_paths, rolling, vn_roll, mu_roll, g, n, record_impacts=None,
+         extensions=None) -> dict:
+    """All run-wide kernel inputs as one dict of arrays and scalars (shipped once to Dask workers)."""
+    b = surf.buckets
+    gp = np.array([b.x0, b.y0, b.dx, b.dy], float)
+    ter = (np.ascontiguousarray(surf.table, np.int64), np.ascontiguousarray(surf.plane),
+           np.ascontiguousarray(surf.p0), np.ascontiguousarray(surf.minv), np.ascontiguousarray(surf.normals),
+           np.ascontiguousarray(surf.neighbours, np.int64), gp, int(b.ncols), int(b.nrows),
+           float(surf.z_min - FLOOR_MARGIN))
+    zmu, zdiss, ext = _ext_arrays(extensions, surf, zones, mu_roll)
+    zon = _zone_arrays(zones) + (int(zones.default_index), np.asarray(zones.mean_radius, float))
+    law_arr, zshape = _law_arrays(law, zones)
+    zon = zon + (zshape, zmu, zdiss)
+    lo = np.array([c[0] for c in deviation_classes], float)
+    hi = np.array([c[1] for c in deviation_classes], float)
+    p = np.array([c[2] for c in deviation_classes], float)
+    cdf = np.cumsum(p / p.sum())
+    dev = (bool(deviation), lo, hi, cdf, bool(clamp_deviation))
+    lin = (np.ascontiguousarray(S0, float), np.ascontiguousarray(S1, float), np.asarray(seg_line, np.int64))
+    prm = (float(vn_min), float(np.inf if stop_energy is None else stop_energy), float(stop_speed), int(max_impacts),
+           int(max_steps), int(record_paths), int(n if record_impacts is None else record_impacts),
+           rolling == "friction", float(vn_roll), float(g))
+    return dict(args=ter + zon + law_arr + dev + lin + ext + prm, nl=int(seg_line.max()) + 1 if len(seg_line) else 0)
+
+
+#: One compiled parallel call at a time per process: numba's thread pools (workqueue in particular) must not
+#: be entered from two threads at once (Dask threads of an in-process cluster); each call is parallel itself.
+_KERNEL_LOCK = threading.Lock()
+
+
+def _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p):
+    from . import kernel as kn
+    m = len(idx)
+    nl = shared["nl"]
+    o = dict(reason=np.zeros(m, np.int64), stop_pos=np.full((m, 3), np.nan), stop_time=np.full(m, np.nan),
+             n_imp=np.zeros(m, np.int64), n_steps=np.zeros(m, np.int64), max_energy=np.zeros(m),
+             n_clamped=np.zeros(m, np.int64), err=np.zeros(m, np.int64), l_cross=np.zeros((m, nl), bool),
+             l_h=np.full((m, nl), np.nan), l_e=np.full((m, nl), np.nan), l_t=np.full((m, nl), np.nan))
+    bufs = (np.empty((m, cap_i, kn.N_IMP_COLS)), np.zeros(m, np.int64), np.empty((m, cap_c), np.int64),
+            np.empty((m, cap_c)), np.empty((m, cap_c)), np.zeros(m, np.int64),
+            np.empty((m, cap_p, kn.N_PATH_COLS)), np.zeros(m, np.int64))
+    with _KERNEL_LOCK:
+        kn.run_chunk(idx, states, P, V, radius, mass, upar, *shared["args"],
+                     o["reason"], o["stop_pos"], o["stop_time"], o["n_imp"], o["n_steps"], o["max_energy"],
+                     o["n_clamped"], o["err"], o["l_cross"], o["l_h"], o["l_e"], o["l_t"], *bufs)
+    return o, bufs
+
+
+def _trim(idx, o, bufs):
+    """Per-boulder rows of a finished call: (per-boulder dict, impacts rows, (boulder, cell, E, H), path rows)."""
+    imp, imp_n, cbk, cE, cH, cn, pb, pn = bufs
+    mi = np.arange(imp.shape[1])[None] < imp_n[:, None]
+    mc = np.arange(cbk.shape[1])[None] < cn[:, None]
+    mp = np.arange(pb.shape[1])[None] < pn[:, None]
+    return o, imp[mi], (np.repeat(idx, cn), cbk[mc], cE[mc], cH[mc]), pb[mp]
+
+
+def run_group(shared, idx, states, P, V, radius, mass, upar, caps):
+    """Simulate the boulders ``idx`` (inputs already sliced to them); overflowing slots are run again larger.
+
+    Deterministic: a boulder's result depends on its own inputs and stream only, so the same call on
+    any worker (thread or Dask process) gives the same bytes. Returns ``(parts, used)``: a list of
+    ``(positions in idx, _trim(...))`` in increasing boulder order and the slot sizes used.
+    """
+    cap_i, cap_c, cap_p = caps
+    o, bufs = _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p)
+    imp_n, cn, pn = bufs[1], bufs[5], bufs[7]
+    over = (imp_n > cap_i) | (cn > cap_c) | (pn > cap_p)
+    used = (int(imp_n.max(initial=0)), int(cn.max(initial=0)), int(pn.max(initial=0)))
+    if not over.any():
+        return [(np.arange(len(idx)), _trim(idx, o, bufs))], used
+    ok = np.nonzero(~over)[0]
+    bad = np.nonzero(over)[0]
+    first = _trim(idx[ok], {k: v[ok] for k, v in o.items()}, tuple(x[ok] for x in bufs))
+    ci = max(cap_i, int(imp_n.max()) + 1) if cap_i else 0
+    cc = max(cap_c, int(cn.max()) + 1)
+    cp = max(cap_p, int(pn.max()) + 1) if cap_p else 0
+    o2, b2 = _call(shared, idx[bad], states[bad], P[bad], V[bad], radius[bad], mass[bad], upar[bad], ci, cc, cp)
+    second = _trim(idx[bad], o2, b2)
+    # merge back into boulder order (rows of each part are in boulder order)
+    return [(ok, first), (bad, second)], used
+
+
+def _distributed_client(scheduler):
+    """A ``distributed.Client`` from a Client or a scheduler address."""
+    try:
+        from distributed import Client
+    except ImportError:                                                  # pragma: no cover
+        raise InputError("scheduler", scheduler, "a Dask scheduler (pip install 'dask[distributed]')") from None
+    if isinstance(scheduler, Client):
+        return scheduler, False
+    if isinstance(scheduler, str):
+        try:
+            return Client(scheduler, timeout=30), True
+        except OSError as exc:
+            raise InputError("scheduler", scheduler, f"the address of a running Dask scheduler ({exc})") from None
+    raise InputError("scheduler", repr(scheduler), "a distributed.Client or a scheduler address 'tcp://host:port'")
+
+
 def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_line, nl, deviation,
         deviation_classes, clamp_deviation, vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths,
-        rolling, record_impacts=None, vn_roll, mu_roll, vn_hop, g, workers=None, chunk_size=1024, progress=None):
-    """Run the kernel for all boulders; returns a dict of per-boulder arrays and the concatenated rows."""
+        rolling, record_impacts=None, vn_roll, mu_roll, g, workers=None, chunk_size=1024, progress=None,
+        extensions=None, scheduler=None):
+    """Run the kernel for all boulders; returns a dict of per-boulder arrays and the concatenated rows.
+
+    With ``scheduler`` (a ``distributed.Client`` or an address) the chunks run as Dask tasks, the
+    run-wide arrays scattered once; results are assembled in boulder order, so they are the same
+    bytes as a local run.
+    """
     import numba
 
     from . import kernel as kn
@@ -89,73 +223,19 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
         if workers < 1:
             raise InputError("workers", workers, "an integer >= 1")
         numba.set_num_threads(min(int(workers), numba.config.NUMBA_NUM_THREADS))
-    b = surf.buckets
-    gp = np.array([b.x0, b.y0, b.dx, b.dy], float)
-    ter = (np.ascontiguousarray(surf.table, np.int64), np.ascontiguousarray(surf.plane),
-           np.ascontiguousarray(surf.p0), np.ascontiguousarray(surf.minv), np.ascontiguousarray(surf.normals),
-           gp, int(b.ncols), int(b.nrows), float(surf.z_min - FLOOR_MARGIN))
-    zk = _zone_arrays(zones)
-    zon = zk + (int(zones.default_index), np.asarray(zones.mean_radius, float))
-    law_arr, zshape = _law_arrays(law, zones)
-    lo = np.array([c[0] for c in deviation_classes], float)
-    hi = np.array([c[1] for c in deviation_classes], float)
-    p = np.array([c[2] for c in deviation_classes], float)
-    cdf = np.cumsum(p / p.sum())
-    dev = (bool(deviation), lo, hi, cdf, bool(clamp_deviation))
-    lin = (np.ascontiguousarray(S0, float), np.ascontiguousarray(S1, float), np.asarray(seg_line, np.int64))
-    prm = (float(vn_min), float(np.inf if stop_energy is None else stop_energy), float(stop_speed), int(max_impacts),
-           int(max_steps), int(record_paths), int(n if record_impacts is None else record_impacts), rolling == "friction", float(vn_roll), float(mu_roll), float(vn_hop),
-           float(g))
+    if chunk_size < 1:
+        raise InputError("chunk_size", chunk_size, "an integer >= 1")
+    shared = pack(surf, zones, law, S0=S0, S1=S1, seg_line=seg_line, deviation=deviation,
+                  deviation_classes=deviation_classes, clamp_deviation=clamp_deviation, vn_min=vn_min,
+                  stop_energy=stop_energy, stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
+                  record_paths=record_paths, rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, g=g, n=n,
+                  record_impacts=record_impacts, extensions=extensions)
     states_all = kn.boulder_streams(seed, np.arange(n))
     upar = np.asarray(params, float)
     P = np.ascontiguousarray(pos, float)
     V = np.ascontiguousarray(vel, float)
-
-    out = dict(reason=np.zeros(n, np.int64), stop_pos=np.full((n, 3), np.nan), stop_time=np.full(n, np.nan),
-               n_imp=np.zeros(n, np.int64), max_energy=np.zeros(n), n_clamped=np.zeros(n, np.int64),
-               err=np.zeros(n, np.int64), l_cross=np.zeros((n, nl), bool), l_h=np.full((n, nl), np.nan),
-               l_e=np.full((n, nl), np.nan), l_t=np.full((n, nl), np.nan))
-    imp_parts, cell_parts, path_parts = {}, {}, {}
-    caps = {"i": 64, "c": 128, "p": 512}
-
-    def call(idx, cap_i, cap_c, cap_p):
-        m = len(idx)
-        o = dict(reason=np.zeros(m, np.int64), stop_pos=np.full((m, 3), np.nan), stop_time=np.full(m, np.nan),
-                 n_imp=np.zeros(m, np.int64), max_energy=np.zeros(m), n_clamped=np.zeros(m, np.int64),
-                 err=np.zeros(m, np.int64), l_cross=np.zeros((m, nl), bool), l_h=np.full((m, nl), np.nan),
-                 l_e=np.full((m, nl), np.nan), l_t=np.full((m, nl), np.nan))
-        bufs = (np.empty((m, cap_i, kn.N_IMP_COLS)), np.zeros(m, np.int64), np.empty((m, cap_c), np.int64),
-                np.empty((m, cap_c)), np.empty((m, cap_c)), np.zeros(m, np.int64),
-                np.empty((m, cap_p, kn.N_PATH_COLS)), np.zeros(m, np.int64))
-        kn.run_chunk(idx, states_all[idx], P[idx], V[idx], radius[idx], mass[idx], upar[idx], *ter, *zon, zshape,
-                     *law_arr, *dev, *lin, *prm,
-                     o["reason"], o["stop_pos"], o["stop_time"], o["n_imp"], o["max_energy"], o["n_clamped"],
-                     o["err"], o["l_cross"], o["l_h"], o["l_e"], o["l_t"], *bufs)
-        return o, bufs
-
-    def store(idx, o, bufs):
-        for key, val in o.items():
-            out[key][idx] = val
-        imp, imp_n, cbk, cE, cH, cn, pb, pn = bufs
-        for k, bi in enumerate(idx):
-            imp_parts[bi] = imp[k, :imp_n[k]].copy() if imp_n[k] else None
-            cell_parts[bi] = (cbk[k, :cn[k]].copy(), cE[k, :cn[k]].copy(), cH[k, :cn[k]].copy())
-            if pn[k]:
-                path_parts[bi] = pb[k, :pn[k]].copy()
-
-    def store_fast(idx, o, bufs):
-        """Vectorised store for a chunk without overflow (rows in boulder order)."""
-        for key, val in o.items():
-            out[key][idx] = val
-        imp, imp_n, cbk, cE, cH, cn, pb, pn = bufs
-        mi = np.arange(imp.shape[1])[None] < imp_n[:, None]
-        mc = np.arange(cbk.shape[1])[None] < cn[:, None]
-        imp_parts[int(idx[0])] = ("chunk", imp[mi], None)
-        cell_parts[int(idx[0])] = ("chunk", (np.repeat(idx, cn), cbk[mc], cE[mc], cH[mc]), None)
-        if pb.shape[1]:
-            mp = np.arange(pb.shape[1])[None] < pn[:, None]
-            if mp.any():
-                path_parts[int(idx[0])] = pb[mp]
+    radius = np.asarray(radius, float)
+    mass = np.asarray(mass, float)
 
     rec_end = min(int(record_paths), n)
     ri = n if record_impacts is None else min(int(record_impacts), n)
@@ -163,67 +243,77 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
     groups = []
     for a, z in zip(cuts[:-1], cuts[1:]):
         groups += [np.arange(s, min(s + chunk_size, z)) for s in range(a, z, chunk_size)]
-    for idx in groups:
-        if idx.size == 0:
-            continue
-        cap_p = caps["p"] if idx[0] < rec_end else 0
-        cap_i = caps["i"] if idx[0] < ri else 0
-        o, bufs = call(idx, cap_i, caps["c"], cap_p)
-        imp_n, cn, pn = bufs[1], bufs[5], bufs[7]
-        over = (imp_n > cap_i) | (cn > caps["c"]) | (pn > cap_p)
-        if over.any():
-            # keep the others, simulate the overflowing boulders again with larger slots (same streams)
-            ok = ~over
-            store(idx[ok], {k: v[ok] for k, v in o.items()},
-                  tuple(x[ok] for x in bufs))
-            ci = max(cap_i, int(imp_n.max()) + 1) if cap_i else 0
-            cc = max(caps["c"], int(cn.max()) + 1)
-            cp = max(cap_p, int(pn.max()) + 1) if cap_p else 0
-            o2, b2 = call(idx[over], ci, cc, cp)
-            store(idx[over], o2, b2)
-        else:
-            store_fast(idx, o, bufs)
-        if progress is not None:
-            progress(len(idx))
-        if cap_i:
-            caps["i"] = max(caps["i"], int(1.2 * imp_n.max()) + 8)
-        caps["c"] = max(caps["c"], int(1.2 * cn.max()) + 8)
-        if cap_p:
-            caps["p"] = max(caps["p"], int(1.2 * pn.max()) + 8)
+    groups = [g_ for g_ in groups if g_.size]
+    caps = {"i": 64, "c": 128, "p": 512}
+
+    def caps_for(idx):
+        return (caps["i"] if idx[0] < ri else 0, caps["c"], caps["p"] if idx[0] < rec_end else 0)
+
+    results = []
+    if scheduler is None:
+        for idx in groups:
+            parts, used = run_group(shared, idx, states_all[idx], P[idx], V[idx], radius[idx], mass[idx],
+                                    upar[idx], caps_for(idx))
+            results.append((idx, parts))
+            if progress is not None:
+                progress(len(idx))
+            # slots sized from what the previous chunks needed (speed only: results do not depend on it)
+            caps["i"] = max(caps["i"], int(1.2 * used[0]) + 8)
+            caps["c"] = max(caps["c"], int(1.2 * used[1]) + 8)
+            caps["p"] = max(caps["p"], int(1.2 * used[2]) + 8)
+    else:
+        client, own = _distributed_client(scheduler)
+        try:
+            from distributed import as_completed
+            sh = client.scatter(shared, broadcast=True)
+            futs = {client.submit(run_group, sh, idx, states_all[idx], P[idx], V[idx], radius[idx], mass[idx],
+                                  upar[idx], caps_for(idx), pure=False): k for k, idx in enumerate(groups)}
+            done = {}
+            for fut in as_completed(list(futs)):
+                k = futs[fut]
+                done[k] = fut.result()[0]
+                if progress is not None:
+                    progress(len(groups[k]))
+            results = [(groups[k], done[k]) for k in range(len(groups))]
+        finally:
+            if own:
+                client.close()
+
+    out = dict(reason=np.zeros(n, np.int64), stop_pos=np.full((n, 3), np.nan), stop_time=np.full(n, np.nan),
+               n_imp=np.zeros(n, np.int64), n_steps=np.zeros(n, np.int64), max_energy=np.zeros(n),
+               n_clamped=np.zeros(n, np.int64), err=np.zeros(n, np.int64), l_cross=np.zeros((n, nl), bool),
+               l_h=np.full((n, nl), np.nan), l_e=np.full((n, nl), np.nan), l_t=np.full((n, nl), np.nan))
+    imp_rows, cells, path_rows = [], [], []
+    for idx, parts in results:
+        for pos_, (o, imp, cell, pth) in parts:
+            for key, val in o.items():
+                out[key][idx[pos_]] = val
+            imp_rows.append(imp)
+            cells.append(cell)
+            path_rows.append(pth)
     bad = out["err"] > 0
     if bad.any():
         zi = int(out["err"][bad][0]) - 1
         raise InputError("grain shape", str(zones.grain_shape[zi]), f"one of the fitted shapes {law.shapes}")
     law.n_clamped += int(out["n_clamped"].sum())
 
-    # rows in boulder order
-    imp_rows, cell_b, cell_k, cell_E, cell_H, path_rows = [], [], [], [], [], []
-    for key in sorted(imp_parts):
-        v = imp_parts[key]
-        if v is None:
-            continue
-        imp_rows.append(v[1] if isinstance(v, tuple) else v)
-    for key in sorted(cell_parts):
-        v = cell_parts[key]
-        if isinstance(v, tuple) and len(v) == 3 and isinstance(v[0], str):
-            bb, kk, ee, hh = v[1]
-        else:
-            kk, ee, hh = v
-            bb = np.full(len(kk), key, np.int64)
-        cell_b.append(bb)
-        cell_k.append(kk)
-        cell_E.append(ee)
-        cell_H.append(hh)
-    for key in sorted(path_parts):
-        path_rows.append(path_parts[key])
-    imp = np.concatenate(imp_rows) if imp_rows else np.zeros((0, kn.N_IMP_COLS))
+    # rows in boulder order (stable sort on the boulder column; rows of one boulder keep their order)
+    def in_order(key):
+        return len(key) < 2 or bool(np.all(key[1:] >= key[:-1]))
+
+    def by_boulder(rows, col, ncols):
+        a = np.concatenate(rows) if rows else np.zeros((0, ncols))
+        return a if in_order(a[:, col]) else a[np.argsort(a[:, col], kind="stable")]
+
+    imp = by_boulder(imp_rows, 0, kn.N_IMP_COLS)
     if len(imp):
         imp[:, 18] = zones.ids[imp[:, 18].astype(np.int64)]
-    cb = np.concatenate(cell_b) if cell_b else np.zeros(0, np.int64)
-    ck = np.concatenate(cell_k) if cell_k else np.zeros(0, np.int64)
-    out["cell"] = (ck.astype(np.int64) * n + cb.astype(np.int64),
-                   np.concatenate(cell_E) if cell_E else np.zeros(0),
-                   np.concatenate(cell_H) if cell_H else np.zeros(0))
+    cb = np.concatenate([c[0] for c in cells]) if cells else np.zeros(0, np.int64)
+    order = slice(None) if in_order(cb) else np.argsort(cb, kind="stable")
+    ck = np.concatenate([c[1] for c in cells])[order] if cells else np.zeros(0, np.int64)
+    cE = np.concatenate([c[2] for c in cells])[order] if cells else np.zeros(0)
+    cH = np.concatenate([c[3] for c in cells])[order] if cells else np.zeros(0)
+    out["cell"] = (ck.astype(np.int64) * n + cb[order].astype(np.int64), cE, cH)
     out["impacts"] = imp
-    out["paths"] = np.concatenate(path_rows) if path_rows else np.zeros((0, kn.N_PATH_COLS))
+    out["paths"] = by_boulder(path_rows, 0, kn.N_PATH_COLS)
     return out

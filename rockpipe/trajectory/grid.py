@@ -1,10 +1,11 @@
-"""Regular grids: geometry, ESRI ASCII grid reader and writer.
+"""Regular grids: geometry, :class:`Raster` and the ESRI ASCII grid writer.
 
 Arrays are stored **south to north** (row 0 is the southern row, "y-up"),
 so that ``data[j, i]`` is the value of the cell centred at
 ``(x0 + (i + 0.5) dx, y0 + (j + 0.5) dy)``. The ESRI ASCII format lists
-rows north to south; :func:`read_esri_ascii` and :func:`write_esri_ascii`
-flip them.
+rows north to south; :func:`write_esri_ascii` flips them. Rasters (ESRI ASCII
+and GeoTIFF) are read by one reader, :func:`rockpipe.trajectory.io.read_raster`
+(rasterio / GDAL).
 """
 
 from __future__ import annotations
@@ -94,75 +95,6 @@ class Raster:
         out = np.full(np.shape(i), fill, dtype=float)
         out[inside] = self.data[j[inside], i[inside]]
         return out
-
-
-_KEYS = {"ncols", "nrows", "xllcorner", "xllcenter", "yllcorner", "yllcenter", "cellsize",
-         "nodata_value", "dx", "dy"}
-
-
-def read_esri_ascii(path: str | Path) -> Raster:
-    """Read an ESRI ASCII grid (``.asc``).
-
-    Header keywords (case-insensitive): ``ncols``, ``nrows``, ``xllcorner``
-    or ``xllcenter``, ``yllcorner`` or ``yllcenter``, ``cellsize`` (or the
-    common extension ``dx``/``dy``), optional ``NODATA_value``. Data rows
-    run north to south. Cells equal to NODATA_value become NaN.
-
-    Parameters
-    ----------
-    path : str or Path
-        File to read.
-
-    Returns
-    -------
-    Raster
-        Data south to north [file unit, m for a DEM] and geometry [m].
-    """
-    header: dict[str, float] = {}
-    with open(path, "r") as fh:
-        lines = fh.read().splitlines()
-    k = 0
-    while k < len(lines):
-        parts = lines[k].split()
-        if not parts:
-            k += 1
-            continue
-        key = parts[0].lower()
-        if key not in _KEYS:
-            break
-        if len(parts) < 2:
-            raise InputError(f"{path}: header {parts[0]}", lines[k], "a keyword followed by a value")
-        header[key] = float(parts[1])
-        k += 1
-    for req in ("ncols", "nrows"):
-        if req not in header:
-            raise InputError(f"{path}: header", sorted(header), f"a '{req}' entry")
-    ncols, nrows = int(header["ncols"]), int(header["nrows"])
-    if "cellsize" in header:
-        dx = dy = header["cellsize"]
-    elif "dx" in header and "dy" in header:
-        dx, dy = header["dx"], header["dy"]
-    else:
-        raise InputError(f"{path}: header", sorted(header), "'cellsize' (or 'dx' and 'dy')")
-    if "xllcorner" in header:
-        x0 = header["xllcorner"]
-    elif "xllcenter" in header:
-        x0 = header["xllcenter"] - 0.5 * dx
-    else:
-        raise InputError(f"{path}: header", sorted(header), "'xllcorner' or 'xllcenter'")
-    if "yllcorner" in header:
-        y0 = header["yllcorner"]
-    elif "yllcenter" in header:
-        y0 = header["yllcenter"] - 0.5 * dy
-    else:
-        raise InputError(f"{path}: header", sorted(header), "'yllcorner' or 'yllcenter'")
-    values = np.array(" ".join(lines[k:]).split(), dtype=float)
-    if values.size != ncols * nrows:
-        raise InputError(f"{path}: number of values", int(values.size), f"ncols * nrows = {ncols * nrows}")
-    data = values.reshape(nrows, ncols)[::-1].copy()        # north-to-south -> south-to-north
-    if "nodata_value" in header:
-        data[data == header["nodata_value"]] = np.nan
-    return Raster(data, GridSpec(x0, y0, dx, dy, ncols, nrows))
 
 
 def write_esri_ascii(path: str | Path, raster: Raster, nodata: float = -9999.0, fmt: str = "%.6g") -> None:

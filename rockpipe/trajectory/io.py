@@ -20,7 +20,7 @@ import numpy as np
 
 from rockpipe.errors import InputError
 
-from .grid import GridSpec, Raster, read_esri_ascii
+from .grid import GridSpec, Raster
 from .terrain import MESH_SUFFIXES, TriSurface, read_mesh, surface_from_dem
 from .zones import SoilParams, Zones
 
@@ -47,15 +47,17 @@ def grid_transform(spec: GridSpec):
 
 
 def read_raster(path: str | Path, crs=None, name: str = "raster") -> Raster:
-    """Read an ESRI ASCII grid (``.asc``) or a GeoTIFF (``.tif``/``.tiff``).
+    """Read an ESRI ASCII grid (``.asc``) or a GeoTIFF (``.tif``/``.tiff``) with rasterio (GDAL).
+
+    The one raster reader of the package (ESRI ASCII headers with ``xllcorner`` or ``xllcenter``,
+    ``cellsize`` or ``dx``/``dy``, ``NODATA_value``; a ``.prj`` beside an ``.asc`` gives its CRS).
 
     Parameters
     ----------
     path : str or Path
-        File to read (band 1 of a GeoTIFF).
+        File to read (band 1).
     crs : object, optional
-        CRS to attach when the file has none (an ``.asc`` file, an
-        ``.asc`` with a ``.prj`` beside it is read through rasterio).
+        CRS to attach when the file has none.
     name : str
         Parameter name used in error messages.
 
@@ -68,10 +70,6 @@ def read_raster(path: str | Path, crs=None, name: str = "raster") -> Raster:
     if not path.is_file():
         raise InputError(name, str(path), "an existing .asc, .tif or .tiff file")
     suf = path.suffix.lower()
-    if suf == ".asc" and not path.with_suffix(".prj").is_file():
-        r = read_esri_ascii(path)
-        r.crs = _crs(crs)
-        return r
     if suf not in RASTER_SUFFIXES:
         raise InputError(name, str(path), f"a raster with suffix in {RASTER_SUFFIXES}")
     import rasterio
@@ -99,6 +97,13 @@ def read_raster(path: str | Path, crs=None, name: str = "raster") -> Raster:
         raise InputError(name, str(path), f"a raster rasterio can read ({exc})") from None
     spec = GridSpec(x0, y0, dx, dy, data.shape[1], data.shape[0])
     return Raster(np.ascontiguousarray(data), spec, crs=file_crs if file_crs is not None else _crs(crs))
+
+
+def read_esri_ascii(path: str | Path, crs=None) -> Raster:
+    """Read an ESRI ASCII grid: :func:`read_raster` (kept as a name for existing callers)."""
+    if Path(path).suffix.lower() != ".asc":
+        raise InputError("path", str(path), "an ESRI ASCII grid (.asc)")
+    return read_raster(path, crs=crs, name="path")
 
 
 def write_geotiff(path: str | Path, raster: Raster, crs=None, dtype: str = "float32") -> Path:

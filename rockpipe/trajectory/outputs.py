@@ -120,10 +120,12 @@ def _dense_paths(paths: pd.DataFrame, g: float, dt: float = VTK_DT):
     nxt = 0
     for b, df in paths.groupby("boulder", sort=True):
         a = df[["t", "x", "y", "z", "vx", "vy", "vz"]].to_numpy()
+        kind = df["kind"].to_numpy()
         rows = [a[0]]
         for k in range(1, len(a)):
             t0, t1 = a[k - 1, 0], a[k, 0]
-            if t1 - t0 > dt:
+            # a rolling step (kind 3) runs along a facet to the next sample: drawn straight, not as a parabola
+            if t1 - t0 > dt and kind[k - 1] != 3:
                 ts = np.arange(dt, t1 - t0, dt)
                 p0, v0 = a[k - 1, 1:4], a[k - 1, 4:7]
                 p = p0 + v0 * ts[:, None]

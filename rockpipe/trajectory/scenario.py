@@ -21,7 +21,7 @@ from rockpipe.errors import InputError
 from .bounce import BounceLaw, ClassicalBounceLaw, MatrixBounceLaw
 from .zones import Release
 
-SECTIONS = ("terrain", "zones", "release", "bounce", "simulation", "lines", "outputs")
+SECTIONS = ("terrain", "zones", "release", "bounce", "simulation", "lines", "outputs", "extensions")
 TERRAIN_KEYS = ("path", "crs", "bucket_size")
 ZONES_KEYS = ("raster", "polygons", "id_property", "default", "soils")
 RELEASE_KEYS = ("points", "polygons", "volume", "density", "velocity", "velocity_sd", "fall_height", "volume_min")
@@ -371,6 +371,14 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
         raise InputError("outputs.percentiles", pct, "a non-empty list of numbers in (0, 100)")
     outputs["percentiles"] = [float(q) for q in pct]
     kw["record_paths"] = max(outputs["trajectories"], 0)
+    if "extensions" in data:
+        from .extensions import from_mapping
+        ext = from_mapping(data["extensions"], "extensions")
+        zids = set(soils)
+        for k, zd in enumerate(ext.zone_dissipation):
+            if zids and zp is None and zd.zone not in zids:
+                raise InputError(f"extensions.zone_dissipation[{k}].zone", zd.zone, f"one of the zone ids {sorted(zids)}")
+        kw["extensions"] = ext
 
     return Scenario(terrain_path=tpath, terrain_crs=crs, bucket_size=bucket, zones_raster=zr, zones_polygons=zp,
                     zones_id_property=idp, zones_default=zdef, soils=soils, release=release,

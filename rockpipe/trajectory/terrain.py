@@ -88,6 +88,28 @@ class TriSurface:
     def n_triangles(self) -> int:
         return len(self.triangles)
 
+    @property
+    def neighbours(self) -> np.ndarray:
+        """Triangle across each edge (nt, 3), -1 on the border or next to a hole.
+
+        Column 0: across the edge where the barycentric ``l1 = 0`` (vertices 0-2), 1: ``l2 = 0``
+        (vertices 0-1), 2: ``l1 + l2 = 1`` (vertices 1-2); used by the rolling phase.
+        """
+        nb = getattr(self, "_neighbours", None)
+        if nb is None:
+            T = np.asarray(self.triangles, np.int64)
+            e = np.sort(np.stack([T[:, [0, 2]], T[:, [0, 1]], T[:, [1, 2]]], axis=1), axis=2).reshape(-1, 2)
+            key = e[:, 0] * (len(self.vertices) + 1) + e[:, 1]
+            order = np.argsort(key, kind="stable")
+            same = key[order[1:]] == key[order[:-1]]
+            a, b = order[:-1][same], order[1:][same]
+            nb = np.full(len(key), -1, np.int64)
+            nb[a] = b // 3
+            nb[b] = a // 3
+            nb = nb.reshape(-1, 3)
+            self._neighbours = nb
+        return nb
+
     def inside(self, tri, x, y) -> np.ndarray:
         """Whether points ``(x, y)`` [m] lie in triangles ``tri`` (-1 = none -> False), in xy."""
         q0 = x - self._p0_s[tri, 0]

@@ -165,7 +165,8 @@ class Release:
         """Positions [m], velocities [m/s], radii [m] and masses [kg] of ``n`` boulders.
 
         The centre starts ``fall_height`` (+1 mm) above the terrain; a release
-        point off the terrain gets NaN elevation (it is reported ``left_terrain``).
+        point off the terrain gets NaN elevation (``simulate`` refuses it with an
+        :class:`~rockpipe.errors.InputError` naming the release parameter and the terrain's extent).
         """
         xy = self.sample_xy(n, rng)
         vol = self.sample_volumes(n, rng)

@@ -1,0 +1,320 @@
+"""The diagnosis, common to both levels: locate, name, model it, report.
+
+:class:`Diagnosis` runs one level (an object implementing :class:`Level`,
+see :mod:`.trajectory` and :mod:`.impact`) against observations and returns
+a :class:`DiagnosisResult` whose fields are the keys of ``report.json``.
+See docs/diagnose.md for the method and its equations.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from . import fit as fitmod
+from .locate import FDR, Component, chi2_discrepancy, compare_components, mismatch_list
+from .name import Candidate, component_moments, rank_candidates
+
+log = logging.getLogger(__name__)
+
+#: Candidates carried to the "model it" stage.
+TOP_CANDIDATES = 3
+#: Share of the observed mismatch a signature must explain to be carried on.
+MIN_SHARE = 0.3
+#: Draws (sub-samples of the predictive) of the pointwise log-likelihood.
+LOO_DRAWS = 20
+#: Bootstrap resamples of the observations for the parameter interval.
+BOOTSTRAP = 60
+#: Share of the baseline deviance a mechanism must remove to explain the mismatch.
+MIN_DEVIANCE_REMOVED = 0.9
+#: Largest standardized mean difference a significant component may keep after the fit.
+MAX_RESIDUAL_EFFECT = 0.3
+#: Bisection steps of the parameter fit around the grid minimum (2 simulations each).
+REFINE = 5
+
+
+class Level(Protocol):
+    """What a level provides to :class:`Diagnosis` (see :mod:`.trajectory`, :mod:`.impact`)."""
+
+    name: str
+
+    def simulate(self, candidate: Candidate | None, value: float | None, seed: int): ...
+    def components(self, observed, baseline) -> list[Component]: ...
+    def features(self, sample) -> dict: ...
+    def candidates(self) -> list[Candidate]: ...
+    def grid(self, candidate: Candidate) -> np.ndarray: ...
+    def log_likelihood(self, observed, sample, draws: int) -> np.ndarray: ...
+    def resample(self, observed, rng): ...
+    def marginals(self, sample) -> dict: ...
+    def describe(self) -> dict: ...
+
+
+@dataclass
+class DiagnosisResult:
+    """Outcome of a diagnosis (the fields are the keys of ``report.json``).
+
+    Attributes
+    ----------
+    verdict : str
+        ``"consistent"`` (no component disagrees), ``"missing_physics"`` (a catalogued mechanism,
+        once modelled, makes the observations consistent) or ``"unexplained"``.
+    mismatch : list of dict
+        Located mismatches: quantity, where, effect_size (standardized mean difference [-]),
+        evidence (p, BH q, z).
+    mechanism : dict or None
+        The named mechanism: name, location, doc.
+    parameters : dict
+        Fitted parameter of the named mechanism: name, units, estimate, low, high (95 %), baseline.
+    candidates : list of dict
+        Every candidate ranked by its signature fit, with its grid fit when it was modelled.
+    fit_before, fit_after : dict
+        Fit of the baseline and of the fitted model: chi2 (synthetic-likelihood deviance [-]),
+        significant components, energy distance per marginal, and the PSIS-LOO comparison.
+    """
+
+    verdict: str
+    mismatch: list
+    mechanism: dict | None
+    parameters: dict
+    candidates: list
+    fit_before: dict
+    fit_after: dict
+    level: str = ""
+    seed: int = 0
+    setup: dict = field(default_factory=dict)
+    report_json: Path | None = None
+    report_html: Path | None = None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["report_json"] = str(self.report_json) if self.report_json else None
+        d["report_html"] = str(self.report_html) if self.report_html else None
+        return d
+
+
+class Diagnosis:
+    """Locate, name and model a mismatch between observations and one level's simulation.
+
+    Parameters
+    ----------
+    level : Level
+        The simulator of the level (it caches its simulations, so one ``Diagnosis`` of the same
+        level and set-up reuses the baseline, the signatures and the grid simulations).
+    seed : int
+        Root seed: the baseline uses ``seed``, mechanism ``k``'s simulations ``seed + 1000 (k + 1) + j``.
+    progress : callable, optional
+        ``progress(n_done, n_total, what)`` after every simulation.
+    """
+
+    def __init__(self, level: Level, seed: int = 0, progress=None):
+        self.level = level
+        self.seed = int(seed)
+        self.progress = progress
+        self._sims = 0
+
+    def _sim(self, cand, value, seed, what=""):
+        out = self.level.simulate(cand, value, seed)
+        self._sims += 1
+        if self.progress is not None:
+            self.progress(self._sims, what)
+        return out
+
+    def run(self, observed) -> tuple[DiagnosisResult, dict]:
+        """Diagnose ``observed``; returns the result and the samples (for the report's figures)."""
+        lv = self.level
+        base = self._sim(None, None, self.seed, "baseline")
+        comps = lv.components(observed, base)
+        obs_f, base_f = lv.features(observed), lv.features(base)
+        table0 = compare_components(obs_f, base_f, comps)
+        mismatch = mismatch_list(table0)
+        chi2_0 = chi2_discrepancy(obs_f, base_f, comps)
+        samples = {"observed": observed, "baseline": base, "fitted": None, "table_before": table0,
+                   "table_after": None, "components": comps}
+        ll_base = lv.log_likelihood(observed, base, LOO_DRAWS)
+        fit_before = {"chi2": round(chi2_0, 3), "n_components": int(len(table0)),
+                      "n_significant": int(table0["significant"].sum()),
+                      "energy_distance": fitmod.energy_distances(lv.marginals(observed), lv.marginals(base)),
+                      "elpd_loo": None}
+        if not mismatch:
+            loo = fitmod.loo_compare(ll_base, ll_base)
+            fit_before["elpd_loo"] = loo["elpd_baseline"]
+            return self._result("consistent", mismatch, None, {}, [], fit_before, dict(fit_before)), samples
+
+        # -- name: signatures of every candidate ------------------------------------------
+        cands = lv.candidates()
+        obs_m, base_m = component_moments(obs_f, comps), component_moments(base_f, comps)
+        signatures = {}
+        for k, cand in enumerate(cands):
+            for j, probe in enumerate(cand.probes):
+                sim = self._sim(cand, probe, self._seed(cand, cands, j), f"signature {cand.label}")
+                signatures[(cand.label, probe)] = component_moments(lv.features(sim), comps)
+        ranked = rank_candidates(obs_m, base_m, signatures, cands, comps)
+
+        # -- model it: grid fit of the leading candidates -------------------------------------
+        by_label = {c.label: c for c in cands}
+        modelled = []
+        for entry in ranked[:TOP_CANDIDATES]:
+            if entry["share_explained"] < MIN_SHARE:
+                continue
+            cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
+            grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
+            est = fitmod.profile_estimate(grid, chi2, cand.allowed)
+            est.update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
+            fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
+            fit_f = lv.features(fitted)
+            table1 = compare_components(obs_f, fit_f, comps)
+            chi2_1 = chi2_discrepancy(obs_f, fit_f, comps)
+            entry["grid"] = {"values": [float(v) for v in grid], "chi2": [round(float(c), 3) for c in chi2]}
+            entry["estimate"] = est
+            entry["chi2_fitted"] = round(chi2_1, 3)
+            entry["n_significant_after"] = int(table1["significant"].sum())
+            entry["explains"] = explains(table1, chi2_0, chi2_1)
+            modelled.append((entry, cand, fitted, table1, chi2_1))
+
+        explaining = [m for m in modelled if m[0]["explains"]]
+        if explaining:
+            verdict = "missing_physics"
+            entry, cand, fitted, table1, chi2_1 = min(explaining, key=lambda m: m[4])
+        elif modelled:
+            verdict = "unexplained"
+            entry, cand, fitted, table1, chi2_1 = min(modelled, key=lambda m: m[4])
+        else:
+            verdict, entry, cand, fitted, table1, chi2_1 = "unexplained", None, None, None, None, None
+
+        fit_after = dict(fit_before)
+        if fitted is not None:
+            ll_fit = lv.log_likelihood(observed, fitted, LOO_DRAWS)
+            loo = fitmod.loo_compare(ll_base, ll_fit)
+            fit_before["elpd_loo"] = loo["elpd_baseline"]
+            fit_after = {"chi2": round(chi2_1, 3), "n_components": int(len(table1)),
+                         "n_significant": int(table1["significant"].sum()),
+                         "energy_distance": fitmod.energy_distances(lv.marginals(observed), lv.marginals(fitted)),
+                         "elpd_loo": loo["elpd_fitted"], "loo": loo, "model": cand.label}
+            fit_after["improved"] = bool(chi2_1 < chi2_0 and loo["elpd_diff"] > 0)
+            samples.update(fitted=fitted, table_after=table1)
+        else:
+            loo = fitmod.loo_compare(ll_base, ll_base)
+            fit_before["elpd_loo"] = loo["elpd_baseline"]
+        mechanism, params = None, {}
+        if verdict == "missing_physics":
+            mechanism = {"name": cand.mechanism, "location": cand.location, "doc": cand.doc}
+            params = {"name": cand.parameter, "units": cand.units, "baseline": cand.baseline,
+                      **{k: entry["estimate"][k] for k in ("estimate", "low", "high", "at_edge")}}
+        elif entry is not None:
+            fit_after["closest_candidate"] = entry["mechanism"] + " @ " + entry["location"]
+        samples["candidate"] = cand
+        return self._result(verdict, mismatch, mechanism, params, ranked, fit_before, fit_after), samples
+
+    def _grid_fit(self, cand, cands, obs_f, comps):
+        """Deviance on the level's grid, then :data:`REFINE` bisection steps around the minimum.
+
+        Every simulation of one candidate uses the same seed (common random numbers), so the deviance
+        is a smooth function of the parameter and its minimum is not moved by Monte Carlo noise.
+        """
+        lv = self.level
+        seed = self._seed(cand, cands, 10)
+        values, feats = [], []
+
+        sims = []
+
+        def add(v):
+            sim = self._sim(cand, float(v), seed, f"fit {cand.label}")
+            values.append(float(v))
+            sims.append(sim)
+            feats.append(lv.features(sim))
+
+        for v in lv.grid(cand):
+            add(v)
+        for _ in range(REFINE):
+            order = np.argsort(values)
+            x = np.asarray(values)[order]
+            c = np.array([chi2_discrepancy(obs_f, feats[k], comps) for k in order])
+            i = int(np.argmin(c))
+            lo_a, hi_a = cand.allowed
+            left = x[i - 1] if i > 0 else max(lo_a, x[i] - (x[1] - x[0]))
+            right = x[i + 1] if i < len(x) - 1 else min(hi_a, x[i] + (x[-1] - x[-2]))
+            for v in (0.5 * (left + x[i]), 0.5 * (x[i] + right)):
+                if lo_a <= v <= hi_a and min(abs(v - u) for u in values) > 1e-6 * (hi_a - lo_a):
+                    add(v)
+        order = np.argsort(values)
+        grid = np.asarray(values)[order]
+        chi2 = [chi2_discrepancy(obs_f, feats[k], comps) for k in order]
+        return grid, chi2, [sims[k] for k in order]
+
+    def _bootstrap_interval(self, observed, grid, grid_s, comps, allowed) -> dict:
+        """95 % percentile interval of the estimate over bootstrap resamples.
+
+        The components overlap (every observation is in the "all" stratum and in one stratum of each
+        covariate), so the deviance is not a chi-square of independent terms and a fixed
+        ``chi2_min + 3.84`` rule would give too narrow an interval. Each replicate resamples the
+        observations and, with one shared index draw (so the common random numbers of the grid are
+        kept), the simulated samples of the grid, then re-fits: the interval holds both the
+        sampling error of the recordings and the Monte Carlo error of the simulations.
+        """
+        lv = self.level
+        rng = np.random.default_rng(self.seed + 99)
+        ests = []
+        for _ in range(BOOTSTRAP):
+            ob_f = lv.features(lv.resample(observed, rng))
+            sim_seed = int(rng.integers(0, 2**31))
+            c = [chi2_discrepancy(ob_f, lv.features(lv.resample(gs, np.random.default_rng(sim_seed))), comps)
+                 for gs in grid_s]
+            ests.append(fitmod.profile_estimate(grid, c, allowed)["estimate"])
+        lo, hi = np.percentile(ests, [2.5, 97.5])
+        # the resolution of the evaluated values around the minimum is a floor of the uncertainty
+        i = int(np.argmin([chi2_discrepancy(lv.features(observed), lv.features(gs), comps) for gs in grid_s]))
+        step = 0.5 * max(grid[min(i + 1, len(grid) - 1)] - grid[i], grid[i] - grid[max(i - 1, 0)])
+        lo, hi = min(lo, grid[i] - step), max(hi, grid[i] + step)
+        return {"low": float(max(lo, allowed[0])), "high": float(min(hi, allowed[1])),
+                "interval": f"bootstrap percentile ({BOOTSTRAP} resamples), at least +/- half the local grid step"}
+
+    def _seed(self, cand, cands, j):
+        return self.seed + 1000 * (cands.index(cand) + 1) + j
+
+    def _result(self, verdict, mismatch, mechanism, params, ranked, before, after) -> DiagnosisResult:
+        return DiagnosisResult(verdict=verdict, mismatch=mismatch, mechanism=mechanism, parameters=params,
+                               candidates=ranked, fit_before=before, fit_after=after, level=self.level.name,
+                               seed=self.seed, setup=self.level.describe())
+
+
+def explains(table_after, chi2_before: float, chi2_after: float) -> bool:
+    """Whether a modelled mechanism explains the mismatch.
+
+    It must remove at least :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no
+    significant component with an effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise
+    recordings can still detect a small residual offset: that is an estimate off by a little, not
+    missing physics).
+    """
+    if not chi2_after < chi2_before or chi2_before <= 0:
+        return False
+    if 1.0 - chi2_after / chi2_before < MIN_DEVIANCE_REMOVED:
+        return False
+    sig = table_after[table_after["significant"]]
+    return bool((sig["effect_size"].abs() < MAX_RESIDUAL_EFFECT).all())
+
+
+def write_json(result: DiagnosisResult, path: Path) -> Path:
+    """Write ``report.json`` (NaN and numpy scalars made JSON-safe)."""
+    def clean(o):
+        if isinstance(o, dict):
+            return {str(k): clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, (np.floating, float)):
+            return None if not np.isfinite(o) else float(o)
+        if isinstance(o, np.integer):
+            return int(o)
+        if isinstance(o, (np.bool_,)):
+            return bool(o)
+        if isinstance(o, Path):
+            return str(o)
+        return o
+    d = result.to_dict()
+    d["fdr"] = FDR
+    path.write_text(json.dumps(clean(d), indent=2, sort_keys=False))
+    return path

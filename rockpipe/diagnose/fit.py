@@ -1,0 +1,190 @@
+"""Model it: parameter estimate of a mechanism, PSIS-LOO comparison and distributional distances.
+
+* :func:`profile_estimate`: the mechanism's parameter from a grid of
+  simulations, each scored by the synthetic-likelihood deviance
+  ``chi2(theta)`` (:func:`rockpipe.diagnose.locate.chi2_discrepancy`); the
+  estimate is the vertex of a parabola through the grid minimum and its two
+  neighbours, the 95 % interval the range where ``chi2 <= chi2_min + 3.84``
+  (linear interpolation between grid points).
+* :func:`loo_compare`: PSIS-LOO (``arviz.loo`` / ``arviz.compare``) of two
+  pointwise log-likelihood matrices (draws x observations) of the same
+  observations.
+* :func:`kde_log_likelihood`: the pointwise log predictive density of each
+  observation under a simulated sample split into draws (one Gaussian KDE
+  per draw).
+* :func:`energy_distances`: energy distance per component (scipy).
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import numpy as np
+from scipy import stats
+
+log = logging.getLogger(__name__)
+
+#: chi-square quantile of a 95 % one-parameter interval.
+CHI2_95 = 3.841
+
+
+def profile_estimate(values, chi2, allowed) -> dict:
+    """Estimate and 95 % interval of a parameter from its deviance on a grid.
+
+    Parameters
+    ----------
+    values : array_like
+        Parameter grid [units of the parameter], increasing.
+    chi2 : array_like
+        Deviance at each grid value [-].
+    allowed : (float, float)
+        Allowed range (the estimate is clipped to it).
+
+    Returns
+    -------
+    dict
+        estimate, low, high [units], chi2_min [-], at_edge (minimum on the first or last grid point).
+    """
+    x = np.asarray(values, float)
+    y = np.asarray(chi2, float)
+    i = int(np.argmin(y))
+    est = x[i]
+    if 0 < i < len(x) - 1:
+        xs, ys = x[i - 1:i + 2], y[i - 1:i + 2]
+        a, b, _ = np.polyfit(xs, ys, 2)
+        if a > 0:
+            est = float(np.clip(-b / (2 * a), xs[0], xs[-1]))
+    level = y[i] + CHI2_95
+
+    def crossing(j_in, j_out):
+        # linear interpolation of where chi2 crosses `level` between an inside and an outside grid point
+        y0, y1 = y[j_in], y[j_out]
+        if y1 == y0:
+            return x[j_out]
+        return x[j_in] + (level - y0) / (y1 - y0) * (x[j_out] - x[j_in])
+
+    lo_j = i
+    while lo_j > 0 and y[lo_j - 1] <= level:
+        lo_j -= 1
+    low = crossing(lo_j, lo_j - 1) if lo_j > 0 else x[0]
+    hi_j = i
+    while hi_j < len(x) - 1 and y[hi_j + 1] <= level:
+        hi_j += 1
+    high = crossing(hi_j, hi_j + 1) if hi_j < len(x) - 1 else x[-1]
+    lo_a, hi_a = allowed
+    return {"estimate": float(np.clip(est, lo_a, hi_a)), "low": float(max(low, lo_a)),
+            "high": float(min(high, hi_a)), "chi2_min": float(y[i]), "at_edge": bool(i in (0, len(x) - 1))}
+
+
+def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlier: float = 0.01) -> np.ndarray:
+    """Pointwise log predictive density of observations under draws of a simulated sample.
+
+    The simulated sample is split into ``draws`` equal parts (the Monte Carlo
+    uncertainty of the predictive stands in for posterior draws); each part
+    gives a Gaussian KDE (Scott's bandwidth). The predictive density is the
+    robust mixture ``(1 - eps) KDE + eps N(mean, 4 cov)`` with the mean and
+    covariance of observations and simulations pooled, so an observation
+    far outside the simulated range (or a model that never reaches it) gets a
+    finite, comparable density.
+
+    Parameters
+    ----------
+    obs : ndarray (n_obs, k)
+        Observed values (k dimensions) [units of the quantities].
+    sim : ndarray (n_sim, k)
+        Simulated values.
+    draws : int
+        Number of parts.
+    outlier : float
+        Weight ``eps`` of the broad component [-].
+
+    Returns
+    -------
+    ndarray (draws, n_obs)
+        Log densities [log of 1 / units^k].
+    """
+    obs = np.asarray(obs, float)
+    obs = obs[:, None] if obs.ndim == 1 else obs
+    sim = np.asarray(sim, float)
+    sim = sim.reshape(-1, obs.shape[1])
+    sim = sim[np.isfinite(sim).all(1)]
+    n_obs, k = obs.shape
+    pooled = np.concatenate([obs, sim]) if len(sim) else obs
+    cov = np.atleast_2d(np.cov(pooled.T)) if len(pooled) > 1 else np.eye(k)
+    cov = 4.0 * cov + 1e-9 * np.eye(k)
+    broad = stats.multivariate_normal(pooled.mean(0), cov, allow_singular=True).logpdf(obs)
+    broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,))
+    out = np.tile(broad + np.log(outlier), (draws, 1))
+    parts = np.array_split(np.arange(len(sim)), draws)
+    for j, idx in enumerate(parts):
+        part = sim[idx]
+        if len(part) <= k + 1 or np.any(part.std(0) == 0):
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                kde = stats.gaussian_kde(part.T)
+                dens = np.atleast_1d(kde.logpdf(obs.T))
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+        out[j] = np.logaddexp(np.log1p(-outlier) + dens, broad + np.log(outlier))
+    return out
+
+
+def loo_compare(ll_a: np.ndarray, ll_b: np.ndarray, names=("baseline", "fitted")) -> dict:
+    """PSIS-LOO of two models of the same observations, with arviz.
+
+    Parameters
+    ----------
+    ll_a, ll_b : ndarray (draws, n_obs)
+        Pointwise log-likelihoods.
+
+    Returns
+    -------
+    dict
+        elpd_<name> and se_<name>, elpd_diff (second minus first; positive = the second predicts the
+        observations better), dse (standard error of the difference), pareto_k_max per model.
+    """
+    import arviz as az
+
+    models, out = {}, {}
+    for name, ll in zip(names, (ll_a, ll_b)):
+        ll = np.asarray(ll, float)
+        idata = az.from_dict(posterior={"mu": np.zeros((1, ll.shape[0]))},
+                             log_likelihood={"y": ll[None]})
+        models[name] = idata
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loo = az.loo(idata, pointwise=True)
+        out[f"elpd_{name}"] = round(float(loo.elpd_loo), 3)
+        out[f"se_{name}"] = round(float(loo.se), 3)
+        out[f"pareto_k_max_{name}"] = round(float(np.nanmax(np.asarray(loo.pareto_k))), 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        table = az.compare(models, ic="loo")
+    first = table.index[0]
+    diff = float(table.loc[names[1] if first == names[0] else names[0], "elpd_diff"])
+    dse = float(table.loc[names[1] if first == names[0] else names[0], "dse"])
+    # arviz reports the difference to the best model (>= 0); sign it as "second minus first"
+    out["elpd_diff"] = round(diff if first == names[1] else -diff, 3)
+    out["dse"] = round(dse, 3)
+    return out
+
+
+def energy_distances(obs: dict, sim: dict) -> dict:
+    """Energy distance per component ``{name: distance}`` between observed and simulated marginals.
+
+    Each component is divided by the observed standard deviation first, so the distances of
+    components in different units are comparable [-].
+    """
+    out = {}
+    for name, a in obs.items():
+        a = np.asarray(a, float)
+        b = np.asarray(sim.get(name, []), float)
+        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+        if len(a) < 2 or len(b) < 2:
+            continue
+        sd = a.std(ddof=1) or 1.0
+        out[name] = round(float(stats.energy_distance(a / sd, b / sd)), 5)
+    return out

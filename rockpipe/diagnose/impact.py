@@ -1,0 +1,252 @@
+"""Impact level: recorded single impacts against the DEM model of the described soil and boulder.
+
+Observations (:func:`read_impact_observations`): one row per impact with
+``v_in`` [m/s], ``alpha_in`` [deg from the surface], ``omega_in`` [rad/s],
+``vt_out``, ``vn_out`` [m/s], optional ``omega_out`` [rad/s],
+``boulder_radius`` [m], ``id``. The set-up is an
+:class:`rockpipe.diagnose.impact_sim.ImpactSetup` (``SETUP.toml``).
+
+The predictive sample of a model is the DEM's response to the *observed*
+incident conditions, each simulated ``replicates`` times on other impact
+points (:func:`rockpipe.diagnose.impact_sim.simulate_impacts`; a stand-in
+simulator with the same signature can be injected, e.g. in unit tests).
+
+Quantities: vt_out, vn_out, omega_out (when recorded) and the normal
+restitution ``e_n = vn_out / (v_in sin alpha_in)``; strata: all, and
+tertiles of alpha_in, v_in, omega_in and boulder_radius (those that vary).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from rockpipe.errors import InputError
+
+from .locate import Component
+from .name import Candidate
+
+log = logging.getLogger(__name__)
+
+REQUIRED = ("v_in", "alpha_in", "omega_in", "vt_out", "vn_out")
+OUTPUTS = ("vt_out", "vn_out", "omega_out", "e_n")
+COVARIATES = ("alpha_in", "v_in", "omega_in", "boulder_radius")
+#: Strata per covariate (quantile bins of the observed conditions).
+N_BINS = 3
+
+
+def read_impact_observations(source) -> pd.DataFrame:
+    """Recorded impacts from a CSV path or a DataFrame, validated (schema in docs/diagnose.md)."""
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputError("observed", str(path), "an existing CSV file")
+        df = pd.read_csv(path, comment="#")
+    else:
+        df = pd.DataFrame(source).copy()
+    missing = [c for c in REQUIRED if c not in df.columns]
+    if missing:
+        raise InputError(f"observed column '{missing[0]}'", "missing", f"the columns {list(REQUIRED)}")
+    for c in REQUIRED + tuple(c for c in ("omega_out", "boulder_radius") if c in df.columns):
+        df[c] = pd.to_numeric(df[c], errors="coerce")
+        if not np.isfinite(df[c]).all():
+            raise InputError(f"observed {c}", f"row {int(np.nonzero(~np.isfinite(df[c]))[0][0])}", "finite numbers")
+    if ((df["v_in"] <= 0) | (df["v_in"] > 200)).any():
+        raise InputError("observed v_in", float(df["v_in"].min()), "0 < v_in <= 200 m/s")
+    if ((df["alpha_in"] <= 0) | (df["alpha_in"] > 90)).any():
+        raise InputError("observed alpha_in", float(df["alpha_in"].min()), "0 < alpha_in <= 90 deg")
+    if "boulder_radius" in df and (df["boulder_radius"] <= 0).any():
+        raise InputError("observed boulder_radius", float(df["boulder_radius"].min()), "> 0 m")
+    if len(df) < 10:
+        raise InputError("observed rows", len(df), "at least 10 recorded impacts")
+    return df.reset_index(drop=True)
+
+
+def normal_restitution(df: pd.DataFrame) -> np.ndarray:
+    """``e_n = vn_out / (v_in sin alpha_in)`` [-]."""
+    return df["vn_out"].to_numpy(float) / (df["v_in"].to_numpy(float) * np.sin(np.radians(df["alpha_in"])))
+
+
+class ImpactLevel:
+    """Simulator of the impact level for :class:`rockpipe.diagnose.core.Diagnosis`.
+
+    Parameters
+    ----------
+    observed : DataFrame
+        Recorded impacts (their incident conditions are the ones simulated).
+    setup : ImpactSetup or path
+        The described soil and boulder (anything with ``with_mechanism`` and ``mechanism_spec``
+        when a stand-in simulator is used).
+    simulator : callable, optional
+        ``simulator(setup, conditions, seed=..., cache_dir=..., progress=...) -> DataFrame``;
+        default :func:`rockpipe.diagnose.impact_sim.simulate_impacts` (the DEM).
+    mechanisms : sequence of str, optional
+        Catalogue subset (default: every key of ``IMPACT_MECHANISMS``).
+    replicates : int
+        Simulated impacts per observed condition.
+    cache_dir : path, optional
+        Passed to the simulator.
+    grid_points : int
+        Values of each mechanism's parameter simulated for the fit.
+    """
+
+    name = "impact"
+
+    def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
+                 cache_dir=None, grid_points: int = 5, progress: bool = False):
+        if simulator is None:
+            from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
+            simulator = simulate_impacts
+            if isinstance(setup, (str, Path)):
+                setup = ImpactSetup.from_toml(setup)
+            names = list(IMPACT_MECHANISMS)
+        else:
+            names = list(getattr(simulator, "mechanisms", ()))
+        if mechanisms is not None:
+            for m in mechanisms:
+                if m not in names:
+                    raise InputError("mechanism", m, f"one of {names}")
+            names = list(mechanisms)
+        if not isinstance(replicates, int) or replicates < 1:
+            raise InputError("replicates", replicates, "an integer >= 1")
+        self.observed = read_impact_observations(observed)
+        self.setup = setup
+        self.simulator = simulator
+        self.mechanism_names = names
+        self.replicates = replicates
+        self.cache_dir = cache_dir
+        self.grid_points = int(grid_points)
+        self.progress = progress
+        cols = ["v_in", "alpha_in", "omega_in"] + (["boulder_radius"] if "boulder_radius" in self.observed else [])
+        self.conditions = pd.concat([self.observed[cols]] * replicates, ignore_index=True)
+        self.has_omega = "omega_out" in self.observed
+        self._bins = self._strata_edges()
+        self._cache: dict = {}
+
+    def _strata_edges(self) -> dict:
+        edges = {}
+        for c in COVARIATES:
+            if c not in self.observed:
+                continue
+            v = self.observed[c].to_numpy(float)
+            if np.unique(v).size < 2:
+                continue
+            e = np.unique(np.quantile(v, np.linspace(0, 1, N_BINS + 1)))
+            if len(e) >= 3:
+                edges[c] = e
+        return edges
+
+    def _stratum(self, c, e, k):
+        closing = "]" if k == len(e) - 2 else ")"
+        return f"{c} in [{e[k]:.3g}, {e[k + 1]:.3g}{closing}"
+
+    def describe(self) -> dict:
+        d = self.setup.to_dict() if hasattr(self.setup, "to_dict") else {"setup": repr(self.setup)}
+        return {"setup": d, "n_observed": len(self.observed), "replicates": self.replicates,
+                "mechanisms": self.mechanism_names, "strata": {k: v.tolist() for k, v in self._bins.items()}}
+
+    def candidates(self) -> list[Candidate]:
+        out = []
+        for name in self.mechanism_names:
+            spec = self.setup.mechanism_spec(name)
+            lo, hi = spec.allowed
+            base = spec.baseline
+            probes = []
+            for far in (lo, hi):
+                if abs(far - base) > 0.2 * (hi - lo):
+                    probes += [base + 0.5 * (far - base), base + 0.95 * (far - base)]
+            out.append(Candidate(name, "everywhere", spec.parameter, spec.units, float(base), (float(lo), float(hi)),
+                                 tuple(float(p) for p in probes), spec.doc, {}))
+        return out
+
+    def grid(self, candidate: Candidate) -> np.ndarray:
+        lo, hi = candidate.allowed
+        pad = 0.02 * (hi - lo)
+        return np.linspace(lo + pad, hi - pad, self.grid_points)
+
+    def simulate(self, candidate: Candidate | None, value: float | None, seed: int) -> pd.DataFrame:
+        key = (None if candidate is None else candidate.mechanism, None if value is None else round(float(value), 9),
+               int(seed))
+        if key in self._cache:
+            return self._cache[key]
+        setup = self.setup if candidate is None else self.setup.with_mechanism(candidate.mechanism, value)
+        out = self.simulator(setup, self.conditions, seed=int(seed), cache_dir=self.cache_dir,
+                             progress=self.progress)
+        if "status" in out:
+            out = out[out["status"] == "ok"]
+        out = out.reset_index(drop=True)
+        self._cache[key] = out
+        return out
+
+    def components(self, observed, baseline) -> list[Component]:
+        qs = [q for q in OUTPUTS if q != "omega_out" or self.has_omega]
+        comps = [Component(q, "all", position=float("nan")) for q in qs]
+        for c, e in self._bins.items():
+            for k in range(len(e) - 1):
+                mid = 0.5 * (e[k] + e[k + 1])
+                comps += [Component(q, self._stratum(c, e, k), position=mid) for q in qs]
+        return comps
+
+    def features(self, sample: pd.DataFrame) -> dict:
+        df = sample
+        vals = {q: df[q].to_numpy(float) for q in ("vt_out", "vn_out") }
+        if self.has_omega and "omega_out" in df:
+            vals["omega_out"] = df["omega_out"].to_numpy(float)
+        vals["e_n"] = normal_restitution(df)
+        f = {(q, "all"): v for q, v in vals.items()}
+        for c, e in self._bins.items():
+            x = df[c].to_numpy(float)
+            idx = np.clip(np.searchsorted(e, x, side="right") - 1, 0, len(e) - 2)
+            for k in range(len(e) - 1):
+                m = idx == k
+                for q, v in vals.items():
+                    f[(q, self._stratum(c, e, k))] = v[m]
+        return f
+
+    def marginals(self, sample: pd.DataFrame) -> dict:
+        out = {"vt_out [m/s]": sample["vt_out"].to_numpy(float), "vn_out [m/s]": sample["vn_out"].to_numpy(float),
+               "e_n [-]": normal_restitution(sample)}
+        if self.has_omega and "omega_out" in sample:
+            out["omega_out [rad/s]"] = sample["omega_out"].to_numpy(float)
+        return out
+
+    def log_likelihood(self, observed: pd.DataFrame, sample: pd.DataFrame, draws: int) -> np.ndarray:
+        """Gaussian predictive per observation: mean and sd of the simulated impacts of its (alpha, v) cell.
+
+        Draws are bootstrap resamples of the cell's simulated impacts (fixed seed 0).
+        """
+        from scipy import stats
+        comps = ["vt_out", "vn_out"] + (["omega_out"] if self.has_omega and "omega_out" in sample else [])
+        keys_o = self._cells(observed)
+        keys_s = self._cells(sample)
+        rng = np.random.default_rng(0)
+        ll = np.zeros((draws, len(observed)))
+        for cell in np.unique(keys_o):
+            io = np.nonzero(keys_o == cell)[0]
+            is_ = np.nonzero(keys_s == cell)[0]
+            if len(is_) < 3:
+                is_ = np.arange(len(sample))
+            for c in comps:
+                xs = sample[c].to_numpy(float)[is_]
+                xo = observed[c].to_numpy(float)[io]
+                for d in range(draws):
+                    b = xs[rng.integers(0, len(xs), len(xs))]
+                    sd = max(b.std(ddof=1), 1e-3 * (abs(b.mean()) + 1e-3))
+                    ll[d, io] += stats.norm.logpdf(xo, b.mean(), sd)
+        return ll
+
+    def resample(self, observed: pd.DataFrame, rng) -> pd.DataFrame:
+        """Bootstrap resample of the recorded impacts (rows with replacement)."""
+        return observed.iloc[rng.integers(0, len(observed), len(observed))].reset_index(drop=True)
+
+    def _cells(self, df) -> np.ndarray:
+        key = np.zeros(len(df), dtype=np.int64)
+        for j, c in enumerate(("alpha_in", "v_in")):
+            if c in self._bins:
+                e = self._bins[c]
+                idx = np.clip(np.searchsorted(e, df[c].to_numpy(float), side="right") - 1, 0, len(e) - 2)
+                key = key * 10 + idx
+        return key

@@ -1,0 +1,229 @@
+"""The diagnosis report: ``report.json`` and a self-contained ``report.html`` (inline PNGs).
+
+Sections of the HTML: the summary in plain words, the located mismatch
+(table), the candidates and the chosen mechanism with its fitted parameter
+and 95 % interval, the fit before/after (deviance, PSIS-LOO, energy
+distances), CDFs of each component before/after against the recordings,
+standardized residuals against the locating covariate, and for the
+trajectory level a map of the stop points.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .core import DiagnosisResult, write_json
+
+log = logging.getLogger(__name__)
+
+
+def summary_text(r: DiagnosisResult) -> str:
+    """The verdict in plain words."""
+    n = len(r.mismatch)
+    if r.verdict == "consistent":
+        return (f"The recordings are consistent with the {r.level}-level model: none of the "
+                f"{r.fit_before.get('n_components', 0)} stratified checks disagrees at a false-discovery rate of "
+                f"1 %.")
+    top = r.mismatch[0]
+    where = f"{top['quantity']} ({top['where']})"
+    lead = (f"{n} of the {r.fit_before.get('n_components', 0)} stratified checks disagree; the strongest is "
+            f"{where}, observed mean {top['mean_observed']:.4g} against {top['mean_simulated']:.4g} simulated "
+            f"(standardized difference {top['effect_size']:+.2f}, q = {top['evidence']['q']:.2g}).")
+    if r.verdict == "missing_physics":
+        p = r.parameters
+        loo = r.fit_after.get("loo", {})
+        return (lead + f" The mismatch is explained by <b>{r.mechanism['name']}</b> at {r.mechanism['location']}: "
+                f"{p['name']} = {p['estimate']:.3g} {p['units']} (95 % interval {p['low']:.3g} to {p['high']:.3g}; "
+                f"absent = {p['baseline']:.3g}). With it, {r.fit_after.get('n_significant', 0)} checks disagree, "
+                f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f} and PSIS-LOO "
+                f"gains {loo.get('elpd_diff', float('nan')):.1f} (SE {loo.get('dse', float('nan')):.1f}).")
+    closest = r.fit_after.get("closest_candidate")
+    return (lead + " <b>No catalogued mechanism explains it</b>" +
+            (f" (the closest, {closest}, still leaves {r.fit_after.get('n_significant', '?')} checks in "
+             f"disagreement)" if closest else "") + ": the missing physics is unexplained.")
+
+
+def _png(fig) -> str:
+    import matplotlib.pyplot as plt
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _cdf_figure(level, samples):
+    import matplotlib.pyplot as plt
+    obs = level.marginals(samples["observed"])
+    base = level.marginals(samples["baseline"])
+    fitted = level.marginals(samples["fitted"]) if samples.get("fitted") is not None else {}
+    names = list(obs)
+    if not names:
+        return None
+    ncol = min(3, len(names))
+    nrow = int(np.ceil(len(names) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.2 * nrow), squeeze=False)
+    for ax, name in zip(axes.ravel(), names):
+        for data, lab, style in ((obs[name], "recorded", "k-"), (base.get(name), "baseline", "C0--"),
+                                 (fitted.get(name), "fitted", "C3-")):
+            if data is None or len(data) == 0:
+                continue
+            x = np.sort(np.asarray(data, float))
+            x = x[np.isfinite(x)]
+            ax.plot(x, np.arange(1, len(x) + 1) / len(x), style, label=lab, lw=1.4)
+        ax.set_xlabel(name)
+        ax.set_ylabel("CDF")
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Cumulative distributions: recordings, baseline and fitted model")
+    return _png(fig)
+
+
+def _residual_figure(samples, covariate_label):
+    import matplotlib.pyplot as plt
+    t0, t1 = samples["table_before"], samples.get("table_after")
+    if t0 is None or not len(t0):
+        return None
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    qs = list(dict.fromkeys(t0["quantity"]))
+    for j, q in enumerate(qs):
+        m = (t0["quantity"] == q) & np.isfinite(t0["position"])
+        if not m.any():
+            continue
+        ax.plot(t0.loc[m, "position"], t0.loc[m, "z"], "o--", color=f"C{j % 10}", label=f"{q} baseline", ms=4)
+        if t1 is not None:
+            m1 = (t1["quantity"] == q) & np.isfinite(t1["position"])
+            ax.plot(t1.loc[m1, "position"], t1.loc[m1, "z"], "s-", color=f"C{j % 10}", alpha=0.6, ms=4,
+                    label=f"{q} fitted")
+    ax.axhline(0, color="k", lw=0.8)
+    for v in (-3, 3):
+        ax.axhline(v, color="grey", lw=0.6, ls=":")
+    ax.set_xlabel(covariate_label)
+    ax.set_ylabel("z = (observed - simulated) / SE")
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("Standardized residuals of the stratified checks against the locating covariate")
+    return _png(fig)
+
+
+def _map_figure(level, samples, result):
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    if level.dem is not None:
+        xc, yc = level.dem.spec.centres()
+        cs = ax.contour(xc, yc, level.dem.data, levels=15, colors="0.7", linewidths=0.6)
+        ax.clabel(cs, fontsize=6, fmt="%.0f")
+        if level.zones.raster is not None:
+            zr = level.zones.raster
+            zx, zy = zr.spec.centres()
+            ax.contourf(zx, zy, zr.data, levels=np.arange(np.nanmin(zr.data) - 0.5, np.nanmax(zr.data) + 1),
+                        cmap="Pastel1", alpha=0.35)
+    for key, style, lab in (("baseline", dict(c="C0", s=3, alpha=0.25), "baseline stops"),
+                            ("fitted", dict(c="C3", s=3, alpha=0.25), "fitted-model stops"),
+                            ("observed", dict(c="k", s=6, marker="x"), "recorded stops")):
+        smp = samples.get(key)
+        if smp is not None and len(smp.stops):
+            ax.scatter(smp.stops["x"], smp.stops["y"], label=lab, **style)
+    for name, pts in zip(level.line_names, level.line_points):
+        p = np.asarray(pts)
+        ax.plot(p[:, 0], p[:, 1], "m-", lw=1)
+        ax.annotate(name, p[-1], fontsize=7, color="m")
+    o = level._origin
+    ax.plot(*o, "k^", ms=8, label="release")
+    cand = samples.get("candidate")
+    if cand is not None and "polygon" in cand.spec:
+        poly = np.asarray(cand.spec["polygon"] + (cand.spec["polygon"][0],))
+        ax.plot(poly[:, 0], poly[:, 1], "r-", lw=1.5, label=f"{cand.mechanism} area")
+    if level.dem is not None:
+        xc, yc = level.dem.spec.centres()
+        ax.set_xlim(xc[0], xc[-1])
+        ax.set_ylim(yc[0], yc[-1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title("Stop points: recordings, baseline and fitted model (zones shaded)")
+    return _png(fig)
+
+
+def _table(rows, columns) -> str:
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
+    body = ""
+    for r in rows:
+        body += "<tr>" + "".join(f"<td>{html.escape(_fmt(r.get(c)))}</td>" for c in columns) + "</tr>"
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+    return str(v)
+
+
+def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> DiagnosisResult:
+    """Write ``report.json`` and ``report.html`` into ``out_dir``; sets their paths on ``result``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result.report_json = out / "report.json"
+    result.report_html = out / "report.html"
+    write_json(result, result.report_json)
+    figs = []
+    cdf = _cdf_figure(level, samples)
+    if cdf:
+        figs.append(("CDFs before and after", cdf))
+    cov = "distance along the slope s [m] (lines: their position)" if level.name == "trajectory" else \
+        "covariate of the stratum (mid-bin value; alpha_in [deg], v_in [m/s], omega_in [rad/s], radius [m])"
+    res = _residual_figure(samples, cov)
+    if res:
+        figs.append(("Residuals against the locating covariate", res))
+    if level.name == "trajectory":
+        figs.append(("Map", _map_figure(level, samples, result)))
+    mism = [{"quantity": m["quantity"], "where": m["where"], "effect size": m["effect_size"],
+             "observed": m["mean_observed"], "simulated": m["mean_simulated"], "q": m["evidence"]["q"]}
+            for m in result.mismatch]
+    cands = [{"rank": c["rank"], "mechanism": c["mechanism"], "location": c["location"],
+              "share explained": c["share_explained"], "AIC - baseline": c["delta_aic_baseline"],
+              "estimate": (c.get("estimate") or {}).get("estimate"), "deviance fitted": c.get("chi2_fitted"),
+              "checks failing after": c.get("n_significant_after"), "explains": c.get("explains")}
+             for c in result.candidates]
+    fit_rows = []
+    for lab, f in (("before (baseline)", result.fit_before), ("after (fitted)", result.fit_after)):
+        fit_rows.append({"model": lab, "deviance chi2": f.get("chi2"), "checks failing": f.get("n_significant"),
+                         "elpd_loo": f.get("elpd_loo"), "energy distances": f.get("energy_distance")})
+    loo = result.fit_after.get("loo")
+    p = result.parameters
+    param_html = (f"<p><b>{html.escape(p['name'])}</b> = {p['estimate']:.4g} {html.escape(p['units'])} "
+                  f"(95 % interval {p['low']:.4g} to {p['high']:.4g}; absent = {p['baseline']:.4g}"
+                  f"{'; the estimate is at the edge of the grid' if p.get('at_edge') else ''})</p>") if p else ""
+    mech_html = (f"<p>{html.escape(result.mechanism['name'])} at {html.escape(result.mechanism['location'])}: "
+                 f"{html.escape(result.mechanism['doc'])}</p>") if result.mechanism else "<p>none named</p>"
+    css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;"
+           "font-size:0.85em;margin:0.5em 0}td,th{border:1px solid #ccc;padding:3px 6px}th{background:#eee}"
+           ".verdict{font-size:1.2em;padding:0.6em;background:#f4f4f4;border-left:5px solid #c33}"
+           "img{max-width:100%}")
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>rockpipe diagnose {result.level}</title>"
+             f"<style>{css}</style></head><body>",
+             f"<h1>Mismatch diagnosis ({html.escape(result.level)} level)</h1>",
+             f"<p class='verdict'>Verdict: <b>{html.escape(result.verdict)}</b>. {summary_text(result)}</p>",
+             f"<h2>Located mismatch</h2>{_table(mism, ['quantity', 'where', 'effect size', 'observed', 'simulated', 'q']) if mism else '<p>none</p>'}",
+             f"<h2>Mechanism</h2>{mech_html}{param_html}",
+             f"<h2>Candidates</h2>{_table(cands, list(cands[0]) if cands else [])}",
+             f"<h2>Fit before and after</h2>{_table(fit_rows, list(fit_rows[0]))}",
+             (f"<p>PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE {loo['dse']:.2f}; "
+              f"max Pareto k {loo['pareto_k_max_baseline']:.2f} / {loo['pareto_k_max_fitted']:.2f}.</p>"
+              if loo else "")]
+    for title, img in figs:
+        parts.append(f"<h2>{html.escape(title)}</h2><img src='data:image/png;base64,{img}' alt='{html.escape(title)}'>")
+    parts.append(f"<p style='font-size:0.8em;color:#666'>seed {result.seed}; set-up: "
+                 f"{html.escape(str(result.setup))}</p></body></html>")
+    result.report_html.write_text("\n".join(parts))
+    return result

@@ -1,0 +1,546 @@
+"""Trajectory level: field recordings against the trajectory engine on the described scenario.
+
+Observations (:func:`read_trajectory_observations`): stop points ``x, y``
+[m] and/or evaluation-line records ``line, height`` [m], ``energy`` [kJ],
+optional ``speed`` [m/s]. The scenario is a ``rockpipe trajectory run``
+TOML file (:func:`rockpipe.trajectory.scenario.load_scenario`).
+
+Quantities (stratum in brackets): runout ``s`` and lateral position ``l``
+of the stop points along/across the mean downslope direction from the
+release (all), the lateral spread ``|l - l_ref|`` (all), the fraction of
+boulders passing beyond distance ``d`` along the slope (five distances:
+the baseline's 10-90 % runout quantiles), the fraction stopping in each
+zone, and per evaluation line: H^max [m], Ec^max [kJ], speed [m/s] and the
+fraction of boulders crossing it.
+
+Mechanisms (:data:`TRAJECTORY_MECHANISMS`): ``zone_dissipation`` (per
+zone), ``forest`` and ``terrain_roughness`` (per band along the slope), and
+``air_drag`` (everywhere, the null control). They are simulated with the
+engine extensions of :mod:`rockpipe.trajectory.extensions` when that module
+is installed; without it, ``zone_dissipation`` (matrix bounce laws: the
+zone's operator scaled by ``1 - factor``) and ``terrain_roughness`` (DEM
+terrains: a Gaussian random field added to the DEM) fall back to the
+implementations here, and ``forest`` / ``air_drag`` are left out of the
+catalogue (logged, and listed in the report's set-up).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from rockpipe.errors import InputError
+
+from .locate import Component
+from .name import Candidate
+
+log = logging.getLogger(__name__)
+
+#: Runout quantiles of the baseline at which the pass-beyond fractions are tested [%].
+PASS_QUANTILES = (10, 30, 50, 70, 90)
+#: Number of bands along the slope for the area-located mechanisms.
+N_BANDS = 3
+#: Correlation length of the roughness random field [m].
+ROUGHNESS_CORRELATION = 6.0
+#: Seed of the roughness realisation of the candidates (the field is one realisation of the mechanism).
+ROUGHNESS_SEED = 12345
+
+
+@dataclass(frozen=True)
+class MechanismInfo:
+    """Catalogue entry of a trajectory-level mechanism."""
+
+    name: str
+    parameter: str
+    units: str
+    baseline: float
+    allowed: tuple
+    probes: tuple
+    grid: tuple
+    located_by: str          # "zone", "band" or "everywhere"
+    doc: str
+
+
+TRAJECTORY_MECHANISMS = {
+    "zone_dissipation": MechanismInfo(
+        "zone_dissipation", "factor", "-", 0.0, (0.0, 0.95), (0.15, 0.45),
+        (0.05, 0.15, 0.3, 0.5, 0.75), "zone",
+        "a zone absorbs more energy than its bounce law says (cohesive fine soil, vegetation): the reflected "
+        "velocity of every impact in it is reduced by the factor; fewer boulders pass beyond the zone, "
+        "lower energies and heights at lines after it"),
+    "forest": MechanismInfo(
+        "forest", "stem_density", "stems/ha", 0.0, (0.0, 3000.0), (250.0, 800.0),
+        (80.0, 250.0, 500.0, 900.0, 1500.0), "band",
+        "tree impacts in an area remove a share of the kinetic energy of the part of the path below the tree "
+        "height: runout shortened beyond the stand, energies drop in it, passing heights barely change"),
+    "terrain_roughness": MechanismInfo(
+        "terrain_roughness", "amplitude", "m", 0.0, (0.0, 3.0), (0.3, 0.9),
+        (0.15, 0.35, 0.6, 0.9, 1.4), "band",
+        "an area rougher than the DEM (blocks, ruts): random impact normals widen the lateral spread and "
+        "scatter heights; more energy lost in oblique impacts"),
+    "air_drag": MechanismInfo(
+        "air_drag", "drag_coefficient", "-", 0.0, (0.0, 2.0), (0.5, 1.5),
+        (0.1, 0.5, 1.0, 1.5, 2.0), "everywhere",
+        "quadratic air drag in flight: for boulders (0.1-5 m^3) a loss of well under 1 % of the speed per "
+        "flight, the null control (it should not be named where absent)"),
+}
+
+
+@dataclass
+class TrajectorySample:
+    """Observed or simulated trajectory-level data.
+
+    Attributes
+    ----------
+    stops : pandas.DataFrame
+        Stop points: x, y [m] (empty when not observed).
+    lines : pandas.DataFrame
+        Line records: line (name), height [m], energy [kJ], speed [m/s] (NaN when not measured).
+    n_released : int
+        Boulders released (the number of stop points when observed).
+    """
+
+    stops: pd.DataFrame
+    lines: pd.DataFrame
+    n_released: int
+
+    @property
+    def has_stops(self) -> bool:
+        return len(self.stops) > 0
+
+    @property
+    def has_speed(self) -> bool:
+        return len(self.lines) > 0 and bool(np.isfinite(self.lines["speed"]).any())
+
+
+def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
+    """Observed field recordings from a CSV path or a DataFrame (schema in docs/diagnose.md).
+
+    A row with a ``line`` value is a line record (``height`` [m], ``energy`` [kJ], optional
+    ``speed`` [m/s]); a row without one is a stop point (``x``, ``y`` [m]).
+    """
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputError("observed", str(path), "an existing CSV file")
+        df = pd.read_csv(path, comment="#")
+    else:
+        df = pd.DataFrame(source).copy()
+    if "line" not in df.columns and not {"x", "y"} <= set(df.columns):
+        raise InputError("observed columns", list(df.columns), "stop points (x, y [m]) and/or line records "
+                                                               "(line, height [m], energy [kJ])")
+    is_line = df["line"].notna() & (df["line"].astype(str).str.strip() != "") if "line" in df else \
+        pd.Series(False, index=df.index)
+    stops = df[~is_line]
+    stops_out = pd.DataFrame({"x": [], "y": []})
+    if len(stops):
+        for c in ("x", "y"):
+            if c not in stops:
+                raise InputError(f"observed column '{c}'", "missing", "x and y [m] for the stop-point rows")
+        xy = stops[["x", "y"]].apply(pd.to_numeric, errors="coerce")
+        bad = ~np.isfinite(xy.to_numpy()).all(1)
+        if bad.any():
+            raise InputError("observed x, y", f"row {int(np.nonzero(bad)[0][0])}", "finite coordinates [m]")
+        stops_out = xy.reset_index(drop=True).astype(float)
+    recs = df[is_line]
+    lines_out = pd.DataFrame({"line": pd.Series([], dtype=object), "height": [], "energy": [], "speed": []})
+    if len(recs):
+        for c in ("height", "energy"):
+            if c not in recs:
+                raise InputError(f"observed column '{c}'", "missing", "height [m] and energy [kJ] for line rows")
+        h = pd.to_numeric(recs["height"], errors="coerce").to_numpy(float)
+        e = pd.to_numeric(recs["energy"], errors="coerce").to_numpy(float)
+        sp = pd.to_numeric(recs["speed"], errors="coerce").to_numpy(float) if "speed" in recs else \
+            np.full(len(recs), np.nan)
+        if not (np.isfinite(h) & (h >= 0)).all():
+            raise InputError("observed height", "a negative or missing value", "heights >= 0 m")
+        if not (np.isfinite(e) & (e >= 0)).all():
+            raise InputError("observed energy", "a negative or missing value", "energies >= 0 kJ")
+        names = recs["line"].astype(str).str.strip().to_numpy()
+        if line_names is not None:
+            unknown = sorted(set(names) - set(line_names))
+            if unknown:
+                raise InputError("observed line", unknown, f"names of the scenario's lines {list(line_names)}")
+        lines_out = pd.DataFrame({"line": names, "height": h, "energy": e, "speed": sp})
+    return TrajectorySample(stops_out, lines_out, n_released=len(stops_out))
+
+
+def _extensions_module():
+    try:
+        from rockpipe.trajectory import extensions
+        return extensions
+    except ImportError:
+        return None
+
+
+def _engine_takes_extensions() -> bool:
+    import inspect
+
+    from rockpipe.trajectory.engine import simulate
+    return "extensions" in inspect.signature(simulate).parameters
+
+
+def band_polygon(origin, u, s0: float, s1: float, half_width: float = 1e4) -> tuple:
+    """Rectangle ``s0 <= s <= s1`` along the unit direction ``u`` from ``origin``, across the slope [m]."""
+    v = np.array([-u[1], u[0]])
+    o = np.asarray(origin, float)
+    corners = [o + s0 * u - half_width * v, o + s1 * u - half_width * v, o + s1 * u + half_width * v,
+               o + s0 * u + half_width * v]
+    return tuple((float(p[0]), float(p[1])) for p in corners)
+
+
+def gaussian_random_field(shape, cell: float, correlation_length: float, seed: int) -> np.ndarray:
+    """Unit-variance Gaussian random field on a grid (white noise smoothed by a Gaussian kernel) [-].
+
+    Parameters
+    ----------
+    shape : (nrows, ncols)
+    cell : float
+        Cell size [m].
+    correlation_length : float
+        Standard deviation of the smoothing kernel [m].
+    seed : int
+    """
+    from scipy.ndimage import gaussian_filter
+    noise = np.random.default_rng(seed).standard_normal(shape)
+    f = gaussian_filter(noise, sigma=max(correlation_length / cell, 0.5), mode="reflect")
+    sd = f.std()
+    return f / sd if sd > 0 else f
+
+
+def roughened_dem(dem, amplitude: float, correlation_length: float, seed: int, polygon=None):
+    """DEM heights plus ``amplitude`` [m] times a unit Gaussian random field, only inside ``polygon``."""
+    from matplotlib.path import Path as MPath
+
+    from rockpipe.trajectory.grid import Raster
+    spec = dem.spec
+    f = gaussian_random_field(dem.data.shape, spec.dx, correlation_length, seed)
+    if polygon is not None:
+        xc, yc = spec.centres()
+        X, Y = np.meshgrid(xc, yc)
+        inside = MPath(np.asarray(polygon)).contains_points(np.column_stack([X.ravel(), Y.ravel()]))
+        f = f * inside.reshape(f.shape)
+    return Raster(dem.data + amplitude * f, spec, crs=dem.crs)
+
+
+def dissipative_zone_law(law, zones, zone: int, factor: float):
+    """Fallback zone dissipation for a matrix law: the zone's operator ``A`` scaled by ``1 - factor``.
+
+    Returns a new (law, zones) pair: the zone gets its own grain-shape key whose nodes hold
+    ``(1 - factor) M_a`` and ``(1 - factor)^2 Sigma_a`` (so every reflected velocity in it is
+    ``(1 - factor)`` times the baseline's for the same draw).
+    """
+    from rockpipe.trajectory.bounce import MatrixBounceLaw
+    from rockpipe.trajectory.zones import SoilParams, Zones
+    if not isinstance(law, MatrixBounceLaw):
+        raise InputError("bounce.law", type(law).__name__, "'matrix' or 'library' for zone_dissipation without "
+                                                           "rockpipe.trajectory.extensions")
+    nodes = {}
+    for shape, (_, items) in law._shapes.items():
+        for r, M, L, _, _ in items:
+            nodes[(shape, r)] = (M, L @ L.transpose(0, 2, 1))
+    soils = dict(zip(zones.ids.tolist(), zones.soils))
+    if zone not in soils:
+        raise InputError("zone", zone, f"one of the scenario's zones {sorted(soils)}")
+    s = soils[zone]
+    key = f"{s.grain_shape}~dissipative"
+    k = 1.0 - factor
+    for (shape, r), (M, S) in list(nodes.items()):
+        if shape == s.grain_shape:
+            nodes[(key, r)] = (k * M, k * k * S)
+    soils[zone] = SoilParams(s.mean_radius, key, dict(s.extra))
+    return MatrixBounceLaw(nodes), Zones(zones.raster, soils, default=zones.default)
+
+
+class TrajectoryLevel:
+    """Simulator of the trajectory level for :class:`rockpipe.diagnose.core.Diagnosis`.
+
+    Parameters
+    ----------
+    scenario : Scenario or str or Path
+        A loaded scenario or its TOML path.
+    n_boulders : int
+        Boulders per simulation (default: the scenario's ``simulation.n_boulders``, at least 2000).
+    mechanisms : sequence of str, optional
+        Catalogue subset (default: every available mechanism).
+    workers : int, optional
+        Threads of the compiled engine.
+    """
+
+    name = "trajectory"
+
+    def __init__(self, scenario, n_boulders: int | None = None, mechanisms=None, workers: int | None = 1):
+        from rockpipe.trajectory.scenario import Scenario, load_scenario
+        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        sc = self.scenario
+        self.surf, self.zones, self.release, self.law, lines = sc.load()
+        self.line_names = [n for n, _ in lines]
+        self.line_points = [p for _, p in lines]
+        self.n_boulders = int(n_boulders if n_boulders is not None else max(sc.n_boulders, 2000))
+        if self.n_boulders < 50:
+            raise InputError("n_boulders", self.n_boulders, ">= 50 simulated boulders")
+        self.workers = workers
+        self.dem = None
+        if sc.terrain_path.suffix.lower() in (".asc", ".tif", ".tiff"):
+            from rockpipe.trajectory.io import read_raster
+            self.dem = read_raster(sc.terrain_path, crs=sc.terrain_crs, name="terrain.path")
+        self.ext = _extensions_module() if _engine_takes_extensions() else None
+        self.available, self.unavailable = self._available(mechanisms)
+        self._cache: dict = {}
+        self._origin = self._release_origin()
+        self._axis = None
+
+    # -- catalogue -----------------------------------------------------------------------
+    def _available(self, wanted):
+        names = list(TRAJECTORY_MECHANISMS) if wanted is None else list(wanted)
+        for n in names:
+            if n not in TRAJECTORY_MECHANISMS:
+                raise InputError("mechanism", n, f"one of {list(TRAJECTORY_MECHANISMS)}")
+        from rockpipe.trajectory.bounce import MatrixBounceLaw
+        ok, missing = [], {}
+        for n in names:
+            if self.ext is not None:
+                ok.append(n)
+            elif n == "zone_dissipation" and isinstance(self.law, MatrixBounceLaw):
+                ok.append(n)
+            elif n == "terrain_roughness" and self.dem is not None:
+                ok.append(n)
+            else:
+                missing[n] = "needs rockpipe.trajectory.extensions (engine extensions not installed)"
+        for n, why in missing.items():
+            log.warning("mechanism %s left out of the catalogue: %s", n, why)
+        return ok, missing
+
+    def _release_origin(self) -> np.ndarray:
+        r = self.release
+        if r.polygons:
+            return np.mean(np.concatenate([np.asarray(p, float) for p in r.polygons]), axis=0)
+        return np.mean(np.atleast_2d(np.asarray(r.points, float)), axis=0)
+
+    def candidates(self) -> list[Candidate]:
+        out = []
+        self._ensure_axis()
+        for name in self.available:
+            info = TRAJECTORY_MECHANISMS[name]
+            if info.located_by == "zone":
+                locs = [(f"zone {z}", {"zone": int(z)}) for z in self.zones.ids.tolist()]
+            elif info.located_by == "band":
+                locs = [(f"band {a:.0f}-{b:.0f} m", {"band": (a, b), "polygon": band_polygon(self._origin,
+                                                                                              self._axis, a, b)})
+                        for a, b in self.bands]
+            else:
+                locs = [("everywhere", {})]
+            for loc, spec in locs:
+                out.append(Candidate(name, loc, info.parameter, info.units, info.baseline, info.allowed,
+                                     info.probes, info.doc, spec))
+        return out
+
+    def grid(self, candidate: Candidate) -> np.ndarray:
+        return np.asarray(TRAJECTORY_MECHANISMS[candidate.mechanism].grid, float)
+
+    def describe(self) -> dict:
+        return {"scenario": str(self.scenario.source_path) if self.scenario.source_path else None,
+                "n_boulders_simulated": self.n_boulders, "lines": self.line_names,
+                "zones": self.zones.ids.tolist(), "mechanisms": self.available,
+                "mechanisms_unavailable": self.unavailable,
+                "extensions": self.ext is not None,
+                "downslope_direction": None if self._axis is None else [round(float(v), 5) for v in self._axis],
+                "release_origin": [float(v) for v in self._origin],
+                "bands": [list(b) for b in getattr(self, "bands", [])]}
+
+    # -- simulation ------------------------------------------------------------------------
+    def simulate(self, candidate: Candidate | None, value: float | None, seed: int,
+                 extra: dict | None = None) -> TrajectorySample:
+        """Simulate the scenario (with one mechanism switched on) and return its sample (cached)."""
+        key = (None if candidate is None else candidate.label, None if value is None else round(float(value), 9),
+               int(seed), None if extra is None else repr(sorted(extra.items())))
+        if key in self._cache:
+            return self._cache[key]
+        res = self._run(candidate, value, seed, extra or {})
+        sample = self._sample(res)
+        self._cache[key] = sample
+        if candidate is None and extra is None and self._axis is None:
+            self._set_axis(sample)
+        return sample
+
+    def _run(self, cand, value, seed, extra):
+        from rockpipe.trajectory.engine import simulate
+        from rockpipe.trajectory.terrain import surface_from_dem
+        surf, zones, law, kwargs = self.surf, self.zones, self.law, dict(self.scenario.simulate_kwargs)
+        kwargs.pop("workers", None)
+        kwargs.update(record_paths=0, record_impacts=0)     # only the end points and line records are used
+        ext_kw = {}
+        dem = self.dem
+        if "tilt_deg" in extra:                       # out-of-catalogue effect of the blind benchmark
+            dem = tilted_dem(dem, extra["tilt_deg"], self._axis)
+            surf = surface_from_dem(dem)
+        if cand is not None and value is not None and value != cand.baseline:
+            name, spec = cand.mechanism, cand.spec
+            E = self.ext
+            if name == "zone_dissipation":
+                if E is not None:
+                    ext_kw["extensions"] = E.Extensions(zone_dissipation=(E.ZoneDissipation(spec["zone"], value),))
+                else:
+                    law, zones = dissipative_zone_law(law, zones, spec["zone"], value)
+            elif name == "terrain_roughness":
+                seed_r = extra.get("roughness_seed", ROUGHNESS_SEED)
+                if E is not None and dem is self.dem:
+                    surf = E.roughen_terrain(surf, value, ROUGHNESS_CORRELATION, seed_r, polygon=spec["polygon"])
+                else:
+                    surf = surface_from_dem(roughened_dem(dem, value, ROUGHNESS_CORRELATION, seed_r,
+                                                          spec["polygon"]))
+            elif name == "forest":
+                ext_kw["extensions"] = E.Extensions(forests=(E.Forest(spec["polygon"], value),))
+            elif name == "air_drag":
+                ext_kw["extensions"] = E.Extensions(air_drag=E.AirDrag(value))
+        import warnings
+        with warnings.catch_warnings():
+            # R_b/R_m clamping of the law is the scenario's business, reported by `trajectory run`, not here
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return simulate(surf, zones, self.release, law, self.n_boulders, seed, lines=self.line_points,
+                            workers=self.workers, **kwargs, **ext_kw)
+
+    def _sample(self, res) -> TrajectorySample:
+        stopped = res.reason == 1
+        stops = pd.DataFrame({"x": res.stop_position[stopped, 0], "y": res.stop_position[stopped, 1]})
+        rows = []
+        for k, name in enumerate(self.line_names):
+            c = res.line_crossed[:, k]
+            e = res.line_ecmax[c, k]
+            m = res.mass[c]
+            rows.append(pd.DataFrame({"line": name, "height": res.line_hmax[c, k], "energy": e / 1e3,
+                                      "speed": np.sqrt(2 * e / m)}))
+        lines = pd.concat(rows, ignore_index=True) if rows else \
+            pd.DataFrame({"line": [], "height": [], "energy": [], "speed": []})
+        return TrajectorySample(stops, lines, n_released=int(stopped.sum()))
+
+    # -- components and features --------------------------------------------------------------
+    def _ensure_axis(self):
+        if self._axis is None:
+            self.simulate(None, None, 0)
+
+    def _set_axis(self, base: TrajectorySample):
+        xy = base.stops[["x", "y"]].to_numpy()
+        d = xy.mean(0) - self._origin if len(xy) else np.array([1.0, 0.0])
+        nrm = np.hypot(*d)
+        self._axis = d / nrm if nrm > 0 else np.array([1.0, 0.0])
+        s, l = self._sl(xy)
+        self.l_ref = float(np.median(l)) if len(l) else 0.0
+        self.pass_distances = [float(np.round(np.percentile(s, q), 1)) for q in PASS_QUANTILES] if len(s) else []
+        s_end = float(np.percentile(s, 97)) if len(s) else 100.0
+        edges = np.linspace(0.0, s_end, N_BANDS + 1)
+        self.bands = [(float(round(a)), float(round(b))) for a, b in zip(edges[:-1], edges[1:])]
+
+    def _sl(self, xy):
+        u = self._axis
+        v = np.array([-u[1], u[0]])
+        rel = np.asarray(xy, float) - self._origin
+        return rel @ u, rel @ v
+
+    def components(self, observed: TrajectorySample, baseline: TrajectorySample) -> list[Component]:
+        self._ensure_axis()
+        comps = []
+        if observed.has_stops:
+            comps += [Component("runout", "all", position=0.0), Component("lateral", "all", position=0.0),
+                      Component("lateral_spread", "all", position=0.0)]
+            comps += [Component("pass_beyond", f"s > {d:g} m", binary=True, position=d) for d in self.pass_distances]
+            if len(self.zones.ids) > 1:
+                comps += [Component("stops_in_zone", f"zone {z}", binary=True, position=float(z))
+                          for z in self.zones.ids.tolist()]
+        if len(observed.lines):
+            for k, name in enumerate(self.line_names):
+                pos = float(self._sl(np.asarray(self.line_points[k], float).mean(0)[None])[0][0])
+                comps += [Component("H_max", f"line {name}", position=pos),
+                          Component("Ec_max", f"line {name}", position=pos)]
+                if observed.has_speed:
+                    comps.append(Component("speed", f"line {name}", position=pos))
+                if observed.has_stops:
+                    comps.append(Component("crossed", f"line {name}", binary=True, position=pos))
+        return comps
+
+    def features(self, sample: TrajectorySample) -> dict:
+        self._ensure_axis()
+        f = {}
+        xy = sample.stops[["x", "y"]].to_numpy()
+        if len(xy):
+            s, l = self._sl(xy)
+            f[("runout", "all")] = s
+            f[("lateral", "all")] = l
+            f[("lateral_spread", "all")] = np.abs(l - self.l_ref)
+            for d in self.pass_distances:
+                f[("pass_beyond", f"s > {d:g} m")] = (s > d).astype(float)
+            if len(self.zones.ids) > 1:
+                z = self.zones.ids[self.zones.zone_index(xy[:, 0], xy[:, 1])]
+                for zid in self.zones.ids.tolist():
+                    f[("stops_in_zone", f"zone {zid}")] = (z == zid).astype(float)
+        n = max(sample.n_released, 1)
+        for name in self.line_names:
+            rec = sample.lines[sample.lines["line"] == name]
+            f[("H_max", f"line {name}")] = rec["height"].to_numpy(float)
+            f[("Ec_max", f"line {name}")] = rec["energy"].to_numpy(float)
+            f[("speed", f"line {name}")] = rec["speed"].to_numpy(float)
+            c = min(len(rec), n)
+            f[("crossed", f"line {name}")] = np.r_[np.ones(c), np.zeros(n - c)] if len(xy) else np.zeros(0)
+        return f
+
+    def marginals(self, sample: TrajectorySample) -> dict:
+        f = self.features(sample)
+        out = {}
+        if ("runout", "all") in f:
+            out["runout [m]"] = f[("runout", "all")]
+            out["lateral [m]"] = f[("lateral", "all")]
+        for name in self.line_names:
+            rec = sample.lines[sample.lines["line"] == name]
+            if len(rec):
+                out[f"H_max {name} [m]"] = rec["height"].to_numpy(float)
+                out[f"Ec_max {name} [kJ]"] = rec["energy"].to_numpy(float)
+        return out
+
+    def log_likelihood(self, observed: TrajectorySample, sample: TrajectorySample, draws: int) -> np.ndarray:
+        """Pointwise log density of every observation (stop points in (s, l); line records in (H, log Ec))."""
+        from .fit import kde_log_likelihood
+        parts = []
+        if observed.has_stops:
+            so, lo = self._sl(observed.stops[["x", "y"]].to_numpy())
+            ss, ls = self._sl(sample.stops[["x", "y"]].to_numpy())
+            parts.append(kde_log_likelihood(np.column_stack([so, lo]), np.column_stack([ss, ls]), draws))
+        for name in self.line_names:
+            ro = observed.lines[observed.lines["line"] == name]
+            if not len(ro):
+                continue
+            rs = sample.lines[sample.lines["line"] == name]
+            parts.append(kde_log_likelihood(np.column_stack([ro["height"], np.log1p(ro["energy"])]),
+                                            np.column_stack([rs["height"], np.log1p(rs["energy"])]), draws))
+        return np.concatenate(parts, axis=1) if parts else np.zeros((draws, 0))
+
+    def resample(self, observed: TrajectorySample, rng) -> TrajectorySample:
+        """Bootstrap resample: stop points and line records, each with replacement."""
+        st, li = observed.stops, observed.lines
+        st = st.iloc[rng.integers(0, len(st), len(st))].reset_index(drop=True) if len(st) else st
+        li = li.iloc[rng.integers(0, len(li), len(li))].reset_index(drop=True) if len(li) else li
+        return TrajectorySample(st, li, observed.n_released)
+
+    def sl(self, xy):
+        """Distance along (s) and across (l) the slope [m] of points ``xy``."""
+        self._ensure_axis()
+        return self._sl(xy)
+
+
+def tilted_dem(dem, tilt_deg: float, axis):
+    """DEM tilted sideways by ``tilt_deg`` [deg] across the downslope ``axis`` (a side-slope bias).
+
+    Out of the catalogue on purpose: the blind benchmark uses it to check that a mismatch no
+    catalogued mechanism produces is reported as unexplained.
+    """
+    from rockpipe.trajectory.grid import Raster
+    if dem is None:
+        raise InputError("terrain.path", "a mesh", "a DEM for the side-slope benchmark effect")
+    xc, yc = dem.spec.centres()
+    X, Y = np.meshgrid(xc, yc)
+    v = np.array([-axis[1], axis[0]])
+    across = X * v[0] + Y * v[1]
+    return Raster(dem.data + np.tan(np.radians(tilt_deg)) * (across - across.mean()), dem.spec, crs=dem.crs)

@@ -1,0 +1,225 @@
+"""A self-contained HTML report: inline CSS, PNG figures as base64 data URIs, no JavaScript.
+
+Build a :class:`HtmlReport` from blocks (:class:`Paragraph`, :class:`KeyValues`,
+:class:`Table`, :class:`Figure`, :class:`Note`, :class:`Link`) grouped in
+:class:`Section` s and write it with :meth:`HtmlReport.write`. The file opens
+in any browser without network access or other files (links to other local
+reports excepted). Every text is HTML-escaped; numbers go through :func:`fmt`.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import InputError
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+CSS = """
+body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; max-width: 1100px;
+       margin: 2em auto; padding: 0 1em; color: #222; line-height: 1.45; }
+h1 { border-bottom: 2px solid #444; padding-bottom: .2em; }
+h2 { border-bottom: 1px solid #bbb; margin-top: 2em; }
+.subtitle { color: #555; margin-top: -.6em; }
+.summary { background: #f3f6fa; border: 1px solid #c9d6e6; padding: .6em 1.2em; border-radius: 4px; }
+.note { background: #fff6e0; border-left: 4px solid #e0a800; padding: .4em .8em; margin: .8em 0; }
+.note.bad { background: #fdecec; border-left-color: #c0392b; }
+table { border-collapse: collapse; margin: .8em 0; font-size: 92%; }
+th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
+th { background: #eee; }
+td:first-child, th:first-child { text-align: left; }
+table.kv td:first-child { font-weight: 600; background: #fafafa; }
+figure { margin: 1em 0; }
+figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { color: #444; font-size: 90%; }
+caption { caption-side: top; text-align: left; color: #444; font-size: 95%; padding-bottom: .3em; }
+code { background: #f4f4f4; padding: 0 .2em; }
+"""
+
+
+def fmt(value, digits: int = 3, unit: str = "") -> str:
+    """A number with ``digits`` significant digits (plus ``unit``), ``-`` for None/NaN; other values as text."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        text = f"{value:,}"
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            return "-"
+        text = f"{value:.{digits}g}"
+        if "e" in text and 1e-3 <= abs(value) < 1e7:   # keep plain notation for moderate numbers
+            text = f"{value:.{max(digits - 1 - int(math.floor(math.log10(abs(value)))), 0)}f}"
+    else:
+        return str(value)
+    return f"{text} {unit}".rstrip() if unit else text
+
+
+def png_data_uri(path: str | Path) -> str:
+    """``data:image/png;base64,...`` of a PNG file (InputError if it is missing or not a PNG)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("figure", str(path), "an existing PNG file")
+    data = path.read_bytes()
+    if not data.startswith(PNG_SIGNATURE):
+        raise InputError("figure", str(path), "a PNG file (the file does not start with the PNG signature)")
+    return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+
+
+def _e(text) -> str:
+    return html.escape(str(text), quote=True)
+
+
+@dataclass
+class Paragraph:
+    """A paragraph of plain text (escaped)."""
+
+    text: str
+
+    def html(self) -> str:
+        return f"<p>{_e(self.text)}</p>"
+
+
+@dataclass
+class Note:
+    """A highlighted remark; ``bad=True`` for a warning that changes how results read."""
+
+    text: str
+    bad: bool = False
+
+    def html(self) -> str:
+        return f'<div class="note{" bad" if self.bad else ""}">{_e(self.text)}</div>'
+
+
+@dataclass
+class Link:
+    """A link to another file (relative to the report), with a short text."""
+
+    href: str
+    text: str
+
+    def html(self) -> str:
+        return f'<p><a href="{_e(self.href)}">{_e(self.text)}</a></p>'
+
+
+@dataclass
+class KeyValues:
+    """A two-column table of labelled values (values formatted with :func:`fmt`)."""
+
+    items: list                      # [(label, value)] or [(label, value, unit)]
+    caption: str = ""
+
+    def html(self) -> str:
+        rows = []
+        for item in self.items:
+            label, value, unit = (*item, "")[:3] if len(item) == 2 else item
+            rows.append(f"<tr><td>{_e(label)}</td><td>{_e(fmt(value, unit=unit))}</td></tr>")
+        cap = f"<caption>{_e(self.caption)}</caption>" if self.caption else ""
+        return f'<table class="kv">{cap}{"".join(rows)}</table>'
+
+
+@dataclass
+class Table:
+    """A table: ``columns`` (header texts) and ``rows`` (lists of values, formatted with :func:`fmt`)."""
+
+    columns: list
+    rows: list
+    caption: str = ""
+    digits: int = 3
+
+    def __post_init__(self):
+        for k, row in enumerate(self.rows):
+            if len(row) != len(self.columns):
+                raise InputError(f"rows[{k}]", len(row), f"{len(self.columns)} values (one per column)")
+
+    @classmethod
+    def from_frame(cls, frame, caption: str = "", index: bool = True, digits: int = 3) -> "Table":
+        """From a pandas DataFrame (the index as the first column when ``index``)."""
+        cols = ([frame.index.name or ""] if index else []) + [str(c) for c in frame.columns]
+        rows = [([idx] if index else []) + list(vals) for idx, vals in zip(frame.index, frame.itertuples(index=False))]
+        return cls(cols, [[_py(v) for v in r] for r in rows], caption, digits)
+
+    def html(self) -> str:
+        head = "".join(f"<th>{_e(c)}</th>" for c in self.columns)
+        body = "".join("<tr>" + "".join(f"<td>{_e(fmt(v, self.digits))}</td>" for v in row) + "</tr>"
+                       for row in self.rows)
+        cap = f"<caption>{_e(self.caption)}</caption>" if self.caption else ""
+        return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _py(v):
+    """numpy scalars -> Python scalars (for fmt)."""
+    return v.item() if hasattr(v, "item") else v
+
+
+@dataclass
+class Figure:
+    """A PNG figure, embedded as base64 (read when the report is rendered)."""
+
+    path: Path
+    caption: str = ""
+
+    def html(self) -> str:
+        cap = f"<figcaption>{_e(self.caption)}</figcaption>" if self.caption else ""
+        return f'<figure><img alt="{_e(self.caption or Path(self.path).name)}" src="{png_data_uri(self.path)}">{cap}</figure>'
+
+
+@dataclass
+class Section:
+    """A titled section: a list of blocks rendered in order."""
+
+    title: str
+    blocks: list = field(default_factory=list)
+    anchor: str = ""
+
+    def html(self) -> str:
+        anchor = f' id="{_e(self.anchor)}"' if self.anchor else ""
+        return f"<section{anchor}><h2>{_e(self.title)}</h2>" + "".join(b.html() for b in self.blocks) + "</section>"
+
+
+@dataclass
+class HtmlReport:
+    """A report: a title, a summary box (blocks) and sections.
+
+    Examples
+    --------
+    >>> r = HtmlReport("Demo", summary=[Paragraph("ok")], sections=[Section("A", [KeyValues([("x", 1.5, "m")])])])
+    >>> "<td>1.5 m</td>" in r.render()
+    True
+    """
+
+    title: str
+    subtitle: str = ""
+    summary: list = field(default_factory=list)
+    sections: list = field(default_factory=list)
+
+    def render(self) -> str:
+        """The HTML document (str)."""
+        sub = f'<p class="subtitle">{_e(self.subtitle)}</p>' if self.subtitle else ""
+        summary = ('<div class="summary"><h2>Summary</h2>' + "".join(b.html() for b in self.summary) + "</div>"
+                   if self.summary else "")
+        toc = ""
+        if self.sections:
+            toc = "<nav><ol>" + "".join(
+                f'<li><a href="#{_e(s.anchor)}">{_e(s.title)}</a></li>' if s.anchor else f"<li>{_e(s.title)}</li>"
+                for s in self.sections) + "</ol></nav>"
+        body = "".join(s.html() for s in self.sections)
+        return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+                f'<meta name="viewport" content="width=device-width, initial-scale=1">'
+                f"<title>{_e(self.title)}</title><style>{CSS}</style></head><body>"
+                f"<h1>{_e(self.title)}</h1>{sub}{summary}{toc}{body}</body></html>\n")
+
+    def write(self, path: str | Path) -> Path:
+        """Render and write atomically (a reader never sees a partial file)."""
+        import os
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(self.render(), encoding="utf-8")
+        os.replace(tmp, path)
+        return path

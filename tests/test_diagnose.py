@@ -1,0 +1,230 @@
+"""Mismatch discovery (rockpipe.diagnose): the method on fixed small cases.
+
+Impact-level cases use a tiny analytic stand-in simulator (no DEM); trajectory-level cases use the
+real trajectory engine on the small synthetic slope with few boulders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rockpipe.diagnose import diagnose_impact, diagnose_trajectory
+from rockpipe.diagnose.fit import kde_log_likelihood, loo_compare, profile_estimate
+from rockpipe.diagnose.locate import Component, benjamini_hochberg, compare_components
+from rockpipe.errors import InputError
+
+
+# -- the method's pieces --------------------------------------------------------------------
+def test_benjamini_hochberg_matches_definition():
+    p = np.array([0.01, 0.04, 0.03, 0.5, 0.002])
+    q = benjamini_hochberg(p)
+    order = np.argsort(p)
+    n = len(p)
+    expect = np.empty(n)
+    running = 1.0
+    for rank in range(n, 0, -1):
+        i = order[rank - 1]
+        running = min(running, p[i] * n / rank)
+        expect[i] = running
+    np.testing.assert_allclose(q, expect)
+
+
+def test_compare_components_finds_a_shift_and_only_it():
+    rng = np.random.default_rng(3)
+    comps = [Component("a", "all"), Component("b", "all"), Component("c", "all", binary=True)]
+    sim = {("a", "all"): rng.normal(0, 1, 3000), ("b", "all"): rng.normal(5, 2, 3000),
+           ("c", "all"): (rng.random(3000) < 0.3).astype(float)}
+    obs = {("a", "all"): rng.normal(0.5, 1, 200), ("b", "all"): rng.normal(5, 2, 200),
+           ("c", "all"): (rng.random(200) < 0.3).astype(float)}
+    t = compare_components(obs, sim, comps).set_index("quantity")
+    assert bool(t.loc["a", "significant"]) and abs(t.loc["a", "effect_size"] - 0.5) < 0.2
+    assert not t.loc["b", "significant"] and not t.loc["c", "significant"]
+
+
+def test_profile_estimate_recovers_the_minimum_and_an_interval():
+    x = np.linspace(0, 1, 7)
+    chi2 = 100 * (x - 0.4) ** 2 + 3
+    est = profile_estimate(x, chi2, (0, 1))
+    assert abs(est["estimate"] - 0.4) < 0.02
+    # chi2 <= min + 3.84 <=> |x - 0.4| <= 0.196 (the grid interpolation widens it a little)
+    assert 0.15 < est["low"] < 0.25 and 0.55 < est["high"] < 0.65
+
+
+def test_loo_prefers_the_predictive_that_generated_the_data():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(0, 1, (150, 1))
+    good = kde_log_likelihood(obs, rng.normal(0, 1, (2000, 1)), draws=10)
+    bad = kde_log_likelihood(obs, rng.normal(1.5, 1, (2000, 1)), draws=10)
+    loo = loo_compare(bad, good)
+    assert loo["elpd_diff"] > 3 * loo["dse"] > 0
+
+
+# -- impact level with a stand-in simulator ------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    name: str
+    parameter: str
+    units: str
+    baseline: float
+    allowed: tuple
+    doc: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ToySetup:
+    """Stand-in set-up: restitution scales vn_out, rolling friction scales omega_out and vt_out a little."""
+
+    restitution: float = 1.0
+    rolling_friction: float = 0.0
+    cohesion: float = 0.0          # out of the catalogue: removes a fixed speed from vn_out
+
+    SPECS = {"contact_damping": _Spec("contact_damping", "restitution", "-", 1.0, (0.1, 1.0), "damping"),
+             "rolling_resistance": _Spec("rolling_resistance", "rolling_friction", "-", 0.0, (0.0, 1.0), "roll")}
+
+    def mechanism_spec(self, name):
+        if name not in self.SPECS:
+            raise InputError("mechanism", name, f"one of {list(self.SPECS)}")
+        s = self.SPECS[name]
+        return dataclasses.replace(s, baseline=self.restitution if name == "contact_damping" else
+                                   self.rolling_friction)
+
+    def with_mechanism(self, name, value):
+        s = self.mechanism_spec(name)
+        if not s.allowed[0] <= value <= s.allowed[1]:
+            raise InputError(f"{name}.{s.parameter}", value, f"in {s.allowed}")
+        field = "restitution" if name == "contact_damping" else "rolling_friction"
+        return dataclasses.replace(self, **{field: float(value)})
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+
+def toy_simulator(setup, conditions, *, seed=0, cache_dir=None, progress=False):
+    rng = np.random.default_rng(seed)
+    n = len(conditions)
+    a = np.radians(conditions["alpha_in"].to_numpy())
+    v = conditions["v_in"].to_numpy()
+    en = 0.45 * setup.restitution ** 0.7 * (1 + 0.15 * rng.standard_normal(n))
+    vn = np.maximum(en * v * np.sin(a) - setup.cohesion, 0.01)
+    vt = (0.75 - 0.15 * setup.rolling_friction) * v * np.cos(a) * (1 + 0.1 * rng.standard_normal(n))
+    om = (1 - 0.6 * setup.rolling_friction) * vt / 0.3 * (1 + 0.1 * rng.standard_normal(n))
+    out = conditions.copy()
+    out["vt_out"], out["vn_out"], out["omega_out"], out["status"] = vt, vn, om, "ok"
+    return out
+
+
+toy_simulator.mechanisms = ("contact_damping", "rolling_resistance")
+
+
+def _toy_observed(setup, n=120, seed=99):
+    rng = np.random.default_rng(seed)
+    cond = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n),
+                         "omega_in": np.zeros(n)})
+    return toy_simulator(setup, cond, seed=seed).drop(columns="status")
+
+
+def test_impact_null_case_is_consistent(tmp_path):
+    r = diagnose_impact(_toy_observed(ToySetup()), ToySetup(), tmp_path, simulator=toy_simulator, progress=False,
+                        replicates=4)
+    assert r.verdict == "consistent" and r.mismatch == [] and r.mechanism is None
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert {"verdict", "mismatch", "mechanism", "parameters", "candidates", "fit_before", "fit_after"} <= set(rep)
+
+
+def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
+    truth = ToySetup().with_mechanism("contact_damping", 0.45)
+    r = diagnose_impact(_toy_observed(truth), ToySetup(), tmp_path, simulator=toy_simulator, progress=False,
+                        replicates=4, grid_points=7)
+    assert r.verdict == "missing_physics"
+    assert r.mechanism["name"] == "contact_damping"
+    assert r.parameters["low"] <= 0.45 <= r.parameters["high"]
+    assert any(m["quantity"] in ("vn_out", "e_n") for m in r.mismatch)
+    assert r.fit_after["chi2"] < r.fit_before["chi2"] and r.fit_after["loo"]["elpd_diff"] > 0
+    html = (tmp_path / "report.html").read_text()
+    assert "data:image/png;base64," in html and "contact_damping" in html
+
+
+def test_impact_out_of_catalogue_effect_is_unexplained(tmp_path):
+    # a fixed loss of normal speed hits slow, grazing impacts hardest: restitution cannot mimic it
+    truth = dataclasses.replace(ToySetup(), cohesion=1.2)
+    r = diagnose_impact(_toy_observed(truth, n=200), ToySetup(), tmp_path, simulator=toy_simulator,
+                        progress=False, replicates=4, grid_points=7)
+    assert r.mismatch
+    assert r.verdict == "unexplained" and r.mechanism is None
+
+
+def test_impact_bad_observations_name_the_column(tmp_path):
+    obs = _toy_observed(ToySetup()).drop(columns="vn_out")
+    with pytest.raises(InputError, match="vn_out"):
+        diagnose_impact(obs, ToySetup(), tmp_path, simulator=toy_simulator, progress=False)
+    obs = _toy_observed(ToySetup())
+    obs.loc[3, "alpha_in"] = 120.0
+    with pytest.raises(InputError, match="alpha_in"):
+        diagnose_impact(obs, ToySetup(), tmp_path, simulator=toy_simulator, progress=False)
+
+
+# -- trajectory level on the synthetic slope ---------------------------------------------------
+@pytest.fixture(scope="module")
+def slope(tmp_path_factory):
+    from rockpipe.diagnose.synthetic import write_synthetic_scenario
+    from rockpipe.diagnose.trajectory import TrajectoryLevel
+    path = write_synthetic_scenario(tmp_path_factory.mktemp("slope"), n_boulders=600)
+    level = TrajectoryLevel(path, n_boulders=1200, mechanisms=["zone_dissipation"])
+    gen = TrajectoryLevel(path, n_boulders=250, mechanisms=["zone_dissipation"])
+    level.simulate(None, None, 0)
+    gen._axis, gen.l_ref, gen.pass_distances, gen.bands = level._axis, level.l_ref, level.pass_distances, level.bands
+    return path, level, gen
+
+
+def _obs_zone(gen, zone, factor, seed):
+    cand = [c for c in gen.candidates() if c.location == f"zone {zone}"][0]
+    return gen.simulate(cand, factor, seed)
+
+
+def test_trajectory_null_case_is_consistent(slope, tmp_path):
+    path, level, gen = slope
+    obs = gen.simulate(None, None, 4242)
+    r = diagnose_trajectory(obs, None, tmp_path, level=level, progress=False)
+    assert r.verdict == "consistent", r.mismatch
+
+
+def test_trajectory_hidden_zone_dissipation_is_located_and_fitted(slope, tmp_path):
+    path, level, gen = slope
+    obs = _obs_zone(gen, 2, 0.35, 4243)
+    r = diagnose_trajectory(obs, None, tmp_path, level=level, progress=False)
+    assert r.verdict == "missing_physics", (r.mismatch, r.candidates)
+    assert (r.mechanism["name"], r.mechanism["location"]) == ("zone_dissipation", "zone 2")
+    assert r.parameters["low"] <= 0.35 <= r.parameters["high"]
+    assert r.fit_after["improved"]
+    html = (tmp_path / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 3
+
+
+def test_trajectory_cli_writes_the_report(slope, tmp_path):
+    from rockpipe.cli import main
+    path, level, gen = slope
+    obs = gen.simulate(None, None, 4244)
+    rows = [obs.stops.assign(line="")[["x", "y", "line"]],
+            obs.lines[["line", "height", "energy"]]]
+    csv = tmp_path / "obs.csv"
+    pd.concat(rows, ignore_index=True).to_csv(csv, index=False)
+    code = main(["diagnose", "trajectory", "--observed", str(csv), "--scenario", str(path), "--out",
+                 str(tmp_path / "out"), "--boulders", "1200", "--mechanisms", "zone_dissipation", "--quiet"])
+    assert code == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["verdict"] == "consistent" and rep["level"] == "trajectory"
+
+
+def test_trajectory_observations_are_validated(slope):
+    from rockpipe.diagnose.trajectory import read_trajectory_observations
+    with pytest.raises(InputError, match="energy"):
+        read_trajectory_observations(pd.DataFrame({"line": ["L60"], "height": [1.0]}), ["L60"])
+    with pytest.raises(InputError, match="observed line"):
+        read_trajectory_observations(pd.DataFrame({"line": ["nope"], "height": [1.0], "energy": [3.0]}), ["L60"])
+    with pytest.raises(InputError, match="height"):
+        read_trajectory_observations(pd.DataFrame({"line": ["L60"], "height": [-1.0], "energy": [3.0]}), ["L60"])

@@ -1,0 +1,210 @@
+"""The report writer, its figures and hazard numbers, on small synthetic inputs (no engine, no Stan)."""
+
+import base64
+import json
+import re
+
+import numpy as np
+import pytest
+
+from rockpipe.demo import StageRecord
+from rockpipe.errors import InputError
+from rockpipe.report import Figure, HtmlReport, KeyValues, Note, Paragraph, Section, Table, fmt, png_data_uri
+from rockpipe.report.figures import bed_figure, el1_figure, hazard_maps
+from rockpipe.report.hazard import PAPER_EL1, distance_to_polyline, line_statistics, pass_frequency_limit, \
+    table2_comparison
+from rockpipe.report.main_job import summary_lines, write_report
+
+
+def _png(path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(1, 1))
+    ax.plot([0, 1], [0, 1])
+    fig.savefig(path, dpi=20)
+    plt.close(fig)
+    return path
+
+
+def test_fmt_numbers_and_missing_values():
+    assert fmt(None) == "-" and fmt(float("nan")) == "-" and fmt(float("inf")) == "-"
+    assert fmt(12345) == "12,345"
+    assert fmt(0.123456) == "0.123"
+    assert fmt(1.5, unit="m") == "1.5 m"
+    assert fmt(2.0e-7) == "2e-07"
+    assert fmt(213456.0) == "213456"         # moderate numbers stay plain
+    assert fmt(True) == "yes" and fmt("abc") == "abc"
+
+
+def test_png_is_embedded_and_non_png_refused(tmp_path):
+    p = _png(tmp_path / "a.png")
+    uri = png_data_uri(p)
+    assert uri.startswith("data:image/png;base64,")
+    assert base64.b64decode(uri.split(",", 1)[1]) == p.read_bytes()
+    (tmp_path / "b.png").write_text("not a png")
+    with pytest.raises(InputError, match="figure"):
+        png_data_uri(tmp_path / "b.png")
+    with pytest.raises(InputError, match="existing PNG"):
+        png_data_uri(tmp_path / "missing.png")
+
+
+def test_html_is_self_contained_and_escaped(tmp_path):
+    p = _png(tmp_path / "a.png")
+    report = HtmlReport("T <b>", subtitle="s", summary=[Paragraph("<script>alert(1)</script>")],
+                        sections=[Section("S1", [KeyValues([("height", 1.25, "m"), ("n", 3)]),
+                                                 Table(["a", "b"], [[1.0, None], ["x&y", 2]]),
+                                                 Note("careful", bad=True), Figure(p, "cap")], anchor="s1")])
+    out = report.write(tmp_path / "r.html")
+    text = out.read_text()
+    assert "<script" not in text and "&lt;script&gt;" in text
+    assert "T &lt;b&gt;" in text and "x&amp;y" in text
+    assert "<td>1.25 m</td>" in text and "<td>-</td>" in text
+    assert text.count("data:image/png;base64,") == 1
+    assert not re.search(r'(src|href)="(https?:)?//', text)        # nothing fetched from elsewhere
+    assert 'class="note bad"' in text and 'href="#s1"' in text
+
+
+def test_table_row_length_is_checked():
+    with pytest.raises(InputError, match=r"rows\[1\]"):
+        Table(["a", "b"], [[1, 2], [3]])
+
+
+def test_line_statistics_on_known_values():
+    crossed = np.array([True, False, True, True])
+    h = np.array([1.0, np.nan, 2.0, 3.0])
+    e = np.array([1000.0, np.nan, 2000.0, 6000.0])
+    s = line_statistics(crossed, h, e)
+    assert s["n_crossed"] == 3 and s["reach_probability"] == 0.75
+    assert s["H_mean"] == pytest.approx(2.0) and s["H_sd"] == pytest.approx(1.0)      # ddof = 1
+    assert s["Ec_mean"] == pytest.approx(3.0) and s["Ec_max"] == pytest.approx(6.0)   # kJ
+    assert s["H_p50"] == pytest.approx(2.0)
+    none = line_statistics(np.zeros(2, bool), np.full(2, np.nan), np.full(2, np.nan))
+    assert none["reach_probability"] == 0.0 and none["H_mean"] is None
+    with pytest.raises(InputError):
+        line_statistics(crossed, h[:2], e)
+
+
+def test_table2_comparison_ratios():
+    rows = table2_comparison({"H_mean": 2.8, "H_sd": 1.1, "Ec_mean": 102.5, "Ec_sd": None})
+    by = {(r["quantity"], r["statistic"]): r for r in rows}
+    assert by[("H^max", "mean")]["ratio_to_experiments"] == pytest.approx(2.0)
+    assert by[("H^max", "mean")]["experiments"] == PAPER_EL1["experiments"]["H_mean"]
+    assert by[("Ec^max", "mean")]["ratio_to_experiments"] == pytest.approx(0.5)
+    assert by[("Ec^max", "standard deviation")]["ratio_to_experiments"] is None
+    assert by[("Ec^max", "mean")]["paper simulations"] == 213.0
+
+
+def test_pass_frequency_limit_finds_the_farthest_cell():
+    xc, yc = np.arange(10) + 0.5, np.arange(4) + 0.5
+    f = np.zeros((4, 10))
+    f[1, :7] = 0.5
+    f[2, 8] = 0.005                          # below the level: not counted
+    lim = pass_frequency_limit(f, xc, yc, origin=(0.5, 1.5), level=0.01)
+    assert lim["distance"] == pytest.approx(6.0) and lim["x"] == pytest.approx(6.5) and lim["y"] == 1.5
+    assert lim["n_cells"] == 7 and lim["area"] == pytest.approx(7.0) and lim["at_grid_edge"] is False
+    f[1, 9] = 0.02                           # now the zone touches the downslope edge of the grid
+    assert pass_frequency_limit(f, xc, yc, origin=(0.5, 1.5))["at_grid_edge"] is True
+    assert pass_frequency_limit(f * 0, xc, yc, (0, 0))["distance"] is None
+    with pytest.raises(InputError, match="level"):
+        pass_frequency_limit(f, xc, yc, (0, 0), level=1.5)
+    with pytest.raises(InputError, match="frequency"):
+        pass_frequency_limit(f.T, xc, yc, (0, 0))
+
+
+def test_distance_to_polyline():
+    assert distance_to_polyline((0, 0), [[3, -1], [3, 1]]) == pytest.approx(3.0)
+    assert distance_to_polyline((0, 5), [[3, -1], [3, 1]]) == pytest.approx(5.0)
+
+
+def test_figures_write_pngs_and_check_inputs(tmp_path):
+    rng = np.random.default_rng(0)
+    b = bed_figure(rng.uniform(0, 5, 30), rng.uniform(0, 1, 30), np.full(30, 0.1), tmp_path / "bed.png",
+                   impact_points=[1, 2, 3])
+    e = el1_figure(rng.gamma(2, 0.7, 200), rng.gamma(2, 1e5, 200), tmp_path / "el1.png", reference=PAPER_EL1)
+    grid = rng.random((4, 12))
+    m = hazard_maps(0, 0, 5, 5, [("f", grid, "f [-]", True), ("h", grid * 2, "h [m]", False)],
+                    tmp_path / "maps.png", contour=[np.array([[0, 0], [10, 10]])], lines=[("EL1", np.array([[30, 0], [30, 20]]))],
+                    release=np.array([[5.0, 10.0]]))
+    for p in (b, e, m):
+        assert p.read_bytes().startswith(b"\x89PNG")
+    again = el1_figure(rng.gamma(2, 0.7, 5), rng.gamma(2, 1e5, 5), tmp_path / "el1b.png")
+    assert again.is_file()
+    with pytest.raises(InputError, match="bed"):
+        bed_figure([1, 2], [1], [0.1, 0.1], tmp_path / "x.png")
+    with pytest.raises(InputError, match="layers"):
+        hazard_maps(0, 0, 1, 1, [("a", grid, "", False), ("b", grid[:2], "", False)], tmp_path / "y.png")
+
+
+def _synthetic_stages():
+    el1 = {"line": "EL1", "n_boulders": 100, "n_crossed": 80, "reach_probability": 0.8,
+           "distance_from_release": 145.8, "H_mean": 1.6, "H_sd": 0.9, "H_p50": 1.2, "H_p95": 3.3, "H_p99": 4.4,
+           "H_max": 5.0, "Ec_mean": 250.0, "Ec_sd": 150.0, "Ec_p50": 210.0, "Ec_p95": 560.0, "Ec_p99": 700.0,
+           "Ec_max": 800.0}
+    traj = {"scenario": "/x/scenarios/vaujany/scenario.toml", "n_boulders": 100, "seed": 2006, "engine": "numba",
+            "simulate_seconds": 1.0, "volume": ["normal", 0.8, 0.15], "fall_height": 5.0,
+            "boulder_radius": {"mean": 0.57, "p1": 0.45, "p99": 0.66},
+            "soils": {"1": {"R_m": 0.25, "grain_shape": "sphere"}},
+            "law": {"source": "demo fit (one-node stand-in)", "substitute": True, "note": "STAND-IN NOTE"},
+            "n_clamped": 12, "end_reasons": {"stopped": 90, "left_terrain": 10}, "n_impacts": 5000,
+            "runout_stopped": {"p5": 100.0, "p50": 200.0, "p95": 300.0, "max": 400.0}, "lines": [el1], "el1": el1,
+            "table2": table2_comparison(el1), "table2_reference": PAPER_EL1,
+            "pass_frequency_limit": {"level": 0.01, "n_cells": 40, "distance": 310.0, "x": 320.0, "y": 50.0,
+                                     "area": 1000.0}, "run_folder": "trajectories"}
+    fit = {"n_impacts": 270, "n_points": 10, "grain_shape": "disc", "rb_rm": 1.0, "porosity": 0.164,
+           "diagnostics": {"diagnostics_ok": True, "rhat": 1.004, "ess_bulk": 2400.0, "ess_tail": 1700.0,
+                           "divergences": 0, "failures": []},
+           "R": {"vx": {"median_R": 0.98, "min_R": 0.5, "share_above": 0.8, "ok": True},
+                 "vy": {"median_R": 0.90, "min_R": 0.4, "share_above": 0.6, "ok": True}},
+           "R_threshold": 0.85, "simplified_ok": True,
+           "coefficients": [{"name": "a_xx", "mean": 0.5, "q5": 0.4, "q95": 0.6, "s_mean": 0.1}]}
+    diag = {"available": False, "message": "diagnosis: not available in this version"}
+    return {"fit": fit, "trajectories": traj, "diagnosis": diag}
+
+
+def test_summary_states_the_key_numbers():
+    lines = summary_lines(_synthetic_stages())
+    text = " ".join(lines)
+    assert "80.0 % of the boulders reach EL1 (146 m from the release" in text
+    assert "1.20 / 3.30 / 4.40 m" in text and "210 / 560 / 700 kJ" in text
+    assert "1.4 +- 1.1 m measured" in text and "205 +- 169 kJ measured" in text
+    assert "1 % pass-frequency limit" in text and "310 m from the release" in text and "beyond EL1" in text
+    assert "STAND-IN NOTE" in text
+    assert "diagnostics passed" in text and "vx 0.98" in text and "is acceptable" in text
+    assert "diagnosis: not available in this version" in text and "edge of the terrain model" not in text
+    stages = _synthetic_stages()
+    stages["fit"]["diagnostics"]["diagnostics_ok"] = False
+    stages["trajectories"]["pass_frequency_limit"].update(distance=100.0, at_grid_edge=True)
+    stages["diagnosis"] = {"available": True, "n_recorded": 200, "verdict": "missing_physics",
+                           "mechanism": "zone_dissipation", "location": "zone 1", "found_hidden_effect": True,
+                           "hidden": {"mechanism": "zone_dissipation", "location": "zone 1", "value": 0.15}}
+    text = " ".join(summary_lines(stages))
+    assert "diagnostics FAILED" in text and "short of EL1" in text and "edge of the terrain model" in text
+    assert "verdict missing_physics, named zone_dissipation at zone 1 - the hidden effect was found" in text
+
+
+def test_write_report_html_and_json_agree(tmp_path):
+    for name in ("bed.png", "figure7.png", "el1_table2.png", "hazard_maps.png"):
+        _png(tmp_path / name)
+    stages = _synthetic_stages()
+    stages["sample"] = {"grain_shape": "disc", "porosity": 0.164, "seed": 1, "n_points": 10}
+    stages["campaign"] = {"n_impacts": 270, "status_counts": {"ok": 270}, "grid": {"speed": [5.0]},
+                          "by_angle": {"columns": ["alpha", "v"], "rows": [[0.0, 1.0]]}}
+    records = {n: StageRecord(n, "done" if n != "diagnosis" else "unavailable", {}, {}, d, 1.5, "2026-01-01T00:00:00Z")
+               for n, d in stages.items()}
+    records["fit"].reused = True
+    html_path, json_path, lines = write_report(tmp_path, mode="quick", records=records,
+                                               provenance={"rockpipe_version": "0", "seeds": {"sample": 1},
+                                                           "packages": {"numpy": "1"}}, wall_time=3.0)
+    html = html_path.read_text()
+    payload = json.loads(json_path.read_text())
+    assert payload["summary"] == lines and payload["stages"]["trajectories"]["data"]["el1"]["reach_probability"] == 0.8
+    assert payload["stages"]["fit"]["reused_in_this_run"] is True
+    assert html.index("Summary") < html.index("Soil sample")           # the summary opens the report
+    assert html.count("data:image/png;base64,") == 4
+    assert "stand-in" in html and "not available in this version" in html and "reused" in html
+    assert "<script" not in html
+    # a missing figure is reported, not a crash
+    (tmp_path / "figure7.png").unlink()
+    html_path, _, _ = write_report(tmp_path, mode="quick", records=records, provenance={}, wall_time=1.0)
+    assert "figure figure7.png is missing" in html_path.read_text()
