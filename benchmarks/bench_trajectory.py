@@ -87,6 +87,8 @@ def main() -> None:
     rate = a.n / dt
     print(f"batch ({r.settings['engine']}, {a.workers} workers): {a.n} trajectories in {dt:.2f} s wall "
           f"({cpu:.2f} s CPU): {rate:.0f} trajectories/s, {rate / PEER:.2f} x the peer (RockGIS, 1,500/s on one core)")
+    print(f"  CPU per trajectory {1e6 * cpu / a.n:.0f} us -> {a.n / cpu:.0f} trajectories/s per core of CPU, "
+          f"{a.n / cpu / PEER:.2f} x the peer per core (load-independent to first order; wall depends on free cores)")
     print(f"  {r.n_impacts.mean():.1f} impacts/boulder (bounces and rolling onsets), {r.n_steps.mean():.0f} events/boulder "
           f"(flight cell steps and rolling steps)")
     ro = r.reason == 1

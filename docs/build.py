@@ -74,18 +74,17 @@ def main(argv: list[str] | None = None) -> int:
     code, wall, hashes = build(out, args.quick)
     print(f"docs: {'built' if code == 0 else 'FAILED'} in {wall:.0f} s, {len(hashes)} images, "
           f"{out / 'html' / 'index.html'}", flush=True)
-    if code != 0 or not args.check:
+    if not args.check or not hashes:
         return code
+    # the figures do not depend on the warnings: compare them even if the first build warned
     code2, wall2, hashes2 = build(out / "check", args.quick)
-    if code2 != 0:
-        print("docs: the second build FAILED", flush=True)
-        return code2
     differ = compare(hashes, hashes2)
-    print(f"docs: second build in {wall2:.0f} s; {len(hashes) - len(differ)} of {len(set(hashes) | set(hashes2))} "
-          f"images identical", flush=True)
+    print(f"docs: second build {'built' if code2 == 0 else 'FAILED'} in {wall2:.0f} s; "
+          f"{len(set(hashes) | set(hashes2)) - len(differ)} of {len(set(hashes) | set(hashes2))} images identical",
+          flush=True)
     for name in differ:
         print(f"docs: DIFFERS between the two builds: {name}", flush=True)
-    return 1 if differ else 0
+    return code or code2 or (1 if differ else 0)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ import logging
 import math
 import os
 import platform
+import shutil
 import sys
 import time
 import warnings
@@ -474,35 +475,73 @@ def needed_rb_rm(soils: dict, release, seed: int = RB_RANGE_SEED, n: int = 20_00
     return out
 
 
+#: The grain shape of the 2D DEM that stands for a scenario's shape when no posterior has that shape
+#: (discs are the 2D section of spheres; the paper's own DEM is 2D).
+SHAPE_ANALOGUES = {"sphere": "disc"}
+
+
 def library_range(index: dict, shape: str) -> tuple[float, float] | None:
     """Fitted R_b/R_m range of ``shape`` in a library index (None: shape not fitted)."""
     r = [float(e["rb_rm"]) for e in index.values() if str(e.get("grain_shape")) == shape and e.get("rb_rm") is not None]
     return (min(r), max(r)) if r else None
 
 
-def covers(index: dict, needed: dict) -> bool:
-    """Whether a library index has every needed shape over its whole needed R_b/R_m range."""
+def shape_map(index: dict, needed: dict) -> dict:
+    """``{scenario shape: library shape or None}``: the shape itself if fitted, else its 2D analogue if fitted."""
+    out = {}
+    for shape in needed:
+        if library_range(index, shape) is not None:
+            out[shape] = shape
+        elif SHAPE_ANALOGUES.get(shape) and library_range(index, SHAPE_ANALOGUES[shape]) is not None:
+            out[shape] = SHAPE_ANALOGUES[shape]
+        else:
+            out[shape] = None
+    return out
+
+
+def covers(index: dict, needed: dict, shapes: dict | None = None) -> bool:
+    """Whether a library index covers every needed shape (or its mapped shape) over its needed R_b/R_m range."""
+    shapes = shapes or {s: s for s in needed}
     for shape, (lo, hi) in needed.items():
-        rng = library_range(index, shape)
+        rng = library_range(index, shapes.get(shape) or shape)
         if rng is None or lo < rng[0] or hi > rng[1]:
             return False
     return True
 
 
 def find_shipped_library(data_dir: Path = DATA_DIR) -> Path | None:
-    """A posterior library shipped in ``rockpipe/data`` (a folder with ``index.json``), or None."""
+    """The posterior library shipped in ``rockpipe/data`` (``rockpipe.data.shipped_library_path``), or None."""
+    try:
+        from .data import shipped_library_path
+        return shipped_library_path()
+    except (ImportError, FileNotFoundError):
+        pass
     if not Path(data_dir).is_dir():
         return None
     found = sorted(p.parent for p in Path(data_dir).glob("**/index.json"))
     return found[0] if found else None
 
 
-def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path | None) -> tuple:
-    """The trajectory stage's bounce law and a description of where it comes from.
+def _library_law(lib, shapes: dict, porosity: dict):
+    """``lib.to_bounce_law`` on the mapped shapes; one porosity per shape, the scenario's if several."""
+    from .errors import InputError as _IE
+    wanted = sorted({v for v in shapes.values() if v})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)    # clamping / porosity notes go into the report instead
+        try:
+            return lib.to_bounce_law(grain_shapes=wanted)
+        except _IE:
+            por = {v: porosity.get(k) for k, v in shapes.items() if v and porosity.get(k) is not None}
+            return lib.to_bounce_law(grain_shapes=wanted, porosity=por or None)
 
-    Order: the demo's own fit when it covers every (grain shape, R_b/R_m) the scenario needs; else a
-    shipped posterior library (clamped with a note where it does not cover); else the demo's fit as a
-    one-node law relabelled to the scenario's grain shapes (a stand-in, said so in the report).
+
+def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path | None) -> tuple:
+    """The trajectory stage's bounce law, the grain-shape map and a description of where the law comes from.
+
+    Order: the demo's own fit when it covers every (grain shape, R_b/R_m) the scenario needs; else the
+    shipped posterior library when it has the shapes (or their 2D analogue, :data:`SHAPE_ANALOGUES`;
+    R_b/R_m clamped with a note where it does not cover); else the demo's fit as a one-node law for
+    every soil (a stand-in, said so in the report). Returns ``(law, {scenario shape: law shape}, info)``.
     """
     from .bouncing.library import PosteriorLibrary
     from .trajectory.bounce import MatrixBounceLaw
@@ -510,37 +549,52 @@ def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path
     porosity = {s.grain_shape: s.extra.get("porosity") for s in soils.values()}
     fit = PosteriorLibrary.load(fit_folder)
     info = {"needed_rb_rm": needed, "scenario_grain_shapes": sorted(needed), "scenario_porosity": porosity}
+    identity = {s: s for s in needed}
     if covers(fit.index, needed):
-        info.update(source="demo fit", library=str(fit_folder), substitute=False,
-                    note="the demo's own posterior covers the scenario's grain shape and R_b/R_m range")
-        return fit.to_bounce_law(porosity=porosity, grain_shapes=sorted(needed)), info
+        info.update(source="demo fit", library=str(fit_folder), substitute=False, shape_map=identity,
+                    note="The demo's own posterior covers the scenario's grain shape and R_b/R_m range.")
+        return _library_law(fit, identity, porosity), identity, info
     if shipped is not None:
         lib = PosteriorLibrary.load(shipped)
-        usable = {s: r for s, r in needed.items() if library_range(lib.index, s) is not None}
-        if len(usable) == len(needed):
-            ranges = {s: library_range(lib.index, s) for s in needed}
-            full = covers(lib.index, needed)
-            info.update(source="shipped library", library=str(shipped), substitute=False, library_ranges=ranges,
-                        note=("the shipped posterior library covers the scenario" if full else
-                              f"the shipped posterior library covers the shapes but not all of the R_b/R_m "
-                              f"range {needed}: fitted {ranges}; outside it R_b/R_m is clamped"))
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)
-                law = lib.to_bounce_law(porosity={s: p for s, p in porosity.items() if p is not None} or None,
-                                        grain_shapes=sorted(needed))
-            return law, info
+        shapes = shape_map(lib.index, needed)
+        if all(shapes.values()):
+            ranges = {s: library_range(lib.index, shapes[s]) for s in needed}
+            analogue = {s: v for s, v in shapes.items() if v != s}
+            full = covers(lib.index, needed, shapes)
+            notes = ["The shipped posterior library (rockpipe/data) is used."]
+            if analogue:
+                notes.append("No posterior has the scenario's " + ", ".join(analogue) + " grains: "
+                             + ", ".join(f"{s} soils use the {v}-grain posterior (the 2D DEM analogue)"
+                                         for s, v in analogue.items()) + ".")
+            if not full:
+                notes.append(f"It does not cover all of the needed R_b/R_m {needed} (fitted {ranges}): outside "
+                             f"the fitted range R_b/R_m is clamped to the nearest node.")
+            info.update(source="shipped library", library=str(shipped), substitute=bool(analogue),
+                        shape_map=shapes, library_ranges=ranges, covers=full, note=" ".join(notes))
+            return _library_law(lib, shapes, porosity), shapes, info
     cid = fit.config_ids[0]
     e = fit.index[cid]
     M, S = fit.draws(cid)
     nodes = {(shape, float(e["rb_rm"])): (M, S) for shape in needed}
-    info.update(source="demo fit (one-node stand-in)", library=str(fit_folder), substitute=True,
+    why = "no library is shipped in rockpipe/data" if shipped is None else \
+        f"the shipped library ({shipped}) has no posterior for these grains"
+    info.update(source="demo fit (one-node stand-in)", library=str(fit_folder), substitute=True, shape_map=identity,
                 fitted={"grain_shape": e.get("grain_shape"), "rb_rm": e.get("rb_rm"), "porosity": e.get("porosity")},
                 note=(f"No posterior covers the scenario ({', '.join(f'{s} at R_b/R_m {a:.2f}-{b:.2f}' for s, (a, b) in needed.items())}) "
-                      f"and no library is shipped in rockpipe/data yet: the demo's own fit "
-                      f"({e.get('grain_shape')} grains, R_b/R_m = {e.get('rb_rm'):g}, porosity "
-                      f"{e.get('porosity'):.3f}) is used as a one-node law for every soil, every R_b/R_m clamped "
-                      f"to {e.get('rb_rm'):g}. The hazard numbers below are those of that stand-in law."))
-    return MatrixBounceLaw(nodes), info
+                      f"and {why}: the demo's own fit ({e.get('grain_shape')} grains, R_b/R_m = {e.get('rb_rm'):g}, "
+                      f"porosity {e.get('porosity'):.3f}) is used as a one-node law for every soil, every R_b/R_m "
+                      f"clamped to {e.get('rb_rm'):g}. The hazard numbers below are those of that stand-in law."))
+    return MatrixBounceLaw(nodes), identity, info
+
+
+def relabel_zones(zones, shapes: dict):
+    """The zones with each soil's grain shape replaced by ``shapes[shape]`` (the law's shape key)."""
+    from .trajectory.zones import SoilParams, Zones
+    if all(k == v for k, v in shapes.items()):
+        return zones
+    soils = {int(z): SoilParams(s.mean_radius, shapes.get(s.grain_shape) or s.grain_shape, dict(s.extra))
+             for z, s in zip(zones.ids.tolist(), zones.soils)}
+    return Zones(zones.raster, soils, default=zones.default)
 
 
 def _scenario_digest(scenario) -> dict:
@@ -566,7 +620,8 @@ def stage_trajectories(out: Path, plan: DemoPlan, scenario, shipped: Path | None
     t0 = time.perf_counter()
     surf, zones, release, _, lines = scenario.load()
     needed = needed_rb_rm(scenario.soils, release)
-    law, law_info = choose_bounce_law(out / "library", scenario.soils, needed, shipped)
+    law, shapes, law_info = choose_bounce_law(out / "library", scenario.soils, needed, shipped)
+    zones = relabel_zones(zones, shapes)
     say(f"      bounce law: {law_info['source']}" + (" (stand-in, see the report)" if law_info["substitute"] else ""))
     say(f"      {scenario.n_boulders} boulders, seed {scenario.seed}, on {scenario.source_path} "
         f"(the first run compiles the trajectory kernel, about a minute)")
@@ -829,8 +884,13 @@ def run_demo(out, *, engine=None, mode: str | None = None, quick: bool = False, 
     settings = _sample_settings(plan)
     rec = runner.run("sample", {"settings": settings.to_dict(), "n_points": plan.n_points},
                      lambda: stage_sample(out, plan, engine, say), label="soil sample")
-    rec = runner.run("campaign", {"sample": rec.outputs, "grid": plan.grid, "n_points": plan.n_points},
-                     lambda: stage_campaign(out, plan, say), label="reduced impact campaign")
+    campaign_key = {"sample": rec.outputs, "grid": plan.grid, "n_points": plan.n_points}
+    old = load_record(out, "campaign")
+    if old is not None and old.key.get("sample") != _canonical(rec.outputs) and (out / "campaign").is_dir():
+        # the database resumes by configuration, not by bed: impacts on a previous bed must not be kept
+        say("      the bed changed since the last campaign: its database is discarded")
+        shutil.rmtree(out / "campaign")
+    rec = runner.run("campaign", campaign_key, lambda: stage_campaign(out, plan, say), label="reduced impact campaign")
     rec = runner.run("fit", {"impacts": rec.outputs.get("impacts.csv"), "model": "marginal", "chains": plan.chains,
                              "warmup": plan.warmup, "draws": plan.draws, "seed": plan.seed},
                      lambda: stage_fit(out, plan, say), label="bouncing model (Stan)")

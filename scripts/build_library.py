@@ -190,7 +190,7 @@ def compact_library(fit_dirs: list[Path], campaigns: dict, out: Path, keep: int,
                 "sample_id": entry["sample_id"], "sample_seed": sample["seed"], "n_grains": sample["n_grains"],
                 "timestep": sample["timestep"], "campaign": campaign.name,
                 "campaign_parts_sha256": db_hash, "database_sha256": entry["database_sha256"],
-                "lammps_version": meta.get("version"), "deck_sha256": meta.get("deck_sha256"),
+                "lammps_version": meta.get("engine_version"), "engine": meta.get("engine"), "deck_sha256": meta.get("deck_sha256"),
                 "n_points": entry["n_points"], "n_impacts": entry["n_impacts"],
                 "fit": {k: entry[k] for k in ("model", "chains", "warmup", "draws", "seed", "parametrization",
                                               "backend", "fit_seconds")},
@@ -220,7 +220,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "rockpipe" / "data" / "library",
                    help="the compact library folder")
     p.add_argument("--disc-ratios", type=float, nargs="*", default=[1.0, 2.0, 3.0, 4.0, 5.0])
-    p.add_argument("--clump-ratios", type=float, nargs="*", default=[1.0, 3.0])
+    p.add_argument("--clump-ratios", type=float, nargs="*", default=[],
+                   help="R_b/R_m of clump beds (none in the shipped library: compute budget)")
     p.add_argument("--points", type=int, default=30, help="impact points per disc configuration")
     p.add_argument("--clump-points", type=int, default=30, help="impact points per clump configuration")
     p.add_argument("--workers", type=int, default=2)

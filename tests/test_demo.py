@@ -25,7 +25,8 @@ def test_quick_demo_runs_every_stage_writes_the_report_and_resumes(engine, tmp_p
 
     report = json.loads((out / "report.json").read_text())
     stages = report["stages"]
-    assert list(stages) == ["sample", "campaign", "fit", "trajectories", "diagnosis"]
+    assert report["stage_order"] == ["sample", "campaign", "fit", "trajectories", "diagnosis"]
+    assert set(stages) == set(report["stage_order"])
     fit = stages["fit"]["data"]
     assert fit["n_impacts"] == 72 and len(fit["coefficients"]) == 9 and set(fit["R"]) == {"vx", "vy", "Rw"}
     assert fit["diagnostics"]["rhat"] > 1.0 and fit["diagnostics"]["ess_bulk"] > 0
@@ -116,3 +117,52 @@ def test_bounce_law_coverage_rules():
     assert covers(index, need)
     assert not covers(index, {"sphere": (0.5, 2.0)}) and not covers(index, {"clump": (1.0, 1.0)})
     assert not covers({"c": index["c"]}, need)
+
+
+def _fake_library(folder, entries):
+    """A posterior library folder with tiny synthetic fits: entries = [(config_id, shape, rb_rm, M_a mean)]."""
+    import arviz as az
+
+    from rockpipe.bouncing.simulate import COEFFICIENTS
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    index = {}
+    for cid, shape, rb, mean in entries:
+        M = mean + 0.01 * rng.standard_normal((1, 20, 9))
+        S = np.broadcast_to(np.eye(9) * 1e-4, (1, 20, 9, 9)).copy()
+        idata = az.from_dict(posterior={"M_a": M, "Sigma_a": S},
+                             coords={"coefficient": list(COEFFICIENTS), "coefficient2": list(COEFFICIENTS)},
+                             dims={"M_a": ["coefficient"], "Sigma_a": ["coefficient", "coefficient2"]})
+        name = cid.replace("/", "__") + ".nc"
+        idata.to_netcdf(str(folder / name), engine="h5netcdf")
+        index[cid] = {"config_id": cid, "grain_shape": shape, "rb_rm": rb, "porosity": 0.16, "file": name,
+                      "diagnostics_ok": True}
+    (folder / "index.json").write_text(json.dumps({"version": 1, "entries": index}))
+    return folder
+
+
+def test_bounce_law_choice_prefers_a_covering_posterior(tmp_path):
+    from rockpipe.demo import choose_bounce_law, relabel_zones
+    from rockpipe.trajectory.zones import SoilParams, Zones
+
+    soils = {1: SoilParams(0.25, "sphere", {"porosity": 0.2})}
+    needed = {"sphere": (1.9, 2.6)}
+    fit = _fake_library(tmp_path / "fit", [("s/Rb1", "disc", 1.0, 0.1)])
+    # nothing shipped: the demo's fit stands in as one node under the scenario's shape
+    law, shapes, info = choose_bounce_law(fit, soils, needed, None)
+    assert info["substitute"] and info["source"].startswith("demo fit") and shapes == {"sphere": "sphere"}
+    assert law.shapes == ("sphere",) and law.rb_rm_range("sphere") == (1.0, 1.0)
+    assert "no library is shipped" in info["note"]
+    # a shipped library of discs over 1-3: the sphere soil uses its disc posterior (2D analogue), not clamped
+    shipped = _fake_library(tmp_path / "shipped", [("d/Rb1", "disc", 1.0, 0.2), ("d/Rb3", "disc", 3.0, 0.3)])
+    law, shapes, info = choose_bounce_law(fit, soils, needed, shipped)
+    assert info["source"] == "shipped library" and info["covers"] and shapes == {"sphere": "disc"}
+    assert law.rb_rm_range("disc") == (1.0, 3.0) and "2D DEM analogue" in info["note"]
+    zones = relabel_zones(Zones(None, soils), shapes)
+    assert list(zones.grain_shape) == ["disc"] and zones.mean_radius[0] == 0.25
+    A = law.draw_A(np.array([0.5]), zones.grain_shape, np.array([2.0]), np.random.default_rng(1))
+    assert A[0, 0, 0] == pytest.approx(0.25, abs=0.05)          # halfway between the nodes' means
+    # a shipped library without the shape (nor an analogue) falls back to the stand-in
+    clumps = _fake_library(tmp_path / "clumps", [("c/Rb1", "clump", 1.0, 0.2)])
+    _, _, info = choose_bounce_law(fit, soils, needed, clumps)
+    assert info["substitute"] and "has no posterior for these grains" in info["note"]

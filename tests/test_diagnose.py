@@ -174,7 +174,7 @@ def slope(tmp_path_factory):
     from rockpipe.diagnose.synthetic import write_synthetic_scenario
     from rockpipe.diagnose.trajectory import TrajectoryLevel
     path = write_synthetic_scenario(tmp_path_factory.mktemp("slope"), n_boulders=600)
-    level = TrajectoryLevel(path, n_boulders=1200, mechanisms=["zone_dissipation"])
+    level = TrajectoryLevel(path, n_boulders=800, mechanisms=["zone_dissipation"])
     gen = TrajectoryLevel(path, n_boulders=250, mechanisms=["zone_dissipation"])
     level.simulate(None, None, 0)
     gen._axis, gen.l_ref, gen.pass_distances, gen.bands = level._axis, level.l_ref, level.pass_distances, level.bands
@@ -196,7 +196,8 @@ def test_trajectory_null_case_is_consistent(slope, tmp_path):
 def test_trajectory_hidden_zone_dissipation_is_located_and_fitted(slope, tmp_path):
     path, level, gen = slope
     obs = _obs_zone(gen, 2, 0.35, 4243)
-    r = diagnose_trajectory(obs, None, tmp_path, level=level, progress=False)
+    # one modelled candidate and a short bootstrap keep the unit test fast; the benchmark uses the defaults
+    r = diagnose_trajectory(obs, None, tmp_path, level=level, progress=False, top_candidates=1, bootstrap=20)
     assert r.verdict == "missing_physics", (r.mismatch, r.candidates)
     assert (r.mechanism["name"], r.mechanism["location"]) == ("zone_dissipation", "zone 2")
     assert r.parameters["low"] <= 0.35 <= r.parameters["high"]
@@ -214,7 +215,7 @@ def test_trajectory_cli_writes_the_report(slope, tmp_path):
     csv = tmp_path / "obs.csv"
     pd.concat(rows, ignore_index=True).to_csv(csv, index=False)
     code = main(["diagnose", "trajectory", "--observed", str(csv), "--scenario", str(path), "--out",
-                 str(tmp_path / "out"), "--boulders", "1200", "--mechanisms", "zone_dissipation", "--quiet"])
+                 str(tmp_path / "out"), "--boulders", "800", "--mechanisms", "zone_dissipation", "--quiet"])
     assert code == 0
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["verdict"] == "consistent" and rep["level"] == "trajectory"

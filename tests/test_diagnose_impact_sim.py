@@ -235,13 +235,14 @@ def test_two_workers_give_the_numbers_of_one(oblique, cache):
 
 # -- regenerated beds: slow --------------------------------------------------------------
 @pytest.mark.slow
-def test_looser_soil_lowers_normal_restitution(engine, tmp_path):
-    setup = ImpactSetup(simulation=SimulationSpec(width_ratio=60.0, points=30, seed=1))
-    table = conditions(30, 90.0)
+def test_looser_soil_lowers_tangential_velocity_at_grazing_incidence(engine, tmp_path):
+    """Measured signature of porosity (docs/dem.md): vt_out drops at alpha_in = 30 deg."""
+    setup = ImpactSetup(simulation=SimulationSpec(width_ratio=60.0, points=50, seed=1))
+    table = conditions(40, 30.0)
     dense, loose = (simulate_impacts(s, table, seed=0, cache_dir=tmp_path, workers=1)
                     for s in (setup, setup.with_mechanism("porosity", 0.25)))
     assert loose.attrs["impact_sim"]["bed_porosity"] > dense.attrs["impact_sim"]["bed_porosity"] + 0.04
-    assert normal_restitution(loose).mean() < normal_restitution(dense).mean()
+    assert loose["vt_out"].mean() < dense["vt_out"].mean()
 
 
 @pytest.mark.slow

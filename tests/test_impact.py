@@ -141,3 +141,32 @@ def test_a_finished_impact_has_bounced_upwards(disc_sample, engine, tmp_path):
         r = run_impact(disc_sample, ImpactSettings(speed=5.0, angle_deg=0.0, point=point),
                        tmp_path / f"p{point}", engine=engine)
         assert r.status != "ok" or r.v_re[1] > 0, (point, r.v_re)
+
+
+def test_bedrock_grains_stay_put_during_an_impact(disc_sample, engine, tmp_path):
+    """Frozen grains (type 3, with_bedrock) are never integrated; the layer above moves."""
+    from rockpipe.dem.impact import impact_values
+    from rockpipe.dem.sample import with_bedrock
+    from rockpipe.engine.inprocess import new_instance
+    from rockpipe.rundir import RunFolder
+    from rockpipe.templates import render
+
+    sample = with_bedrock(disc_sample, 2.0, tmp_path / "rock")
+    bed = sample.bed().set_index("id")
+    run = RunFolder.create(tmp_path / "impact")
+    values, _ = impact_values(sample, ImpactSettings(speed=20.0, angle_deg=0.0, point=4), run)
+    lmp = new_instance(run.log)
+    try:
+        lmp.commands_string(render("impact.lmp", values))
+        n = lmp.extract_global("nlocal")
+        ids = np.array(lmp.numpy.extract_atom("id")[:n])
+        types = np.array(lmp.numpy.extract_atom("type")[:n])
+        xy = np.array(lmp.numpy.extract_atom("x")[:n])[:, :2]
+    finally:
+        lmp.close()
+    soil = types != 2
+    moved = np.hypot(*(xy[soil] - bed.loc[ids[soil], ["x", "y"]].to_numpy()).T)
+    frozen = types[soil] == 3
+    assert frozen.sum() == sample.metadata["n_frozen_grains"] > 0
+    assert moved[frozen].max() == 0.0
+    assert moved[~frozen].max() > 1e-4  # the boulder did push the granular layer

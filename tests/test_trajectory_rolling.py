@@ -196,9 +196,11 @@ def test_extensions_off_are_byte_identical_and_each_has_its_effect():
     assert zd.settings["extensions"]["zone_dissipation"] == [{"zone": 2, "factor": 0.3}]
 
 
-def test_air_drag_slows_the_flight_by_exp_minus_k_s():
-    # one flight onto a plane: the incident velocity is the drag-free one times exp(-k s),
-    # k = 0.5 rho C_d pi R^2 / m, s the arc length of the parabola (integrated here numerically)
+def test_air_drag_takes_the_drag_work_from_the_landing_speed():
+    # one flight onto a plane: 0.5 m |v_in|^2 = 0.5 m |v_free|^2 - m k int |v|^3 dt along the parabola,
+    # k = 0.5 rho C_d pi R^2 / m (integral done numerically here, closed form in the kernel); and the
+    # correction is close to the exact drag ODE
+    from scipy.integrate import solve_ivp
     surf, _ = _dem(lambda X, Y: 10.0 - 0.3 * X, n=(80, 20))
     rel = Release(points=[[5.0, 10.0]], velocity=(12.0, 0.0, 6.0), fall_height=2.0, volume=("fixed", 0.1))
     zones = Zones.uniform(SoilParams(0.3, "disc"))
@@ -208,15 +210,20 @@ def test_air_drag_slows_the_flight_by_exp_minus_k_s():
                     extensions=Extensions(air_drag=AirDrag(1.0, 1.2)))
     f, d = free.impacts.iloc[0], drag.impacts.iloc[0]
     assert f.t == d.t and f.x == d.x                                         # same parabola (documented)
-    t = np.linspace(0.0, f.t, 20001)
+    T = f.t
+    t = np.linspace(0.0, T, 20001)
     sp = np.hypot(12.0, 6.0 - G * t)
-    s = np.sum(0.5 * (sp[1:] + sp[:-1]) * np.diff(t))
+    W = np.sum(0.5 * (sp[1:] ** 3 + sp[:-1] ** 3) * np.diff(t))
     R, m = free.radius[0], free.mass[0]
     k = 0.5 * 1.2 * 1.0 * np.pi * R ** 2 / m
     vf = f[["vin_x", "vin_y", "vin_z"]].to_numpy(float)
     vd = d[["vin_x", "vin_y", "vin_z"]].to_numpy(float)
-    np.testing.assert_allclose(vd, vf * np.exp(-k * s), rtol=1e-7)
-    assert 0.98 < np.exp(-k * s) < 0.999                                      # a 0.1 m^3 boulder: ~1 % per flight
+    fac = np.sqrt(1 - 2 * k * W / (vf ** 2).sum())
+    np.testing.assert_allclose(vd, vf * fac, rtol=1e-6)
+    ode = solve_ivp(lambda t_, y: [-k * np.hypot(y[0], y[1]) * y[0], -G - k * np.hypot(y[0], y[1]) * y[1]],
+                    (0, T), [12.0, 6.0], rtol=1e-10, atol=1e-12)
+    loss_exact = 1 - np.hypot(*ode.y[:, -1]) / np.linalg.norm(vf[[0, 2]])
+    assert abs((1 - fac) - loss_exact) < 0.2 * loss_exact and 0.002 < loss_exact < 0.02
 
 
 def test_air_drag_shortens_the_runout_slightly():
@@ -339,3 +346,23 @@ def test_cli_takes_a_scheduler_address():
     add_parser(ap.add_subparsers(dest="cmd"))
     a = ap.parse_args(["trajectory", "run", "s.toml", "--out", "o", "--scheduler", "tcp://127.0.0.1:8786"])
     assert a.scheduler == "tcp://127.0.0.1:8786"
+
+
+@pytest.mark.slow
+def test_benchmark_slope_has_no_tunnelling_and_no_step_limit():
+    # 10,000 boulders on the benchmark slope (no nodata): nobody may fall through the surface ("hole") or
+    # run into the step limit; a takeoff next to a vertex once started flights 1 mm under the terrain
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location("bench_trajectory", Path(__file__).parents[1] / "benchmarks" /
+                                                  "bench_trajectory.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    surf, zones, rel, law, lines = bench.setup()
+    r = simulate(surf, zones, rel, law, 10_000, seed=0, lines=lines, record_paths=0, record_impacts=0)
+    counts = r.reason_counts()
+    assert set(counts) <= {"stopped", "left_terrain"} and sum(counts.values()) == 10_000
+    left = r.reason_names() == "left_terrain"
+    ys = r.stop_position[left, 1]
+    assert np.all((ys < 1.0) | (ys > 99.0) | (r.stop_position[left, 0] > 569.0))   # only over the grid's edge
+    assert 100 < r.n_impacts.mean() < 300

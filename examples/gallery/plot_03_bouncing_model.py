@@ -13,8 +13,8 @@ This example runs two small impact campaigns with LAMMPS
 (:func:`rockpipe.campaign.run.run_campaign`) on the beds of the soil-sample
 example -- the disc bed at several boulder sizes R_b/R_m, the clump bed at
 R_b = R_m -- fits the hierarchical model to every configuration with Stan
-(:func:`rockpipe.bouncing.library.fit_library`, the marginal model with the
-A_p integrated out), and draws Figures 7-9 from the posterior library
+(:func:`rockpipe.bouncing.library.fit_library`, the hierarchical model with
+sufficient statistics), and draws Figures 7-9 from the posterior library
 (:mod:`rockpipe.bouncing.plots`). The campaigns are far smaller than the
 paper's (15,000 impacts per configuration), so the posterior intervals are
 wide; the code paths are the paper-sized ones.
@@ -62,7 +62,7 @@ for name, (grid_spec, bed) in campaigns.items():
 library_dir = WORK / "bouncing" / "library"
 chains, warmup, draws = (2, 300, 300) if QUICK else (4, 500, 500)
 for name in campaigns:
-    library = fit_library(WORK / "bouncing" / f"campaign_{name}", library_dir, model="marginal", chains=chains,
+    library = fit_library(WORK / "bouncing" / f"campaign_{name}", library_dir, model="hierarchical", chains=chains,
                           warmup=warmup, draws=draws, seed=1)
 print(library.table()[["grain_shape", "rb_rm", "n_points", "n_impacts", "diagnostics_ok"]].to_string())
 

@@ -1,6 +1,6 @@
 """
 Trajectories on the Vaujany slope: EL1 and the pass-frequency map (Figures 11-12)
-================================================================================
+=================================================================================
 
 The 3D trajectory model (paper section 4.2) throws boulders down the
 shipped scenario ``scenarios/vaujany`` (a synthetic slope like the Vaujany

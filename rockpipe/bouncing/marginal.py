@@ -87,20 +87,24 @@ def conditional_draws(M_a, tau_a, L_a, sigma, L_e, S_xx, S_yx, S_yy, n, design, 
         Sigma = L_S @ np.swapaxes(L_S, -1, -2)
         Sinv = np.linalg.inv(Sigma)
         log_det = 2 * np.log(np.diagonal(L_S, axis1=-2, axis2=-1)).sum(-1)  # (c,)
-        B = eye9 + np.einsum("cji,ckjl,clm->ckim", L, _kron3(Sinv, S_xx[first]), L)
-        L_B = np.linalg.cholesky(B)[:, group_of]                          # (c, P, 9, 9)
+        B = eye9 + np.einsum("cji,ckjl,clm->ckim", L, _kron3(Sinv, S_xx[first]), L, optimize=True)
+        L_B = np.linalg.cholesky(B)                                       # (c, K, 9, 9)
+        # B >= I, so L_B is well conditioned: invert it once per group and
+        # draw (two products per point instead of two solves per point).
+        L_B_inv = np.linalg.inv(L_B)[:, group_of]                         # (c, P, 9, 9)
+        log_det_L_B = np.log(np.diagonal(L_B, axis1=-2, axis2=-1)).sum(-1)[:, group_of]
         M_A = M_a[sl].reshape(c, 3, 3)
         R = S_yx[None] - np.einsum("crj,pjk->cprk", M_A, S_xx)            # S_yx - M_A S_xx
         h = np.einsum("crs,cpsk->cprk", Sinv, R).reshape(c, P, 9)           # row-major vec
         g = np.einsum("cji,cpj->cpi", L, h)
-        w = np.linalg.solve(L_B, g[..., None])[..., 0]
+        w = (L_B_inv @ g[..., None])[..., 0]                                # L_B^-1 g
         z = rng.standard_normal((c, P, 9))
-        u = np.linalg.solve(np.swapaxes(L_B, -1, -2), (w + z)[..., None])[..., 0]
+        u = (np.swapaxes(L_B_inv, -1, -2) @ (w + z)[..., None])[..., 0]     # L_B^-T (w + z)
         a[sl] = M_a[sl, None, :] + np.einsum("cij,cpj->cpi", L, u)
         AyxT = np.einsum("crj,pkj->cprk", M_A, S_yx)                       # M_A S_yx'
         Q = (S_yy[None] - AyxT - np.swapaxes(AyxT, -1, -2)
              + np.einsum("crj,pjk,csk->cprs", M_A, S_xx, M_A))
         ell = -0.5 * n[None] * (3 * np.log(2 * np.pi) + log_det[:, None]) \
             - 0.5 * np.einsum("crs,cprs->cp", Sinv, Q)
-        log_lik[sl] = ell + 0.5 * (w ** 2).sum(-1) - np.log(np.diagonal(L_B, axis1=-2, axis2=-1)).sum(-1)
+        log_lik[sl] = ell + 0.5 * (w ** 2).sum(-1) - log_det_L_B
     return a, log_lik

@@ -38,7 +38,7 @@ def _progress(enabled: bool, what: str):
 
 
 def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress: bool = True,
-                        n_boulders: int | None = None, mechanisms=None, level=None) -> DiagnosisResult:
+                        n_boulders: int | None = None, mechanisms=None, level=None, **options) -> DiagnosisResult:
     """Diagnose field recordings against the trajectory engine and write the report.
 
     Parameters
@@ -60,6 +60,8 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
         Catalogue subset.
     level : TrajectoryLevel, optional
         A level built before (reuses its cached simulations; ``scenario`` is then ignored).
+    **options
+        ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
 
     Returns
     -------
@@ -71,7 +73,7 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
     obs = observed if hasattr(observed, "stops") else read_trajectory_observations(observed, lv.line_names)
     step, bar = _progress(progress, "trajectory")
     try:
-        result, samples = Diagnosis(lv, seed=seed, progress=step).run(obs)
+        result, samples = Diagnosis(lv, seed=seed, progress=step, **options).run(obs)
     finally:
         if bar is not None:
             bar.close()
@@ -79,7 +81,8 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
 
 
 def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool = True, simulator=None,
-                    mechanisms=None, replicates: int = 2, cache_dir=None, grid_points: int = 5) -> DiagnosisResult:
+                    mechanisms=None, replicates: int = 2, cache_dir=None, grid_points: int = 5,
+                    **options) -> DiagnosisResult:
     """Diagnose recorded impacts against the DEM model of the described soil and boulder; write the report.
 
     Parameters
@@ -106,6 +109,8 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
         Cache of beds and impacts (passed to the simulator).
     grid_points : int
         Parameter values simulated per modelled candidate.
+    **options
+        ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
     """
     from .impact import ImpactLevel, read_impact_observations
     from .report import write_report
@@ -114,7 +119,7 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
                      cache_dir=cache_dir, grid_points=grid_points)
     step, bar = _progress(progress, "impact")
     try:
-        result, samples = Diagnosis(lv, seed=seed, progress=step).run(lv.observed)
+        result, samples = Diagnosis(lv, seed=seed, progress=step, **options).run(lv.observed)
     finally:
         if bar is not None:
             bar.close()

@@ -29,7 +29,7 @@ MIN_SHARE = 0.3
 #: Draws (sub-samples of the predictive) of the pointwise log-likelihood.
 LOO_DRAWS = 20
 #: Bootstrap resamples of the observations for the parameter interval.
-BOOTSTRAP = 60
+BOOTSTRAP = 40
 #: Share of the baseline deviance a mechanism must remove to explain the mismatch.
 MIN_DEVIANCE_REMOVED = 0.9
 #: Largest standardized mean difference a significant component may keep after the fit.
@@ -108,13 +108,20 @@ class Diagnosis:
     seed : int
         Root seed: the baseline uses ``seed``, mechanism ``k``'s simulations ``seed + 1000 (k + 1) + j``.
     progress : callable, optional
-        ``progress(n_done, n_total, what)`` after every simulation.
+        ``progress(n_done, what)`` after every simulation.
+    top_candidates, refine, bootstrap : int, optional
+        Candidates modelled, bisection steps of the fit, bootstrap resamples of the interval
+        (defaults :data:`TOP_CANDIDATES`, :data:`REFINE`, :data:`BOOTSTRAP`).
     """
 
-    def __init__(self, level: Level, seed: int = 0, progress=None):
+    def __init__(self, level: Level, seed: int = 0, progress=None, *, top_candidates: int = None,
+                 refine: int = None, bootstrap: int = None):
         self.level = level
         self.seed = int(seed)
         self.progress = progress
+        self.top_candidates = TOP_CANDIDATES if top_candidates is None else int(top_candidates)
+        self.refine = REFINE if refine is None else int(refine)
+        self.bootstrap = BOOTSTRAP if bootstrap is None else int(bootstrap)
         self._sims = 0
 
     def _sim(self, cand, value, seed, what=""):
@@ -158,7 +165,7 @@ class Diagnosis:
         # -- model it: grid fit of the leading candidates -------------------------------------
         by_label = {c.label: c for c in cands}
         modelled = []
-        for entry in ranked[:TOP_CANDIDATES]:
+        for entry in ranked[:self.top_candidates]:
             if entry["share_explained"] < MIN_SHARE:
                 continue
             cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
@@ -230,7 +237,7 @@ class Diagnosis:
 
         for v in lv.grid(cand):
             add(v)
-        for _ in range(REFINE):
+        for _ in range(self.refine):
             order = np.argsort(values)
             x = np.asarray(values)[order]
             c = np.array([chi2_discrepancy(obs_f, feats[k], comps) for k in order])
@@ -259,7 +266,7 @@ class Diagnosis:
         lv = self.level
         rng = np.random.default_rng(self.seed + 99)
         ests = []
-        for _ in range(BOOTSTRAP):
+        for _ in range(self.bootstrap):
             ob_f = lv.features(lv.resample(observed, rng))
             sim_seed = int(rng.integers(0, 2**31))
             c = [chi2_discrepancy(ob_f, lv.features(lv.resample(gs, np.random.default_rng(sim_seed))), comps)
@@ -271,7 +278,7 @@ class Diagnosis:
         step = 0.5 * max(grid[min(i + 1, len(grid) - 1)] - grid[i], grid[i] - grid[max(i - 1, 0)])
         lo, hi = min(lo, grid[i] - step), max(hi, grid[i] + step)
         return {"low": float(max(lo, allowed[0])), "high": float(min(hi, allowed[1])),
-                "interval": f"bootstrap percentile ({BOOTSTRAP} resamples), at least +/- half the local grid step"}
+                "interval": f"bootstrap percentile ({self.bootstrap} resamples), at least +/- half the local grid step"}
 
     def _seed(self, cand, cands, j):
         return self.seed + 1000 * (cands.index(cand) + 1) + j

@@ -130,22 +130,25 @@ IMPACT_MECHANISMS: dict[str, MechanismSpec] = {
     "contact_damping": MechanismSpec(
         "contact_damping", "restitution", "-", 1.0, (0.1, 1.0),
         "Viscous dissipation at every contact (exact normal restitution e of LAMMPS' damping "
-        "coeff_restitution, 1 = elastic Hertz-Mindlin): lowers vn_out and e_n most at normal "
-        "incidence, vt_out and omega_out little."),
+        "coeff_restitution, 1 = elastic Hertz-Mindlin): lowers vn_out and e_n, most at normal and "
+        "60 deg incidence, vt_out and omega_out little."),
     "rolling_resistance": MechanismSpec(
         "rolling_resistance", "rolling_friction", "-", 0.0, (0.0, 1.0),
         "Rolling friction mu_roll at every contact (LAMMPS rolling sds, k_roll 1e9 N/m, gamma_roll "
-        "1e6 N s/m): resists the boulder's rolling on the grains, lowering |omega_out| and shifting "
-        "vt_out at oblique incidence, vn_out little."),
+        "1e6 N s/m): resists the boulder's rolling on the grains, lowering omega_out most at grazing "
+        "incidence while vt_out drops little (the boulder leaves slipping) and vn_out not at all."),
     "porosity": MechanismSpec(
         "porosity", "porosity", "-", POROSITY_PROTOCOL[0][0],
         (POROSITY_PROTOCOL[0][0], POROSITY_PROTOCOL[-1][0]),
         "Soil looser or denser than assumed (bed regenerated with the deposition protocol giving this "
-        "2D porosity): a looser bed lets the boulder sink deeper, lowering vn_out and e_n."),
+        "2D porosity): a looser bed dissipates more of the tangential motion, lowering vt_out and "
+        "omega_out together at grazing incidence (omega_out stays near rolling, vt_out/R_b); vn_out and "
+        "e_n barely move (measured, 60 R_m beds)."),
     "grain_shape": MechanismSpec(
         "grain_shape", "elongation", "-", 1.0, (1.0, 4.0),
-        "Elongated grains (rigid clumps of discs, L/w uniform in [1, elongation]; 1 = discs) interlock "
-        "and resist rolling: the bed is stiffer to shear, changing vt_out and omega_out."),
+        "Elongated grains (rigid clumps of discs, L/w uniform in [1, elongation]; 1 = discs; the beds "
+        "are also denser, porosity about 0.12) interlock: lower vt_out and a changed omega_out, vn_out and "
+        "e_n about unchanged; close to the porosity signature, with more bed-to-bed noise."),
     "soil_depth": MechanismSpec(
         "soil_depth", "depth", "m", _DEFAULT_DEPTH, (0.3, _DEFAULT_DEPTH),
         "A granular layer of thickness d over rigid rough bedrock (grains deeper than d frozen): "
@@ -244,7 +247,11 @@ class SoilSpec:
 
 @dataclass(frozen=True)
 class BoulderSpec:
-    """The boulder (TOML section ``[boulder]``): radius [m], density [kg/m^3]."""
+    """The boulder (TOML section ``[boulder]``): radius [m], density [kg/m^3].
+
+    In a TOML file, ``rb_rm`` (R_b / R_m) may replace ``radius``; with
+    neither, the radius is the soil's mean grain radius.
+    """
 
     radius: float = 0.3
     density: float = 2650.0
@@ -327,6 +334,8 @@ class ImpactSetup:
                 if "porosity" in raw and "generation_friction" in raw:
                     raise InputError("soil.porosity", raw["porosity"],
                                      "either soil.porosity or soil.generation_friction")
+            if section == "boulder" and "radius" not in raw and "rb_rm" not in raw:
+                raw["rb_rm"] = 1.0  # a boulder of the mean grain size unless told otherwise
             if section == "boulder" and "rb_rm" in raw:
                 if "radius" in raw:
                     raise InputError("boulder.rb_rm", raw["rb_rm"], "either boulder.radius or boulder.rb_rm")
@@ -691,7 +700,10 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         back, not rerun.
     workers : int, optional
         Worker processes (1 or 2; at most 2 on these machines). ``None``:
-        2 when at least 20 impacts are to run, else 1 (in this process).
+        2 when at least 20 impacts are to run and the machine is not busy
+        (1-minute load average below the core count), else 1 (in this
+        process). With 2, a script calling this needs the usual
+        ``if __name__ == "__main__":`` guard (the pool spawns processes).
     progress : bool
         Show a progress bar over the impacts run.
 
@@ -728,8 +740,7 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         first_request.setdefault(k, r)  # a repeated condition and point runs once
     todo_keys = [k for k in first_request if k not in cached.index]
     batch = [first_request[k] for k in todo_keys]
-    n_workers = workers or (2 if len(batch) >= 20 else 1)
-    n_workers = min(n_workers, 2, os.cpu_count() or 1, max(len(batch), 1))
+    n_workers = min(workers or _default_workers(len(batch)), 2, max(len(batch), 1))
     run_started = time.perf_counter()
     rows = _run(str(sample.folder), batch, n_workers, progress)
     run_seconds = time.perf_counter() - run_started
@@ -754,6 +765,20 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         "n_not_ok": int((out["status"] != "ok").sum()),
     }
     return out
+
+
+def _default_workers(n_impacts: int) -> int:
+    """2 processes for 20 impacts or more on an idle machine, else 1.
+
+    Measured on 2 cores with a load average near 9 (other jobs): 2 processes
+    took 175 ms per impact against 145 ms for 1, so a busy machine gets 1.
+    """
+    cores = os.cpu_count() or 1
+    try:
+        busy = os.getloadavg()[0] >= cores
+    except OSError:  # pragma: no cover - no load average on this platform
+        busy = False
+    return 2 if n_impacts >= 20 and cores >= 2 and not busy else 1
 
 
 def _run(folder: str, batch: list[dict], n_workers: int, progress: bool) -> list[dict]:
@@ -819,5 +844,5 @@ def signature(baseline: pd.DataFrame, candidate: pd.DataFrame, by=("alpha_in", "
 
 
 __all__ = ["IMPACT_MECHANISMS", "MechanismSpec", "ImpactSetup", "SoilSpec", "BoulderSpec", "SimulationSpec",
-           "simulate_impacts", "bed_for", "bed_seed", "impact_points", "deposition_protocol",
+           "simulate_impacts", "bed_for", "bed_seed", "impact_points", "impact_settings", "deposition_protocol",
            "normal_restitution", "signature", "run_impact_batch", "shutdown_workers"]

@@ -48,6 +48,11 @@ N_BANDS = 3
 ROUGHNESS_CORRELATION = 6.0
 #: Seed of the roughness realisation of the candidates (the field is one realisation of the mechanism).
 ROUGHNESS_SEED = 12345
+#: Random-field realisations averaged in a roughness candidate's simulation.
+ROUGHNESS_REALISATIONS = 4
+#: Distances along the slope at which the pass-beyond fractions are tested, besides the quantiles
+#: (fractions of the baseline's 97 % runout).
+PASS_FRACTIONS = (0.15, 0.3, 0.45, 0.6, 0.75)
 
 
 @dataclass(frozen=True)
@@ -107,6 +112,15 @@ class TrajectorySample:
     stops: pd.DataFrame
     lines: pd.DataFrame
     n_released: int
+
+    def line_arrays(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(height [m], energy [kJ], speed [m/s]) of the records of line ``name`` (cached)."""
+        cache = self.__dict__.setdefault("_by_line", {})
+        if name not in cache:
+            rec = self.lines[self.lines["line"].to_numpy() == name]
+            cache[name] = (rec["height"].to_numpy(float), rec["energy"].to_numpy(float),
+                           rec["speed"].to_numpy(float))
+        return cache[name]
 
     @property
     def has_stops(self) -> bool:
@@ -360,14 +374,25 @@ class TrajectoryLevel:
                int(seed), None if extra is None else repr(sorted(extra.items())))
         if key in self._cache:
             return self._cache[key]
-        res = self._run(candidate, value, seed, extra or {})
-        sample = self._sample(res)
+        extra = extra or {}
+        if candidate is not None and candidate.mechanism == "terrain_roughness" and "roughness_seed" not in extra:
+            # the candidate is the ensemble over random-field realisations (the recordings' own
+            # realisation is unknown): the boulders are shared between ROUGHNESS_REALISATIONS fields
+            parts = [self._sample(self._run(candidate, value, seed * ROUGHNESS_REALISATIONS + k,
+                                            {"roughness_seed": ROUGHNESS_SEED + k},
+                                            n=self.n_boulders // ROUGHNESS_REALISATIONS))
+                     for k in range(ROUGHNESS_REALISATIONS)]
+            sample = TrajectorySample(pd.concat([p.stops for p in parts], ignore_index=True),
+                                      pd.concat([p.lines for p in parts], ignore_index=True),
+                                      sum(p.n_released for p in parts))
+        else:
+            sample = self._sample(self._run(candidate, value, seed, extra))
         self._cache[key] = sample
-        if candidate is None and extra is None and self._axis is None:
+        if candidate is None and not extra and self._axis is None:
             self._set_axis(sample)
         return sample
 
-    def _run(self, cand, value, seed, extra):
+    def _run(self, cand, value, seed, extra, n=None):
         from rockpipe.trajectory.engine import simulate
         from rockpipe.trajectory.terrain import surface_from_dem
         surf, zones, law, kwargs = self.surf, self.zones, self.law, dict(self.scenario.simulate_kwargs)
@@ -401,7 +426,7 @@ class TrajectoryLevel:
         with warnings.catch_warnings():
             # R_b/R_m clamping of the law is the scenario's business, reported by `trajectory run`, not here
             warnings.simplefilter("ignore", RuntimeWarning)
-            return simulate(surf, zones, self.release, law, self.n_boulders, seed, lines=self.line_points,
+            return simulate(surf, zones, self.release, law, n or self.n_boulders, seed, lines=self.line_points,
                             workers=self.workers, **kwargs, **ext_kw)
 
     def _sample(self, res) -> TrajectorySample:
@@ -430,8 +455,10 @@ class TrajectoryLevel:
         self._axis = d / nrm if nrm > 0 else np.array([1.0, 0.0])
         s, l = self._sl(xy)
         self.l_ref = float(np.median(l)) if len(l) else 0.0
-        self.pass_distances = [float(np.round(np.percentile(s, q), 1)) for q in PASS_QUANTILES] if len(s) else []
         s_end = float(np.percentile(s, 97)) if len(s) else 100.0
+        d = [float(np.round(f * s_end, 1)) for f in PASS_FRACTIONS]
+        d += [float(np.round(np.percentile(s, q), 1)) for q in PASS_QUANTILES] if len(s) else []
+        self.pass_distances = sorted(set(d))
         edges = np.linspace(0.0, s_end, N_BANDS + 1)
         self.bands = [(float(round(a)), float(round(b))) for a, b in zip(edges[:-1], edges[1:])]
 
@@ -479,11 +506,11 @@ class TrajectoryLevel:
                     f[("stops_in_zone", f"zone {zid}")] = (z == zid).astype(float)
         n = max(sample.n_released, 1)
         for name in self.line_names:
-            rec = sample.lines[sample.lines["line"] == name]
-            f[("H_max", f"line {name}")] = rec["height"].to_numpy(float)
-            f[("Ec_max", f"line {name}")] = rec["energy"].to_numpy(float)
-            f[("speed", f"line {name}")] = rec["speed"].to_numpy(float)
-            c = min(len(rec), n)
+            h, e, sp = sample.line_arrays(name)
+            f[("H_max", f"line {name}")] = h
+            f[("Ec_max", f"line {name}")] = e
+            f[("speed", f"line {name}")] = sp
+            c = min(len(h), n)
             f[("crossed", f"line {name}")] = np.r_[np.ones(c), np.zeros(n - c)] if len(xy) else np.zeros(0)
         return f
 

@@ -331,7 +331,7 @@ def write_report(folder, *, mode: str, records: dict, provenance: dict, wall_tim
     folder = Path(folder)
     report, lines = build_report(folder, records, provenance, wall_time, mode)
     payload = {"mode": mode, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "summary": lines,
-               "wall_time_s": wall_time, "provenance": provenance,
+               "wall_time_s": wall_time, "provenance": provenance, "stage_order": list(records),
                "stages": {name: {**rec.to_dict(), "reused_in_this_run": rec.reused} for name, rec in records.items()}}
     json_path = write_json_atomic(folder / REPORT_JSON, payload, default=_default)
     html_path = report.write(folder / REPORT_HTML)

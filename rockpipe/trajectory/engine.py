@@ -1,6 +1,8 @@
 """Batch trajectory simulation: :func:`simulate` and :class:`SimulationResult`.
 
-All boulders advance together, one bucket step per iteration (an
+The compiled kernel (:mod:`.kernel`, driven by :mod:`.fast`, threads or Dask) is the default engine; the
+numpy event loop below serves any :class:`BounceLaw` (its rolling phases use the kernel's ``roll``).
+In the numpy loop all boulders advance together, one bucket step per iteration (an
 asynchronous event loop vectorised with numpy): each active boulder tests
 the triangles of its current bucket for the exact first impact of its
 current parabola; boulders that hit bounce (the operator is applied, see
@@ -57,11 +59,13 @@ class SimulationResult:
     impacts : pandas.DataFrame
         One row per impact: boulder, t [s], x, y, z [m], vin_*, vre_* [m/s],
         Vin_t, Vin_n, Vin_w, Vre_t, Vre_n, Vre_w [m/s], rb_rm [-], zone,
-        delta [deg], rolled, E_in, E_out [J] (translational + rotational).
+        delta [deg], rolled (rolling onset: ``Vre_n = 0``; or a rebound raised to
+        ``vn_min``), E_in, E_out [J] (translational + rotational).
     paths : pandas.DataFrame
         Samples for the first ``record_paths`` boulders: boulder, t [s], x, y,
-        z [m], vx, vy, vz [m/s], kind (0 bucket entry along a flight, 1 impact
-        (after-impact velocity), 2 end).
+        z [m], vx, vy, vz [m/s], kind (0 bucket entry along a flight, 1 start of a
+        flight (after a bounce or a rolling take-off), 2 end, 3 start of a rolling
+        step, straight to the next sample).
     cell_grid : GridSpec
         Grid of the per-cell arrays (the terrain bucket grid).
     pass_count : ndarray (nrows, ncols) of int
@@ -491,7 +495,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         with np.errstate(all="ignore"):
             H_seg = np.nanmax(np.where(np.isfinite(Hc), Hc, -np.inf), axis=1)
         H_seg = np.where(np.isfinite(H_seg), H_seg, np.nan)
-        cell_rows.append((bk.astype(np.int64) * n + act, E_seg, H_seg))
+        cell_rows.append((act * ncell + bk.astype(np.int64), E_seg, H_seg))
         np.maximum.at(max_energy, act, E_seg)
         if record_paths:
             r = (act < record_paths) & (ta > 0)
@@ -554,7 +558,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                     int(steps[bq]), bq < record_paths)
                 t0[bq] = T
                 steps[bq] = nst
-                cell_rows.append((cells_q[0] * n + bq, cells_q[1], cells_q[2]))
+                cell_rows.append((bq * ncell + cells_q[0], cells_q[1], cells_q[2]))
                 max_energy[bq] = max(max_energy[bq], E_hi)
                 if nl:
                     lc, lh, le, lt = lines_q
@@ -592,7 +596,6 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         key = np.concatenate([c[0] for c in cell_rows])
         E = np.concatenate([c[1] for c in cell_rows])
         H = np.concatenate([c[2] for c in cell_rows])
-        key = (key % n) * ncell + key // n
         order = np.argsort(key, kind="stable")
         key, E, H = key[order], E[order], H[order]
         start = np.r_[0, np.nonzero(np.diff(key))[0] + 1]

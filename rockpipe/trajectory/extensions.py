@@ -6,11 +6,13 @@ scenarios through an ``[extensions]`` table (docs/trajectory.md). Everything is 
 before, and costs nothing.
 
 * :class:`AirDrag` -- quadratic drag in flight, ``F = 0.5 rho_air C_d pi R_b^2 |v| v``, applied as a
-  per-flight correction: the velocity at the end of a flight is multiplied by ``exp(-k s)``,
-  ``k = 0.5 rho_air C_d pi R_b^2 / m`` [1/m], ``s`` the arc length of the (drag-free) parabola.
-  This is the exact solution of ``dv/ds = -k v`` along the path; what it leaves out is the change of
-  the path itself, a landing-point shift of order ``k s^2 / 2`` (for a 0.1 m^3 boulder, C_d = 1,
-  k = 6e-4 1/m: 1.2 % speed loss and ~0.1 m over a 20 m flight; 5 m^3: k = 1.6e-4 1/m, 0.3 %).
+  per-flight correction: the flight stays the drag-free parabola (closed-form intersection kept) and the
+  drag work along it, ``m k int |v|^3 dt`` (``k = 0.5 rho_air C_d pi R_b^2 / m`` [1/m], closed-form
+  integral), is taken from the kinetic energy at its end (speed factor ``sqrt(1 - 2 k int|v|^3 dt /
+  |v_end|^2)``, direction kept). Against the exact drag ODE (C_d = 1, 30 deg launch, flights of 2-3.5 s):
+  speed loss 0.76 % vs 0.68 % (0.1 m^3, 10 m/s), 3.0 % vs 3.3 % (0.1 m^3, 25 m/s), 0.21 % vs 0.18 %
+  (5 m^3, 10 m/s), 0.86 % vs 0.89 % (5 m^3, 25 m/s); what is left out is the shortening of the path, a
+  landing-point shift of 0.03-0.1 m for 20 m flights and 0.5-1.8 m for 85 m flights.
 * :class:`Forest` -- stems hit inside a polygon along the part of the path below ``tree_height``
   above the ground (flight and rolling): rate per metre of horizontal path
   ``stem_density / 1e4 * (mean_dbh + 2 R_b)``; distances between hits are exponential (a Poisson

@@ -7,6 +7,7 @@ is installed and the bounce law is a :class:`MatrixBounceLaw` or :class:`Classic
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import numpy as np
@@ -130,6 +131,8 @@ def pack(surf, zones, law, *, S0, S1, seg_line, deviation, deviation_classes, cl
     return dict(args=ter + zon + law_arr + dev + lin + ext + prm, nl=int(seg_line.max()) + 1 if len(seg_line) else 0)
 
 
+log = logging.getLogger(__name__)
+
 #: One compiled parallel call at a time per process: numba's thread pools (workqueue in particular) must not
 #: be entered from two threads at once (Dask threads of an in-process cluster); each call is parallel itself.
 _KERNEL_LOCK = threading.Lock()
@@ -156,19 +159,24 @@ def _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p):
 def _trim(idx, o, bufs):
     """Per-boulder rows of a finished call: (per-boulder dict, impacts rows, (boulder, cell, E, H), path rows)."""
     imp, imp_n, cbk, cE, cH, cn, pb, pn = bufs
+    c = int(cn.max(initial=0))                      # only the used columns of the slots
+    cbk, cE, cH = cbk[:, :c], cE[:, :c], cH[:, :c]
     mi = np.arange(imp.shape[1])[None] < imp_n[:, None]
-    mc = np.arange(cbk.shape[1])[None] < cn[:, None]
+    mc = np.arange(c)[None] < cn[:, None]
     mp = np.arange(pb.shape[1])[None] < pn[:, None]
     return o, imp[mi], (np.repeat(idx, cn), cbk[mc], cE[mc], cH[mc]), pb[mp]
 
 
-def run_group(shared, idx, states, P, V, radius, mass, upar, caps):
+def run_group(shared, idx, states, P, V, radius, mass, upar, caps, workers=None):
     """Simulate the boulders ``idx`` (inputs already sliced to them); overflowing slots are run again larger.
 
     Deterministic: a boulder's result depends on its own inputs and stream only, so the same call on
     any worker (thread or Dask process) gives the same bytes. Returns ``(parts, used)``: a list of
     ``(positions in idx, _trim(...))`` in increasing boulder order and the slot sizes used.
     """
+    if workers is not None:                         # numba's thread count is per calling thread (Dask tasks)
+        import numba
+        numba.set_num_threads(min(int(workers), numba.config.NUMBA_NUM_THREADS))
     cap_i, cap_c, cap_p = caps
     o, bufs = _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p)
     imp_n, cn, pn = bufs[1], bufs[5], bufs[7]
@@ -265,9 +273,11 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
         client, own = _distributed_client(scheduler)
         try:
             from distributed import as_completed
+            log.info("trajectory run: %d boulders in %d chunks on Dask scheduler %s", n, len(groups),
+                     getattr(getattr(client, "scheduler", None), "address", client))
             sh = client.scatter(shared, broadcast=True)
             futs = {client.submit(run_group, sh, idx, states_all[idx], P[idx], V[idx], radius[idx], mass[idx],
-                                  upar[idx], caps_for(idx), pure=False): k for k, idx in enumerate(groups)}
+                                  upar[idx], caps_for(idx), workers, pure=False): k for k, idx in enumerate(groups)}
             done = {}
             for fut in as_completed(list(futs)):
                 k = futs[fut]
@@ -313,7 +323,8 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
     ck = np.concatenate([c[1] for c in cells])[order] if cells else np.zeros(0, np.int64)
     cE = np.concatenate([c[2] for c in cells])[order] if cells else np.zeros(0)
     cH = np.concatenate([c[3] for c in cells])[order] if cells else np.zeros(0)
-    out["cell"] = (ck.astype(np.int64) * n + cb[order].astype(np.int64), cE, cH)
+    ncell = int(surf.buckets.ncols) * int(surf.buckets.nrows)
+    out["cell"] = (cb[order].astype(np.int64) * ncell + ck.astype(np.int64), cE, cH)     # boulder-major key
     out["impacts"] = imp
     out["paths"] = by_boulder(path_rows, 0, kn.N_PATH_COLS)
     return out

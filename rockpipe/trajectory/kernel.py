@@ -181,6 +181,8 @@ def _dot(a, b):
 @njit(cache=True, inline="always")
 def _exit_time(c0, c1, c2):
     """First t >= 0 at which ``c0 + c1 t + c2 t^2 / 2`` (>= 0 now) crosses to negative; inf if never [s]."""
+    if c1 >= 0 and c2 >= 0:
+        return np.inf                               # non-decreasing for t >= 0: never crosses (no sqrt)
     if abs(c2) < 1e-14:
         if c1 < 0:
             return max(-c0 / c1, 0.0)
@@ -379,6 +381,9 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
                 c0 = ex * (p[1] - S0[si, 1]) - ey * (p[0] - S0[si, 0])
                 c1 = ex * v[1] - ey * v[0]
                 c2 = ex * a[1] - ey * a[0]
+                c_end = c0 + c1 * te + 0.5 * c2 * te * te
+                if (c0 > 0 and c_end > 0) or (c0 < 0 and c_end < 0):
+                    continue                        # same side at both ends of a ~1 m step: no crossing
                 tc = _exit_time(c0, c1, c2) if c0 >= 0 else _exit_time(-c0, -c1, -c2)
                 if tc <= te:
                     xc = p[0] + v[0] * tc + 0.5 * a[0] * tc * tc
@@ -509,6 +514,32 @@ def flight_arc_length(h, vz, g, T):
     fa = 0.5 * (ua * math.sqrt(h * h + ua * ua) + h * h * math.asinh(ua / h))
     fb = 0.5 * (ub * math.sqrt(h * h + ub * ub) + h * h * math.asinh(ub / h))
     return (fa - fb) / g
+
+
+@njit(cache=True)
+def flight_speed_cubed_integral(h, vz, g, T):
+    """``int_0^T |v|^3 dt`` [m^3/s^2] along the parabola (closed form): the work of quadratic drag is ``m k`` times it."""
+    ua, ub = vz, vz - g * T
+    if h < 1e-12:
+        return (0.25 * ua ** 3 * abs(ua) - 0.25 * ub ** 3 * abs(ub)) / g
+    h2 = h * h
+    fa = ua * (2.0 * ua * ua + 5.0 * h2) * math.sqrt(h2 + ua * ua) / 8.0 + 3.0 * h2 * h2 / 8.0 * math.asinh(ua / h)
+    fb = ub * (2.0 * ub * ub + 5.0 * h2) * math.sqrt(h2 + ub * ub) / 8.0 + 3.0 * h2 * h2 / 8.0 * math.asinh(ub / h)
+    return (fa - fb) / g
+
+
+@njit(cache=True)
+def drag_factor(k, h, vz, g, T):
+    """Speed factor [-] at the end of a flight of ``T`` [s] for quadratic drag ``dv/dt = -k |v| v`` (k [1/m]).
+
+    The drag work along the (drag-free) parabola, ``m k int |v|^3 dt``, is taken from the kinetic energy at
+    the end: ``f = sqrt(1 - 2 k int |v|^3 dt / |v_end|^2)`` (first order in k; see docs/trajectory.md).
+    """
+    ub = vz - g * T
+    e2 = h * h + ub * ub
+    if e2 <= 0:
+        return 1.0
+    return math.sqrt(max(1.0 - 2.0 * k * flight_speed_cubed_integral(h, vz, g, T) / e2, 0.0))
 
 
 @njit(cache=True)
@@ -738,7 +769,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
             th = te
             fac = math.sqrt(1.0 - f_loss[fi])
             if k_drag > 0:
-                fac *= math.exp(-k_drag * flight_arc_length(math.sqrt(h2), vz, g, th))
+                fac *= drag_factor(k_drag, math.sqrt(h2), vz, g, th)
             p0[0] += vx * th
             p0[1] += vy * th
             p0[2] += vz * th - 0.5 * g * th * th
@@ -763,8 +794,8 @@ def _one(k, b, s, P, V, radius, mass, u_par,
             pi_[2] = p0[2] + vz * th - 0.5 * g * th * th
             vi[0], vi[1], vi[2] = vx, vy, vz - g * th
             if k_drag > 0:
-                # air drag as a per-flight correction: speed x exp(-k s) over the arc length s of the flight
-                fac = math.exp(-k_drag * flight_arc_length(math.sqrt(h2), vz, g, th))
+                # air drag as a per-flight correction: the drag work along the parabola taken at its end
+                fac = drag_factor(k_drag, math.sqrt(h2), vz, g, th)
                 for q in range(3):
                     vi[q] *= fac
             for q in range(3):
