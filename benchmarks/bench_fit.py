@@ -13,7 +13,12 @@ are counted as sampling), min ESS_bulk and max R-hat over the 9 entries of M_a a
 45 distinct entries of Sigma_a, divergences, ESS/s, and the ESS/s ratio
 against the per-impact program. The per-impact program is slow (about 0.1-
 0.2 s per iteration here), so it runs shorter (``--ref-warmup``,
-``--ref-draws``): the comparison is by ESS per second of sampling.
+``--ref-draws``): the comparison is by ESS per second of sampling. From
+Stan's random inits its first warmup iterations are far slower still (not
+one chain had reached iteration 100 of 300 after 15 min at load ~9), so it
+is started from draws of the marginal fit (``warm_start``, one per chain):
+that favours the per-impact program, i.e. the ratio printed is a lower
+bound of the gain.
 
 Target (issue 4): marginal sampling <= 20 s with ESS_bulk >= 400 on every
 M_a and Sigma_a entry, R-hat < 1.01 and no divergences.
@@ -62,12 +67,23 @@ def load() -> str:
     return f"load {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores"
 
 
-def measure(name, table, settings, seed, backend):
+def warm_start(idata, chains: int) -> list[dict]:
+    """Initial values for the centred programs: one posterior draw per chain of an earlier fit."""
+    post = idata.posterior
+    flat = {k: post[k].values.reshape(-1, *post[k].shape[2:]) for k in ("M_a", "tau_a", "Omega_a", "sigma", "Omega", "A")}
+    n = len(flat["M_a"])
+    picks = [int(round((i + 0.5) * n / chains)) for i in range(chains)]
+    return [{"M_a": flat["M_a"][j], "tau_a": flat["tau_a"][j], "L_a": np.linalg.cholesky(flat["Omega_a"][j]),
+             "sigma": flat["sigma"][j], "L_e": np.linalg.cholesky(flat["Omega"][j]),
+             "a": flat["A"][j].reshape(len(flat["A"][j]), 9)} for j in picks]
+
+
+def measure(name, table, settings, seed, backend, init=None):
     import arviz as az
     from rockpipe.bouncing import fit_bouncing_model
 
     kw = dict(chains=settings["chains"], warmup=settings["warmup"], draws=settings["draws"], seed=seed,
-              backend=backend, adapt_delta=settings["adapt_delta"], on_failure="ignore")
+              backend=backend, adapt_delta=settings["adapt_delta"], on_failure="ignore", init=init)
     if name == "suffstat":
         kw["parametrization"] = "centred"
     t0 = time.perf_counter()
@@ -93,7 +109,8 @@ def measure(name, table, settings, seed, backend):
             "treedepth_saturation": diag.get("treedepth_saturation"),
             "mean_tree_depth": float(idata.sample_stats["tree_depth"].mean()),
             "ess_per_s": float(ess_vals.min() / sample_s) if sample_s > 0 else float("nan"),
-            "M_a_mean": post["M_a"].mean(("chain", "draw")).values.tolist()}
+            "M_a_mean": post["M_a"].mean(("chain", "draw")).values.tolist(), "init": idata.attrs["init"],
+            "_idata": idata}
 
 
 def main(argv=None):
@@ -123,8 +140,9 @@ def main(argv=None):
 
     from rockpipe.bouncing.simulate import simulate_table
     table, truth = simulate_table(args.points, args.impacts, seed=args.data_seed, design=args.design)
-    names = (["impacts"] if not args.skip_per_impact else []) + (["suffstat"] if args.with_suffstat else []) \
-        + ["marginal"]
+    # marginal first: its draws warm-start the per-impact (and suffstat) fits
+    names = ["marginal"] + (["suffstat"] if args.with_suffstat else []) + \
+        (["impacts"] if not args.skip_per_impact else [])
     main_settings = {"chains": args.chains, "warmup": args.warmup, "draws": args.draws,
                      "adapt_delta": args.adapt_delta}
     ref_settings = {"chains": args.ref_chains, "warmup": args.ref_warmup, "draws": args.ref_draws,
@@ -136,13 +154,16 @@ def main(argv=None):
         st = ref_settings if name == "impacts" else main_settings
         print(f"fitting {name} ({PROGRAMS[name]}.stan), {st['chains']} chains x ({st['warmup']} + {st['draws']}), "
               f"adapt_delta {st['adapt_delta']}; {load()} ...", flush=True)
-        results[name] = r = measure(name, table, st, seed, args.backend)
+        init = warm_start(results["marginal"]["_idata"], st["chains"]) if name != "marginal" else None
+        results[name] = r = measure(name, table, st, seed, args.backend, init)
         r["load_after"] = load()
         print(f"  build {r['build_s']:.1f} s, sampling {r['sample_s']:.1f} s (NUTS {r['nuts_s']:.1f} s + "
               f"A_p draws {r['A_draw_s']:.1f} s), min ESS_bulk {r['min_ess_bulk']:.0f} "
               f"(M_a {r['min_ess_bulk_M_a']:.0f}, Sigma_a {r['min_ess_bulk_Sigma_a']:.0f}), "
               f"ESS/s {r['ess_per_s']:.2f}, max R-hat {r['max_rhat']:.4f}, divergences {r['divergences']}, "
               f"mean tree depth {r['mean_tree_depth']:.2f}; after: {r['load_after']}", flush=True)
+    for r in results.values():
+        del r["_idata"]
     ref = "impacts" if "impacts" in results else names[0]
     print()
     print(f"{'program':<10} {'runs':>14} {'sample_s':>9} {'minESS':>7} {'maxRhat':>8} {'div':>4} {'ESS/s':>8} "
@@ -156,7 +177,8 @@ def main(argv=None):
         print(f"{name:<10} {runs:>14} {r['sample_s']:>9.1f} {r['min_ess_bulk']:>7.0f} {r['max_rhat']:>8.4f} "
               f"{r['divergences']:>4d} {r['ess_per_s']:>8.2f} {er:>11.1f}x  "
               f"{('met' if ok else 'NOT met') if name != 'impacts' else '-'}")
-    print(f"(ESS/s ratio: program ESS/s / {ref} ESS/s, min ESS_bulk over M_a and Sigma_a per second of sampling)")
+    print(f"(ESS/s ratio: program ESS/s / {ref} ESS/s, min ESS_bulk over M_a and Sigma_a per second of sampling;"
+          f" init: " + ", ".join(f"{n} {r['init']}" for n, r in results.items()) + ")")
     err = {n: float(np.abs(np.asarray(r["M_a_mean"]) - truth["M_a"]).max()) for n, r in results.items()}
     print("max |posterior mean M_a - true M_a|: " + ", ".join(f"{n} {e:.3f}" for n, e in err.items()))
     if args.json:

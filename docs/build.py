@@ -10,7 +10,8 @@ reported.
   for CI.
 * ``--check``: build a second time, from scratch, into ``OUT/check`` and
   compare the SHA-256 of every image of the two builds; exit 1 if any
-  differs (the figures must depend on the commit only).
+  differs (the figures must depend on the commit only), 2 if the sources
+  (package, Stan programs, decks, scenarios, examples) changed meanwhile.
 
 Output: ``OUT/html`` (default ``OUT = docs/_build``) and
 ``OUT/figure-hashes.json`` (image -> SHA-256, and the build's wall time).
@@ -29,6 +30,10 @@ import time
 from pathlib import Path
 
 DOCS = Path(__file__).resolve().parent
+ROOT = DOCS.parent
+#: What the figures are made from: the package (code, Stan programs, decks, shipped data), the
+#: scenarios and the examples. A --check is void if one of them changes between the two builds.
+SOURCES = ("rockpipe", "stan", "lmp_inputs", "scenarios", "examples")
 GALLERY_OUT = DOCS / "auto_examples"      # sphinx-gallery writes its pages into the source tree
 HASH_FILE = "figure-hashes.json"
 
@@ -38,6 +43,13 @@ def image_hashes(html: Path) -> dict[str, str]:
     images = html / "_images"
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(images.iterdir()) if p.is_file()} if images.is_dir() else {}
+
+
+def source_digest() -> dict[str, str]:
+    """SHA-256 of every file the figures are made from (:data:`SOURCES`), by path."""
+    files = (p for top in SOURCES for p in sorted((ROOT / top).rglob("*"))
+             if p.is_file() and "__pycache__" not in p.parts)
+    return {str(p.relative_to(ROOT)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
 def build(out: Path, quick: bool) -> tuple[int, float, dict[str, str]]:
@@ -71,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DOCS / "_build", help="output folder (default docs/_build)")
     args = parser.parse_args(argv)
     out = args.out.resolve()
+    sources = source_digest()
     code, wall, hashes = build(out, args.quick)
     print(f"docs: {'built' if code == 0 else 'FAILED'} in {wall:.0f} s, {len(hashes)} images, "
           f"{out / 'html' / 'index.html'}", flush=True)
@@ -84,6 +97,11 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     for name in differ:
         print(f"docs: DIFFERS between the two builds: {name}", flush=True)
+    changed = compare(sources, source_digest())
+    if changed:   # someone edited the tree meanwhile: the comparison says nothing
+        print(f"docs: the check is VOID: {len(changed)} source file(s) changed between the builds: "
+              f"{', '.join(changed[:10])}{' ...' if len(changed) > 10 else ''}", flush=True)
+        return 2
     return code or code2 or (1 if differ else 0)
 
 

@@ -569,7 +569,8 @@ def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path
             if not full:
                 notes.append(f"It does not cover all of the needed R_b/R_m {needed} (fitted {ranges}): outside "
                              f"the fitted range R_b/R_m is clamped to the nearest node.")
-            info.update(source="shipped library", library=str(shipped), substitute=bool(analogue),
+            # a 2D-analogue shape is the paper's own practice (2D DEM for a 3D slope): noted, not a stand-in
+            info.update(source="shipped library", library=str(shipped), substitute=False, analogue=analogue,
                         shape_map=shapes, library_ranges=ranges, covers=full, note=" ".join(notes))
             return _library_law(lib, shapes, porosity), shapes, info
     cid = fit.config_ids[0]

@@ -139,8 +139,12 @@ def compact_node(idata, keep: int, attrs: dict):
     per_chain = max(1, keep // n_chain)
     idx = thin_indices(post.sizes["draw"], per_chain)
     small = post[["M_a", "Sigma_a"]].isel(draw=idx)
-    small = small.assign_coords(draw=np.arange(len(idx)))
+    # float32 halves the size; 7 significant digits are far below the posterior spread.
+    small = small.assign_coords(draw=np.arange(len(idx))).astype(np.float32)
     small.attrs = {}
+    S = small["Sigma_a"].values.astype(float)
+    if (np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2))).min(axis=-1) <= 0).any():
+        raise RuntimeError(f"{attrs.get('config_id')}: a float32 Sigma_a draw is not positive definite")
     out = az.InferenceData(posterior=small)
     out.attrs.update({k: v for k, v in attrs.items() if v is not None})
     return out
@@ -157,7 +161,8 @@ def git_commit() -> str | None:
 def compact_library(fit_dirs: list[Path], campaigns: dict, out: Path, keep: int, provenance_extra: dict) -> dict:
     """Merge the fitted libraries into a compact library folder with provenance.json."""
     from rockpipe import __version__
-    from rockpipe.bouncing.library import PosteriorLibrary, _write_index, config_file_name
+    from rockpipe.bouncing.library import INDEX_FILE, INDEX_VERSION, PosteriorLibrary, config_file_name
+    from rockpipe.rundir import write_json_atomic
     from rockpipe.campaign.database import read_metadata
 
     out.mkdir(parents=True, exist_ok=True)
@@ -180,7 +185,7 @@ def compact_library(fit_dirs: list[Path], campaigns: dict, out: Path, keep: int,
                      "backend": idata.attrs.get("backend"), "rockpipe_version": __version__}
             small = compact_node(idata, keep, attrs)
             tmp = out / (name + ".tmp")
-            small.to_netcdf(str(tmp), engine="h5netcdf")
+            small.to_netcdf(str(tmp), engine="h5netcdf", compress=True)
             tmp.replace(out / name)
             n_kept = small.posterior.sizes["chain"] * small.posterior.sizes["draw"]
             index[cid] = {**entry, "file": name, "kept_draws": int(n_kept)}
@@ -204,13 +209,23 @@ def compact_library(fit_dirs: list[Path], campaigns: dict, out: Path, keep: int,
     for stale in out.glob("*.nc"):
         if stale.name not in {e["file"] for e in index.values()}:
             stale.unlink()
-    _write_index(out, index)
+    write_json_atomic(out / INDEX_FILE, {"version": INDEX_VERSION, "entries": index},
+                      default=lambda v: v.item() if hasattr(v, "item") else str(v))
     provenance = {"rockpipe_version": __version__, "rockpipe_commit": git_commit(),
                   "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                   "recipe": "scripts/build_library.py", "grid": GRID, "sample_points": SAMPLE_POINTS,
                   "licence": "GPL-2.0-or-later (see rockpipe/data/README.md)", **provenance_extra, "nodes": nodes}
     (out / "provenance.json").write_text(json.dumps(provenance, indent=2, sort_keys=True, default=str) + "\n")
     return provenance
+
+
+def recipe_command(args) -> str:
+    """The full command (every recipe option spelled out) that rebuilds this library."""
+    ratios = lambda rs: " ".join(f"{r:g}" for r in rs)
+    return (f"scripts/build_library.py --points {args.points} --disc-ratios {ratios(args.disc_ratios)} "
+            f"--clump-points {args.clump_points} --clump-ratios {ratios(args.clump_ratios)} "
+            f"--workers {args.workers} --sample-seed {args.sample_seed} --fit-seed {args.fit_seed} "
+            f"--keep-draws {args.keep_draws}").replace("  ", " ").strip()
 
 
 def main(argv=None) -> int:
@@ -252,7 +267,8 @@ def main(argv=None) -> int:
             fit_dirs.append(fit_dir)
     if "compact" in args.stages:
         extra = {"sample_seeds": {s: seed for s, _, _, seed in shapes}, "fit_seed": args.fit_seed,
-                 "keep_draws": args.keep_draws, "command": " ".join(["scripts/build_library.py", *(argv or sys.argv[1:])])}
+                 "keep_draws": args.keep_draws, "build_command": recipe_command(args),
+                 "last_invocation": " ".join(["scripts/build_library.py", *(argv or sys.argv[1:])])}
         prov = compact_library(fit_dirs, campaigns, args.out.resolve(), args.keep_draws, extra)
         size = sum(f.stat().st_size for f in args.out.resolve().iterdir() if f.is_file())
         log.info("compact library %s: %d nodes, %.0f kB", args.out, len(prov["nodes"]), size / 1024)

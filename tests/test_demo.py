@@ -158,6 +158,7 @@ def test_bounce_law_choice_prefers_a_covering_posterior(tmp_path):
     law, shapes, info = choose_bounce_law(fit, soils, needed, shipped)
     assert info["source"] == "shipped library" and info["covers"] and shapes == {"sphere": "disc"}
     assert law.rb_rm_range("disc") == (1.0, 3.0) and "2D DEM analogue" in info["note"]
+    assert not info["substitute"] and info["analogue"] == {"sphere": "disc"}
     zones = relabel_zones(Zones(None, soils), shapes)
     assert list(zones.grain_shape) == ["disc"] and zones.mean_radius[0] == 0.25
     A = law.draw_A(np.array([0.5]), zones.grain_shape, np.array([2.0]), np.random.default_rng(1))

@@ -229,3 +229,21 @@ def test_trajectory_observations_are_validated(slope):
         read_trajectory_observations(pd.DataFrame({"line": ["nope"], "height": [1.0], "energy": [3.0]}), ["L60"])
     with pytest.raises(InputError, match="height"):
         read_trajectory_observations(pd.DataFrame({"line": ["L60"], "height": [-1.0], "energy": [3.0]}), ["L60"])
+
+
+def test_benchmark_scores_and_confusion():
+    from rockpipe.diagnose.benchmark import format_confusion, overlap, summarize
+    rows = [{"kind": "null", "predicted": "consistent", "verdict": "consistent", "named": None, "correct": True,
+             "fit_improved": False},
+            {"kind": "zone_dissipation", "predicted": "zone_dissipation", "verdict": "missing_physics",
+             "named": "zone_dissipation", "correct": True, "fit_improved": True},
+            {"kind": "forest", "predicted": "zone_dissipation", "verdict": "missing_physics",
+             "named": "zone_dissipation", "correct": False, "fit_improved": True},
+            {"kind": "side_slope", "predicted": "unexplained", "verdict": "unexplained", "named": None,
+             "correct": True, "fit_improved": False}]
+    s = summarize(rows, "trajectory", 5)
+    assert s["scores"]["effect_correct_rate"] == 0.5 and s["scores"]["null_consistent_rate"] == 1.0
+    assert s["scores"]["out_of_catalogue_unexplained"] == 1 and not s["scores"]["targets_met"]
+    assert s["confusion"]["forest"]["zone_dissipation"] == 1
+    assert "forest" in format_confusion(s)
+    assert overlap((0, 10), (5, 20)) == 5 and overlap((0, 1), (2, 3)) == 0

@@ -150,6 +150,9 @@ def test_figure_hash_comparison_names_every_difference():
     build = _load(DOCS / "build.py", "rockpipe_docs_build_under_test")
     assert build.compare({"a": "1", "b": "2"}, {"a": "1", "b": "2"}) == []
     assert build.compare({"a": "1", "b": "2"}, {"a": "1", "b": "3", "c": "4"}) == ["b", "c"]
+    sources = build.source_digest()      # what a --check watches for edits between its two builds
+    assert "examples/gallery/plot_01_soil_sample.py" in sources and "rockpipe/figures.py" in sources
+    assert not any("__pycache__" in name for name in sources)
 
 
 # -- the whole build, twice -----------------------------------------------------------------

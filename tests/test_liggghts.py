@@ -33,11 +33,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rockpipe.dem.datafile import write_bed
+from rockpipe.dem.datafile import read_bed, write_bed
 from rockpipe.dem.impact import run_impact
-from rockpipe.dem.liggghts_impact import (LIGGGHTS_BED_FILE, NO_DAMPING_RESTITUTION, liggghts_contact_values,
-                                          liggghts_density, render_liggghts_impact, run_liggghts_impact,
-                                          write_liggghts_bed)
+from rockpipe.dem.liggghts_impact import (LIGGGHTS_BED_FILE, LIGGGHTS_RIGID_FILE, NO_DAMPING_RESTITUTION,
+                                          RIGID_COLUMNS, liggghts_contact_values, liggghts_density,
+                                          read_rigid_bodies, render_liggghts_impact, run_liggghts_impact)
 from rockpipe.dem.sample import Sample
 from rockpipe.dem.settings import ContactLaw, ImpactSettings, RollingResistance, SampleSettings
 from rockpipe.engine.liggghts import LIGGGHTS_ENV_VAR, LiggghtsEngine, find_liggghts, parse_version
@@ -136,11 +136,72 @@ def test_contact_law_mapping():
         liggghts_contact_values(ContactLaw(rolling=RollingResistance()))
 
 
-def test_clump_beds_are_refused_with_a_reason(flat_sample, tmp_path):
-    clumpy = Sample(**{**flat_sample.__dict__, "settings": SampleSettings(grain_shape="clump", width_ratio=30.0),
-                       "_bed": None})
-    with pytest.raises(InputError, match="disc"):
-        render_liggghts_impact(clumpy, ImpactSettings(point=0), RunFolder.create(tmp_path / "run"))
+@pytest.fixture
+def flat_clump_sample(tmp_path):
+    """A hand-made clump sample: seven two-disc clumps in a row on the floor (no engine)."""
+    settings = SampleSettings(grain_shape="clump", width_ratio=30.0)
+    radii = np.full(14, 0.3)
+    xs = 0.3 + 0.62 * np.arange(14)
+    atoms = pd.DataFrame({"id": np.arange(1, 15), "mol": 1 + np.arange(14) // 2, "x": xs, "y": radii,
+                          "radius": radii, "mass": 2650.0 * math.pi * radii ** 2})
+    folder = tmp_path / "flat_clumps"
+    folder.mkdir()
+    write_bed(folder / "bed.data", atoms, (0.0, settings.width, 0.0, 2.0))
+    return Sample(folder=folder, settings=settings, porosity=0.5, n_grains=7, n_discs=14, mass_ratio=1.0,
+                  depth=0.6, timestep=2e-5, impact_points=np.array([3.0, 4.5, 6.0]))
+
+
+def test_clump_deck_uses_fix_rigid_with_the_slab_inertia(flat_clump_sample, tmp_path):
+    run = RunFolder.create(tmp_path / "run")
+    deck, values, _ = render_liggghts_impact(flat_clump_sample, ImpactSettings(point=1), run)
+    commands = [line.split("#")[0].split() for line in deck.splitlines()]
+    commands = [c for c in commands if c]
+    assert ["atom_style", "hybrid", "sphere", "molecular"] in commands
+    assert ["neigh_modify", "exclude", "molecule", "all"] in commands
+    assert ["fix", "move_soil", "soil", "rigid", "molecule", "infile", str(run.file(LIGGGHTS_RIGID_FILE))] \
+        in commands
+    assert not any("nve/sphere" in c for c in commands if c[:2] == ["fix", "move_soil"])
+    # The LIGGGHTS infile: 11 columns, the LAMMPS bodies' mass, centre and slab inertia, not 2/5 m r^2.
+    lammps = read_rigid_bodies(flat_clump_sample.rigid_file())
+    ours = read_rigid_bodies(run.file(LIGGGHTS_RIGID_FILE))
+    rows = [l.split() for l in run.file(LIGGGHTS_RIGID_FILE).read_text().splitlines()[3:]]
+    assert len(rows) == 7 and all(len(r) == len(RIGID_COLUMNS) for r in rows)
+    pd.testing.assert_frame_equal(ours, lammps)
+    disc_mass = 2650.0 * math.pi * 0.09
+    spheres_3d = 2 * disc_mass * (0.4 * 0.09 + 0.31 ** 2)  # what LIGGGHTS would sum by itself
+    assert ours["mass"].to_numpy() == pytest.approx(2 * disc_mass)
+    assert not np.allclose(ours["izz"], spheres_3d, rtol=0.02)
+    # The bed in the hybrid layout: id type x y z diameter density mol, 3D density formula.
+    text = run.file(LIGGGHTS_BED_FILE).read_text()
+    atoms = [l.split() for l in text.split("Atoms\n\n")[1].split("\n\n")[0].splitlines()]
+    assert [len(a) for a in atoms] == [8] * 15
+    assert [int(a[7]) for a in atoms] == [1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7, 0]
+    assert float(atoms[0][6]) * 4.0 / 3.0 * math.pi * 0.3 ** 3 == pytest.approx(disc_mass)
+
+
+def test_bedrock_stays_frozen_and_has_a_material(flat_sample, tmp_path):
+    bed, box = read_bed(flat_sample.bed_file)
+    bed["type"] = np.where(bed["y"] < 0, 3, 1)
+    bed.loc[:3, "type"] = 3
+    write_bed(flat_sample.bed_file, bed, box, n_types=3, velocities=True)
+    sample = Sample(**{**flat_sample.__dict__, "_bed": None})
+    deck, values, _ = render_liggghts_impact(sample, ImpactSettings(point=1), RunFolder.create(tmp_path / "run"))
+    text = (tmp_path / "run" / LIGGGHTS_BED_FILE).read_text()
+    assert "3 atom types" in text
+    types = [int(l.split()[1]) for l in text.split("Atoms\n\n")[1].split("\n\n")[0].splitlines()]
+    assert types == [3] * 4 + [1] * 10 + [2]
+    commands = [line.split("#")[0].split() for line in deck.splitlines()]
+    props = {c[4]: c[5:] for c in commands if c[:1] == ["fix"] and len(c) > 4 and c[3] == "property/global"}
+    assert len(props["youngsModulus"]) == 1 + 3 and props["coefficientFriction"][:2] == ["peratomtypepair", "3"]
+    assert len(props["coefficientFriction"]) == 2 + 9
+    assert ["group", "soil", "type", "1"] in commands  # only type 1 is integrated, as in LAMMPS
+
+
+def test_rigid_file_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.rigid"
+    bad.write_text("# header\n2\n1 2.0 0 0 0 1 1 1 0 0 0\n")
+    with pytest.raises(InputError, match="rigid file"):
+        read_rigid_bodies(bad)
 
 
 def _fake_liggghts(folder):

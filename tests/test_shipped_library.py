@@ -163,5 +163,9 @@ def test_the_vaujany_scenario_uses_the_shipped_library(lib):
     assert Path(scenario.bounce["library"]).resolve() == shipped_library_path().resolve()
     _, zones, _, law, _ = scenario.load()
     assert isinstance(law, MatrixBounceLaw)
-    for soil in zones.soils.values():
-        assert soil.grain_shape in law.shapes
+    for shape, r_m in zip(zones.grain_shape, zones.mean_radius):
+        assert shape in law.shapes
+        # boulders of 0.8 +- 3 x 0.15 m^3 stay inside the fitted R_b/R_m range (no clamping)
+        low, high = law.rb_rm_range(shape)
+        r_b = (3 * np.array([0.8 - 0.45, 0.8 + 0.45]) / (4 * np.pi)) ** (1 / 3)
+        assert low <= r_b[0] / r_m and r_b[1] / r_m <= high, (r_b / r_m, (low, high))

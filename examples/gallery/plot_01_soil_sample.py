@@ -36,7 +36,7 @@ WORK = Path(os.environ.get("ROCKPIPE_DOCS_WORK", "rockpipe-gallery")).resolve()
 disc = SampleSettings(grain_shape="disc", width_ratio=30.0 if QUICK else 60.0, seed=1)
 clump = SampleSettings(grain_shape="clump", width_ratio=20.0, seed=1)
 folders = {"disc": WORK / "samples" / "disc", "clump": WORK / "samples" / "clump"}
-n_points = {"disc": 6 if QUICK else 16, "clump": 4 if QUICK else 6}
+n_points = {"disc": 6 if QUICK else 12, "clump": 4 if QUICK else 6}
 generate_samples([(disc, folders["disc"], n_points["disc"]), (clump, folders["clump"], n_points["clump"])])
 for name, folder in folders.items():
     s = Sample.load(folder)

@@ -15,8 +15,11 @@ folder; its figures are shown as the run writes them:
 * ``map_frequency.png`` -- the pass frequency of every cell (Figure 12);
 * ``map_energy.png`` -- the 95th percentile of the kinetic energy.
 
-The scenario's bounce law is a placeholder (see the scenario's README):
-the distributions are the pipeline's, not the paper's.
+The bounce law is the one the scenario's ``[bounce]`` table names: the
+posterior library shipped with rockpipe (:mod:`rockpipe.data`, dense disc
+beds, R_b/R_m = 1-5), fitted to rockpipe's own DEM impacts and not tuned to
+the site (see the scenario's README): the distributions are the pipeline's,
+not a reproduction of the paper's field data.
 """
 
 import os

@@ -116,13 +116,22 @@ def find_cmdstan() -> str | None:
 
 def run_nuts(name: str, data: dict, *, chains: int = 4, warmup: int = 500, draws: int = 500,
              seed: int = 1, max_treedepth: int = 10, adapt_delta: float = 0.8,
-             backend: str = "auto") -> SamplerResult:
-    """Compile (or reuse) ``stan/<name>.stan`` and run NUTS on ``data``."""
+             backend: str = "auto", init: list | None = None) -> SamplerResult:
+    """Compile (or reuse) ``stan/<name>.stan`` and run NUTS on ``data``.
+
+    ``init``: one dict of initial values (constrained, by parameter name) per
+    chain; ``None`` lets Stan draw them uniformly in (-2, 2) on the
+    unconstrained scale (from ``seed``).
+    """
     which = available_backend(backend)
     code = program_code(name)
+    if init is not None:
+        if len(init) != chains:
+            raise BackendError(f"init has {len(init)} entries: expected one per chain ({chains})")
+        init = [_plain_data(i) for i in init]
     runner = _run_pystan if which == "pystan" else _run_cmdstanpy
     return runner(code, data, chains=chains, warmup=warmup, draws=draws, seed=int(seed),
-                  max_treedepth=max_treedepth, adapt_delta=adapt_delta)
+                  max_treedepth=max_treedepth, adapt_delta=adapt_delta, init=init)
 
 
 # --------------------------------------------------------------------- PyStan
@@ -169,7 +178,7 @@ def pystan_stan_version() -> str:
     return ".".join(m.group(1) for m in parts) if all(parts) else "unknown"
 
 
-def _run_pystan(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt_delta) -> SamplerResult:
+def _run_pystan(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt_delta, init=None) -> SamplerResult:
     import httpstan
     import stan
 
@@ -178,7 +187,8 @@ def _run_pystan(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt
     t1 = time.perf_counter()
     try:
         fit = model.sample(num_chains=chains, num_samples=draws, num_warmup=warmup,
-                           max_depth=max_treedepth, delta=adapt_delta)
+                           max_depth=max_treedepth, delta=adapt_delta,
+                           **({"init": init} if init is not None else {}))
     except RuntimeError as exc:
         raise BackendError(f"PyStan sampling failed: {exc}") from exc
     t2 = time.perf_counter()
@@ -207,7 +217,7 @@ def _pystan_draws(fit, name: str, dims, chains: int, draws: int) -> np.ndarray:
 
 # ------------------------------------------------------------------ CmdStanPy
 
-def _run_cmdstanpy(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt_delta) -> SamplerResult:
+def _run_cmdstanpy(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt_delta, init=None) -> SamplerResult:
     import cmdstanpy
 
     path = find_cmdstan()
@@ -229,7 +239,7 @@ def _run_cmdstanpy(code, data, *, chains, warmup, draws, seed, max_treedepth, ad
     try:
         fit = model.sample(data=_plain_data(data), chains=chains, iter_warmup=warmup, iter_sampling=draws,
                            seed=seed, max_treedepth=max_treedepth, adapt_delta=adapt_delta,
-                           show_progress=False)
+                           show_progress=False, **({"inits": init} if init is not None else {}))
     except Exception as exc:
         raise BackendError(f"CmdStan sampling failed: {exc}") from exc
     t2 = time.perf_counter()

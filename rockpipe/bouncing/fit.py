@@ -91,7 +91,8 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
                        adapt_delta: float = 0.9, max_rhat: float = 1.01, min_ess: float = 400,
                        max_divergences: int = 0, max_treedepth_fraction: float = 0.01,
                        min_bfmi: float = 0.3, on_failure: str = "raise",
-                       output: str | Path | None = None, marginal_A: str = "numpy"):
+                       output: str | Path | None = None, marginal_A: str = "numpy",
+                       init: list | None = None):
     """Fit a bouncing model to the ``status == "ok"`` impacts of ``table``.
 
     Parameters
@@ -130,6 +131,10 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         sampling (:mod:`rockpipe.bouncing.marginal`, seed ``[seed, 10]``,
         default: PyStan decodes the 10 P values per draw of the Stan version
         more slowly than it samples) or in the program's generated quantities.
+    init : list of dict, optional
+        Initial values, one dict per chain (constrained values by parameter
+        name, e.g. from an earlier fit); default: Stan's random inits.
+        Recorded in ``attrs["init"]`` ("random" or "given").
 
     Returns
     -------
@@ -165,7 +170,7 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         stan_data = _data.classical_data(imp)
 
     result = run_nuts(program, stan_data, chains=chains, warmup=warmup, draws=draws, seed=seed,
-                      max_treedepth=max_treedepth, adapt_delta=adapt_delta, backend=backend)
+                      max_treedepth=max_treedepth, adapt_delta=adapt_delta, backend=backend, init=init)
     a_draw_s = None
     if model == "marginal" and not stan_data["generate_A"]:
         t0 = time.perf_counter()
@@ -189,6 +194,7 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         "priors": json.dumps(prior_data), "build_seconds": float(result.timings.get("build_s", np.nan)),
         "sampling_seconds": float(result.timings.get("sample_s", np.nan)),
         "created_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "init": "random" if init is None else "given",
     })
     if model == "marginal":
         idata.attrs["A_draws"] = "numpy" if a_draw_s is not None else "stan"

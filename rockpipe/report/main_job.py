@@ -58,7 +58,9 @@ def summary_lines(stages: dict) -> list[str]:
                      f"radius {t['boulder_radius']['p1']:.2f}-{t['boulder_radius']['p99']:.2f} m, "
                      f"{t.get('fall_height', 0):g} m free fall; soil {soils}.")
         law = t.get("law", {})
-        lines.append(f"Bounce law: {law.get('source', '?')}. " + (law.get("note", "") if law.get("substitute") else ""))
+        lines.append(f"Bounce law: {law.get('source', '?')}. "
+                     + (law.get("note", "") if law.get("substitute") or law.get("analogue") or
+                        law.get("covers") is False else ""))
         el1 = t.get("el1")
         if el1:
             d = el1.get("distance_from_release")

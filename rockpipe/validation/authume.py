@@ -147,7 +147,8 @@ def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0
                                      recorded_volumes=tuple(volumes)) for p, h in zip(drops, fall)]
     n_each = max(1, int(np.ceil(n_boulders / len(releases))))
     run = run_point_releases(terrain.surface, zones, choice.law, releases, n_each, seed, workers=workers, engine=engine)
-    ok = run.stopped() & np.all(np.isfinite(run.stops), axis=1)
+    # every boulder counts, those that left the terrain at their exit point (their runout is at least that)
+    ok = run.ended()
     sim_xy = run.stops[ok, :2]
     obs_xy = obs[["x", "y"]].to_numpy()
     frame = profile_frame(drops, obs_xy)
@@ -175,6 +176,7 @@ def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0
         "drop_positions": drops.tolist(), "fall_heights_m": fall.tolist(),
         "profile_frame": {"origin": frame.origin.tolist(), "direction": frame.direction.tolist()},
         "end_reasons": run.reason_counts(), "n_clamped": run.n_clamped,
+        "share_left_terrain": float(np.mean(np.isin(run.reason, ("left_terrain", "hole")))),
         "observed": {"n": int(len(obs)), "runout_median_m": float(np.median(ro)),
                      "runout_p90_m": float(np.percentile(ro, 90)), "lateral_sd_m": float(np.std(lo)),
                      "z_above_terrain_median_m": float(np.nanmedian(z_off))},
@@ -183,7 +185,8 @@ def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0
         "rockpipe_vs_rockable_energy_distance_xy_m": metrics.energy_distance(np.column_stack([rs, ls]),
                                                                              np.column_stack([rr, lr])),
     }
-    result["comparison"] = compare_with_peer(m_rp, m_rk, result["observed"])
+    result["comparison"] = compare_with_peer(m_rp, m_rk, result["observed"],
+                                             synthetic_law=choice.source.startswith("default_test_law"))
     if diagnose:
         result["diagnosis"] = _diagnose(Path(out_dir) / "diagnosis", terrain, zones, drops, fall, volumes, choice,
                                         obs_xy, seed)
@@ -214,7 +217,7 @@ def _diagnose(folder: Path, terrain, zones, drops, fall, volumes, choice, obs_xy
     return diagnosis.run(folder, mesh_path, zr_path, soils, rel, choice, obs_xy, seed=seed, default_zone=1)
 
 
-def compare_with_peer(m_rp: dict, m_rk: dict, observed: dict) -> list[str]:
+def compare_with_peer(m_rp: dict, m_rk: dict, observed: dict, synthetic_law: bool = False) -> list[str]:
     """Plain sentences: where rockpipe is closer to the measured stops than Rockable, and where not."""
     out = []
     for key, what in (("energy_distance_runout_m", "runout distribution (energy distance)"),
@@ -226,7 +229,7 @@ def compare_with_peer(m_rp: dict, m_rk: dict, observed: dict) -> list[str]:
     for key, what in (("share_obs_runout_in_q0.01", "measured runouts inside the simulated 1-99 % range"),
                       ("share_obs_lateral_in_q0.01", "measured lateral offsets inside the simulated 1-99 % range")):
         out.append(f"{what}: rockpipe {m_rp[key]:.0%}, Rockable {m_rk[key]:.0%}")
-    out += why_sentences(m_rp, m_rk, observed)
+    out += why_sentences(m_rp, m_rk, observed, synthetic_law)
     for name, m in (("rockpipe", m_rp), ("Rockable", m_rk)):
         d = m["runout_median_m"] - observed["runout_median_m"]
         out.append(f"{name} median runout {m['runout_median_m']:.1f} m vs measured {observed['runout_median_m']:.1f} m "
@@ -235,7 +238,7 @@ def compare_with_peer(m_rp: dict, m_rk: dict, observed: dict) -> list[str]:
     return out
 
 
-def why_sentences(m_rp: dict, m_rk: dict, observed: dict) -> list[str]:
+def why_sentences(m_rp: dict, m_rk: dict, observed: dict, synthetic_law: bool = False) -> list[str]:
     """Likely reasons for the differences, chosen by the signs of the errors (hypotheses, not proofs)."""
     out = []
     d_rp = m_rp["runout_median_m"] - observed["runout_median_m"]
@@ -246,8 +249,10 @@ def why_sentences(m_rp: dict, m_rk: dict, observed: dict) -> list[str]:
                    "contacts below 1 m/s normal speed roll with a friction coefficient (mu_roll), which keeps them "
                    "going past the bench where many measured blocks stopped.")
     if d_rp > 0:
-        out.append("rockpipe overshoots the median: the rolling friction and the per-zone soils are not calibrated "
-                   "for the hard quarry floor (Gray zone), and with a synthetic law every zone bounces alike.")
+        out.append("rockpipe overshoots the median: nothing is calibrated on this site -- the rolling friction, and "
+                   "soils chosen by zone name from a law fitted to dense granular beds, not to the hard quarry "
+                   "floor (Gray zone)" + ("; with the synthetic law every zone even bounces alike." if synthetic_law
+                                          else "."))
     e_rp = abs(m_rp["lateral_sd_m"] - observed["lateral_sd_m"])
     e_rk = abs(m_rk["lateral_sd_m"] - observed["lateral_sd_m"])
     closer = "closer to" if e_rp < e_rk else "further from"
@@ -288,7 +293,9 @@ def _report(res, terrain, run, sim_xy, obs_xy, rockable, frame, drops) -> Report
              "Coordinates: the files use y as vertical (Rockable convention); rockpipe uses (x, -z, y). The measured "
              f"stop points lie a median {res['observed']['z_above_terrain_median_m']:.2f} m above the STL surface "
              "(Rockable's about a boulder radius), so only their horizontal position is compared.",
-             f"End reasons: {res['end_reasons']}; impacts clamped to the law's fitted R_b/R_m range: "
+             f"End reasons: {res['end_reasons']} ('hole': left across the concave edge of the STL, inside its "
+             "bounding box); boulders that left the terrain are compared at their exit point (a lower bound of "
+             f"their runout): {res['share_left_terrain']:.1%}. Impacts clamped to the law's fitted R_b/R_m range: "
              f"{res['n_clamped']}.")
     rep.table("Zone soils (rule: R_m puts the median boulder at the target R_b/R_m)", res["zones"])
     rows = []

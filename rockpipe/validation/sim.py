@@ -77,6 +77,11 @@ class PooledRun:
     def stopped(self) -> np.ndarray:
         return self.reason == "stopped"
 
+    def ended(self) -> np.ndarray:
+        """Boulders with a finite end point: stopped, or left the terrain (at their exit point: a lower
+        bound of their runout), fell through a hole or hit a step limit; not an invalid start."""
+        return (self.reason != "invalid_start") & np.all(np.isfinite(self.stops[:, :2]), axis=1)
+
     def reason_counts(self) -> dict:
         names, counts = np.unique(self.reason, return_counts=True)
         return dict(zip(names.tolist(), counts.tolist()))

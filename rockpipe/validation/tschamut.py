@@ -75,7 +75,8 @@ def validate_tschamut(data_dir, out_dir, *, n_each: int = 200, seed: int = 0, li
     rel_xy = rel[["x_m", "y_m"]].to_numpy()
     obs_xy = dep[["x_m", "y_m"]].to_numpy()
     obs_run = runout(obs_xy, rel_xy)
-    ok = run.stopped() & np.all(np.isfinite(run.stops), axis=1)
+    # every boulder counts, those that left the terrain at their exit point (their runout is at least that)
+    ok = run.ended()
     sim_run = runout(run.stops, run.release)
     per, samples = [], []
     for k, tid in enumerate(rel["trajectory_id"]):
@@ -106,6 +107,7 @@ def validate_tschamut(data_dir, out_dir, *, n_each: int = 200, seed: int = 0, li
         "dataset": "tschamut", "split": "calibration (split.yaml)", "citation": CITATIONS["tschamut"],
         "bounce_law": choice.source, "seed": seed, "seeds": run.seeds, "n_each": n_each,
         "n_releases": int(len(rel)), "n_boulders": int(len(run.reason)), "end_reasons": run.reason_counts(),
+        "share_left_terrain": float(np.mean(np.isin(run.reason, ("left_terrain", "hole")))),
         "n_clamped": run.n_clamped,
         "soil": {"grain_shape": shape, "R_m_m": soil.mean_radius, "rb_rm_median_block": soil.extra["rb_rm_target"]},
         "fitted_on_these_data": ("nothing: the calibration split is only simulated and compared here; no soil "
@@ -154,7 +156,9 @@ def _report(res, terrain, run, ok, rel_xy, obs_xy, obs_run, pooled) -> Report:
     rep.text("Set-up",
              f"Bounce law: {res['bounce_law']}. Soil everywhere: {res['soil']}. {res['n_releases']} releases x "
              f"{res['n_each']} boulders (seeds {res['seeds'][0]}..{res['seeds'][-1]}), recorded release point, "
-             "velocity, mass and radius. End reasons: " + str(res["end_reasons"]) + ".",
+             "velocity, mass and radius. End reasons: " + str(res["end_reasons"]) + "; boulders that left the "
+             f"terrain ({res['share_left_terrain']:.1%}) are compared at their exit point (a lower bound of their "
+             "runout).",
              f"Fitting: {res['fitted_on_these_data']}.",
              "The terrain is a 5 m proxy (not an official DEM): runout errors of a few metres are within its "
              "uncertainty.")
