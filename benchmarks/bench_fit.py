@@ -119,9 +119,9 @@ def main(argv=None):
     ap.add_argument("--impacts", type=int, default=150, help="impacts per point")
     ap.add_argument("--design", default="grid", choices=("grid", "random"),
                     help="incident conditions: the campaign grid at every point, or random")
-    ap.add_argument("--chains", type=int, default=4, help="marginal (and suffstat) program")
-    ap.add_argument("--warmup", type=int, default=300)
-    ap.add_argument("--draws", type=int, default=500)
+    ap.add_argument("--chains", type=int, default=2, help="marginal (and suffstat) program")
+    ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--draws", type=int, default=1000)
     ap.add_argument("--adapt-delta", type=float, default=0.8)
     ap.add_argument("--ref-chains", type=int, default=2, help="per-impact program")
     ap.add_argument("--ref-warmup", type=int, default=150)

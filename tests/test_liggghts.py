@@ -36,7 +36,8 @@ import pytest
 from rockpipe.dem.datafile import read_bed, write_bed
 from rockpipe.dem.impact import run_impact
 from rockpipe.dem.liggghts_impact import (LIGGGHTS_BED_FILE, LIGGGHTS_RIGID_FILE, NO_DAMPING_RESTITUTION,
-                                          RIGID_COLUMNS, liggghts_contact_values, liggghts_density,
+                                          RIGID_COLUMNS, lammps_stop_step, liggghts_contact_values,
+                                          liggghts_density,
                                           read_rigid_bodies, render_liggghts_impact, run_liggghts_impact)
 from rockpipe.dem.sample import Sample
 from rockpipe.dem.settings import ContactLaw, ImpactSettings, RollingResistance, SampleSettings
@@ -308,6 +309,70 @@ def test_engines_agree_on_a_wider_bed_and_three_angles(engine, liggghts, tmp_pat
         settings = [ImpactSettings(speed=10.0, angle_deg=angle, spin=spin, point=p) for p in range(20)]
         a, b = run_both(sample, engine, liggghts, tmp_path / f"angle{angle:g}", settings)
         assert_engines_agree(a, b)
+
+
+CLUMP_PAIRED_TOLERANCE = 0.05  # the same thresholds as for discs: see the module docstring
+CLUMP_MEDIAN_TOLERANCE = 0.01
+CLUMP_MEAN_TOLERANCE = 0.03
+
+
+def assert_clump_engines_agree(a: pd.DataFrame, b: pd.DataFrame):
+    """Paired agreement on a clump bed.
+
+    Measured on the 20 R_m clump bed (seed 3), 10 impacts each at 0, 30 and
+    60 degrees: every impact within 0.05 V_in in all three components
+    (largest difference 0.046 in e_n, one impact at 60 degrees with five
+    contact phases), median paired difference 0.0002-0.002 V_in, means
+    within 0.005 V_in. A wrong clump inertia (LIGGGHTS' own sum of 2/5 m r^2
+    spheres instead of the slab inertia of bed.rigid: tried) gave paired
+    differences up to 0.1 V_in and a median of about 0.01 V_in. So all
+    impacts but one in ten must agree within 0.05 V_in, the median
+    difference must stay below 0.01 V_in, and the means within 0.03 V_in.
+    """
+    assert (a["status"] == "ok").all() and (b["status"] == "ok").all()
+    columns = ["e_n", "vx", "spin"]
+    diff = (a[columns] - b[columns]).abs()
+    summary = pd.DataFrame({"lammps_mean": a[columns].mean(), "liggghts_mean": b[columns].mean(),
+                            "median_abs_diff": diff.median(), "max_abs_diff": diff.max()})
+    agreeing = float((diff.max(axis=1) <= CLUMP_PAIRED_TOLERANCE).mean())
+    message = f"\n{summary}\nshare of impacts agreeing within {CLUMP_PAIRED_TOLERANCE} V_in: {agreeing:.2f}"
+    assert agreeing >= 0.9 - 1e-9, message
+    assert (diff.median() <= CLUMP_MEDIAN_TOLERANCE).all(), message
+    assert ((summary["lammps_mean"] - summary["liggghts_mean"]).abs() <= CLUMP_MEAN_TOLERANCE).all(), message
+
+
+@pytest.mark.engine
+def test_same_clump_bed_same_reflections_in_both_engines(clump_sample, engine, liggghts, tmp_path):
+    """Rigid clumps (fix rigid/small in LAMMPS, fix rigid in LIGGGHTS, same slab inertia)."""
+    settings = [ImpactSettings(speed=10.0, angle_deg=30.0, spin=3.0, point=p) for p in range(10)]
+    a, b = run_both(clump_sample, engine, liggghts, tmp_path, settings)
+    assert_clump_engines_agree(a, b)
+    log = (tmp_path / "liggghts0" / "log.lammps").read_text()
+    assert f"{clump_sample.n_grains} rigid bodies with {clump_sample.n_discs} atoms" in log
+
+
+@pytest.mark.slow
+@pytest.mark.engine
+def test_engines_agree_on_a_wider_clump_bed_and_three_angles(engine, liggghts, tmp_path):
+    from rockpipe.dem.sample import generate_sample
+
+    sample = generate_sample(SampleSettings(grain_shape="clump", width_ratio=40.0, seed=5), tmp_path / "bed",
+                             engine=engine, n_points=15)
+    for angle, spin in ((0.0, 0.0), (30.0, 3.0), (60.0, -5.0)):
+        settings = [ImpactSettings(speed=10.0, angle_deg=angle, spin=spin, point=p) for p in range(15)]
+        a, b = run_both(sample, engine, liggghts, tmp_path / f"angle{angle:g}", settings)
+        assert_clump_engines_agree(a, b)
+
+
+def test_lammps_stop_rule_cuts_a_late_second_contact():
+    """A slow exit, then a contact LAMMPS would not have waited for: cut before it."""
+    steps = np.arange(0, 60, 5)
+    vy = np.array([-1.0, -0.5, 0.1, 0.3, 0.30, 0.28, 0.26, 0.24, 0.22, 0.9, 1.0, 0.98])
+    contacts = np.array([0, 1, 1, 1, 0, 0, 0, 0, 0, 1, 0, 0])
+    track = pd.DataFrame({"timestep": steps, "vy": vy, "c_n_contacts": contacts})
+    assert lammps_stop_step(track, 5, 0.05) == 35  # 0.30 - 0.05 > 0.24 at step 35
+    assert lammps_stop_step(track, 5, 0.5) is None  # never that far below the maximum
+    assert lammps_stop_step(track.assign(c_n_contacts=1), 5, 0.05) is None  # always in contact
 
 
 def test_campaign_on_liggghts_records_the_engine(disc_sample, tmp_path):

@@ -35,7 +35,7 @@ from ..rundir import RunFolder
 from ..templates import deck_hash, render
 from .datafile import density_for_mass, read_bed
 from .impact import DUMP_FILE, RESULT_FILE, ImpactResult, analyse_trajectory, impact_values
-from .sample import Sample
+from .sample import GRAVITY, Sample
 from .settings import ContactLaw, ImpactSettings
 
 log = logging.getLogger(__name__)
@@ -76,7 +76,7 @@ def liggghts_density(mass, radius, molecules: bool = False):
     --------
     >>> float(liggghts_density(2650.0 * math.pi * 0.09, 0.3))
     2650.0
-    >>> float(liggghts_density(2650.0 * 4.0 / 3.0 * math.pi * 0.027, 0.3, molecules=True))
+    >>> round(float(liggghts_density(2650.0 * 4.0 / 3.0 * math.pi * 0.027, 0.3, molecules=True)), 9)
     2650.0
     """
     if molecules:
@@ -258,6 +258,37 @@ def read_track(path: str | Path) -> pd.DataFrame:
     return track.drop_duplicates("timestep", keep="first").reset_index(drop=True)
 
 
+def lammps_stop_step(track: pd.DataFrame, output_every: int, vy_drop: float) -> int | None:
+    """The dumped step at which the LAMMPS deck's ``fix halt`` would have stopped, or None.
+
+    The rule of ``impact.lmp``, checked every ``output_every`` steps: past
+    the first check, the running maximum of v_y [m/s] (sampled every
+    ``output_every`` steps) is positive, the boulder has no contact, and v_y
+    is ``vy_drop`` = g t_free [m/s] below that maximum. The LIGGGHTS deck
+    stops only at the end of a chunk, up to one chunk later; a boulder that
+    left the soil slowly can touch it again in that extra time (measured:
+    2 of 10 impacts at 60 degrees on a clump bed), which LAMMPS never sees.
+    Cutting the LIGGGHTS track at this step makes both engines analyse the
+    same stretch of trajectory.
+
+    Examples
+    --------
+    >>> t = pd.DataFrame({"timestep": [0, 5, 10, 15, 20, 25], "vy": [-1.0, 0.5, 0.4, 0.3, 0.2, 0.1],
+    ...                   "c_n_contacts": [0, 1, 0, 0, 0, 0]})
+    >>> lammps_stop_step(t, 5, 0.15)
+    15
+    >>> lammps_stop_step(t, 5, 1.0) is None
+    True
+    """
+    steps = track["timestep"].to_numpy()
+    vy = track["vy"].to_numpy(dtype=float)
+    sampled = steps % output_every == 0
+    vy_max = np.maximum.accumulate(np.where(sampled, vy, -np.inf))
+    done = (sampled & (steps > output_every) & (vy_max > 0) & (track["c_n_contacts"].to_numpy() < 0.5)
+            & (vy < vy_max - vy_drop))
+    return int(steps[np.argmax(done)]) if done.any() else None
+
+
 def run_liggghts_impact(sample: Sample | str | Path, settings: ImpactSettings, folder: str | Path, *,
                         engine: str | LiggghtsEngine | None = None) -> ImpactResult:
     """Run one impact with LIGGGHTS in its own folder and return its result.
@@ -274,18 +305,23 @@ def run_liggghts_impact(sample: Sample | str | Path, settings: ImpactSettings, f
     report = run_and_check(engine, run)
     keys = read_key_values(run.log)
     track = read_track(run.file(DUMP_FILE))
+    stop = lammps_stop_step(track, settings.output_every, GRAVITY * settings.free_flight)
+    if stop is not None:  # what LAMMPS would have seen (see lammps_stop_step)
+        track = track[track["timestep"] <= stop].reset_index(drop=True)
     radius = sample.settings.mean_radius * settings.radius_ratio
     analysis = analyse_trajectory(track, radius, values["timestep"],
-                                  halted=float(keys.get("halted", 0)) > 0.5)
+                                  halted=stop is not None or float(keys.get("halted", 0)) > 0.5)
     vx, vy = settings.incident_velocity
     metadata = {**engine.describe(), "log_version": report.version, "rockpipe_version": __version__,
                 "deck_sha256": deck_hash(deck), "deck_template": TEMPLATE, "sample": str(sample.folder),
                 "sample_porosity": sample.porosity, "settings": settings.to_dict(),
-                "restitution_used": values["restitution"]}
+                "restitution_used": values["restitution"],
+                "liggghts_final_step": int(keys.get("final_step", -1)), "lammps_stop_step": stop}
     result = ImpactResult(x=x, radius=radius, speed=settings.speed, angle_deg=settings.angle_deg,
                           spin=settings.spin, v_in=(vx, vy, radius * settings.spin),
                           timestep=values["timestep"],
-                          steps=int(keys.get("final_step", track["timestep"].max())),
+                          steps=int(track["timestep"].max() if stop is not None
+                                    else keys.get("final_step", track["timestep"].max())),
                           metadata=metadata, **analysis)
     run.write_json(RESULT_FILE, result.to_dict())
     return result
