@@ -8,7 +8,8 @@ import pytest
 from rockpipe.errors import InputError
 from rockpipe.trajectory import (AirDrag, ClassicalBounceLaw, Extensions, Forest, GridSpec, Raster, Release,
                                  SoilParams, ZoneDissipation, Zones, default_test_law, roughen_terrain, simulate,
-                                 surface_from_dem)
+                                 surface_from_dem, surface_from_mesh)
+from rockpipe.trajectory.terrain import boundary_loops
 
 G = 9.81
 
@@ -366,3 +367,115 @@ def test_benchmark_slope_has_no_tunnelling_and_no_step_limit():
     ys = r.stop_position[left, 1]
     assert np.all((ys < 1.0) | (ys > 99.0) | (r.stop_position[left, 0] > 569.0))   # only over the grid's edge
     assert 100 < r.n_impacts.mean() < 300
+
+
+# ------------------------------------------------------------------ follow-ups: rolling from rest, mesh borders
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+@pytest.mark.parametrize("angle", [26.0, 30.0])
+@pytest.mark.parametrize("velocity", [(0.0, 0.0, 0.0), (-0.3, 0.1, 0.0)])
+def test_a_boulder_released_almost_at_rest_on_a_steep_plane_rolls_from_rest(engine, angle, velocity):
+    # tan(angle) > mu_roll: from rest it accelerates at a = 5/7 g (sin - mu cos), so v = sqrt(2 s a) after a
+    # distance s along the slope. (-0.3, 0.1, 0) starts slightly uphill and across the slope: its along-track
+    # speed reaches zero within a centimetre and, before the fix, the next lateral turning point on the same
+    # plane was taken for a pit ("stopped" at the release)
+    mu = 0.3
+    surf = _plane(angle, n=(100, 20))
+    rel = Release(points=[[20.37, 10.61]], velocity=velocity, fall_height=0.0, volume=("fixed", 0.03))
+    r = simulate(surf, Zones.uniform(SoilParams(0.1, "disc")), rel, ClassicalBounceLaw(0.3, 0.0, 0.8, 0.0), 1,
+                 seed=0, engine=engine, mu_roll=mu, deviation=False, lines=[[[80.0, 0.0], [80.0, 20.0]]])
+    assert r.reason_names()[0] == "left_terrain" and r.stop_position[0, 0] > 99.0
+    assert r.n_impacts[0] == 1                                                # one contact, then rolling
+    th = np.radians(angle)
+    a = 5.0 / 7.0 * G * (np.sin(th) - mu * np.cos(th))
+    s = (80.0 - 20.37) / np.cos(th)
+    v_line = np.sqrt(2.0 * r.line_ecmax[0, 0] / r.mass[0])
+    # the 1 mm drop of the release (onset speed ~0.05 m/s) and the centimetre uphill: < 3e-4 of v
+    assert v_line == pytest.approx(np.sqrt(2.0 * s * a), rel=1e-3)
+    assert r.line_hmax[0, 0] == 0.0
+
+
+@pytest.mark.parametrize("velocity", [(0.0, 0.0, 0.0), (-0.3, 0.1, 0.0)])
+def test_a_boulder_released_at_rest_on_a_gentle_plane_stays(velocity):
+    # tan 10 deg = 0.18 < mu_roll 0.3: friction holds, the boulder stops where it was set down
+    surf = _plane(10.0, n=(100, 20))
+    rel = Release(points=[[20.37, 10.61]], velocity=velocity, fall_height=0.0, volume=("fixed", 0.03))
+    r = simulate(surf, Zones.uniform(SoilParams(0.1, "disc")), rel, ClassicalBounceLaw(0.3, 0.0, 0.8, 0.0), 1,
+                 seed=0, mu_roll=0.3, deviation=False)
+    assert r.reason_names()[0] == "stopped"
+    assert np.hypot(*(r.stop_position[0, :2] - [20.37, 10.61])) < 0.05
+
+
+def test_a_boulder_in_a_v_shaped_valley_still_rests_in_the_pit():
+    # two 25 deg facets meeting at x = 30.5 (a row of vertices): the boulder rolls across the axis, turns,
+    # rolls back...; the concave crossings absorb energy until two turning points on either side are closer
+    # than its radius: it rests in the pit (two facets, each one's fall line leading back to the other)
+    t = np.tan(np.radians(25.0))
+    surf, _ = _dem(lambda X, Y: 50.0 + t * np.abs(X - 30.5), n=(61, 20))
+    rel = Release(points=[[24.3, 10.4]], fall_height=0.0, volume=("fixed", 0.5))
+    r = simulate(surf, Zones.uniform(SoilParams(0.3, "disc")), rel, ClassicalBounceLaw(0.3, 0.0, 0.8, 0.0), 1,
+                 seed=0, mu_roll=0.3, deviation=False, max_steps=20_000)
+    assert r.reason_names()[0] == "stopped"
+    assert abs(r.stop_position[0, 0] - 30.5) < r.radius[0]
+    assert r.n_steps[0] < 20_000
+
+
+def _grid_mesh(nx, ny, h, z, keep=None, rot=0.0):
+    """Vertices and triangles of a regular nx x ny vertex grid (spacing h [m]) rotated by ``rot`` [deg] about
+    the origin, heights z(u, v) of the unrotated coordinates; ``keep(u, v)`` of the triangle centroids."""
+    u, v = np.meshgrid(np.arange(nx) * h, np.arange(ny) * h)
+    u, v = u.ravel(), v.ravel()
+    c, s_ = np.cos(np.radians(rot)), np.sin(np.radians(rot))
+    verts = np.column_stack([c * u - s_ * v, s_ * u + c * v, z(u, v)])
+    q = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
+    tris = np.concatenate([np.column_stack([q, q + 1, q + nx + 1]), np.column_stack([q, q + nx + 1, q + nx])])
+    if keep is not None:
+        cu, cv = u[tris].mean(1), v[tris].mean(1)
+        tris = tris[keep(cu, cv)]
+    return verts, tris
+
+
+@pytest.mark.parametrize("suffix", [".stl", ".obj", ".vtu"])
+def test_leaving_across_the_outer_border_of_a_mesh_is_left_terrain(tmp_path, suffix):
+    # a 30 x 10 m plane falling 30 deg along u, rotated 45 deg: its xy box is much larger than the mesh, so
+    # the floor points past the downhill border lie inside the box (formerly reported as "hole")
+    import meshio
+
+    from rockpipe.trajectory.terrain import read_mesh
+    t = np.tan(np.radians(30.0))
+    verts, tris = _grid_mesh(31, 11, 1.0, lambda u, v: 40.0 - t * u, rot=45.0)
+    meshio.write(tmp_path / f"plane{suffix}", meshio.Mesh(verts, [("triangle", tris)]))
+    surf = read_mesh(tmp_path / f"plane{suffix}")
+    assert len(surf.outer_boundaries) == 1
+    c, s_ = np.cos(np.radians(45.0)), np.sin(np.radians(45.0))
+    start = [c * 3.3 - s_ * 5.2, s_ * 3.3 + c * 5.2]
+    rel = Release(points=[start], fall_height=0.5, volume=("fixed", 0.1))
+    r = simulate(surf, Zones.uniform(SoilParams(0.2, "disc")), rel, default_test_law(), 20, seed=1)
+    names = r.reason_names()
+    assert "hole" not in names and (names == "left_terrain").sum() >= 15
+    p = r.stop_position[names == "left_terrain"]
+    v = surf.vertices
+    at_floor = np.isclose(p[:, 2], surf.z_min - 1.0)
+    inside_box = ((p[:, 0] > v[:, 0].min()) & (p[:, 0] < v[:, 0].max()) & (p[:, 1] > v[:, 1].min())
+                  & (p[:, 1] < v[:, 1].max()))
+    assert (at_floor & inside_box).sum() >= 10                               # the case the old rule got wrong
+    assert not surf.within_outer_boundary(p[:, 0], p[:, 1]).any()
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_falling_through_an_inner_gap_of_a_mesh_is_a_hole(engine):
+    # the same kind of plane (not rotated) with a 15 x 6 m gap of missing triangles across the fall line: an
+    # inner boundary loop, so boulders rolling into it are "hole"; their floor points are inside the gap
+    t = np.tan(np.radians(30.0))
+    gap = lambda u, v: (u > 12) & (u < 27) & (v > 2) & (v < 8)              # noqa: E731
+    verts, tris = _grid_mesh(31, 11, 1.0, lambda u, v: 40.0 - t * u, keep=lambda u, v: ~gap(u, v))
+    surf = surface_from_mesh(verts, tris)
+    loops = boundary_loops(verts, tris)
+    assert len(loops) == 2 and len(surf.outer_boundaries) == 1               # the outline and the gap
+    rel = Release(points=[[3.3, 5.2]], fall_height=0.0, volume=("fixed", 0.1))
+    r = simulate(surf, Zones.uniform(SoilParams(0.2, "disc")), rel, ClassicalBounceLaw(0.3, 0.0, 0.8, 0.0), 5,
+                 seed=2, engine=engine, deviation=False)
+    names = r.reason_names()
+    assert (names == "hole").all()
+    p = r.stop_position
+    assert gap(p[:, 0], p[:, 1]).all() and np.allclose(p[:, 2], surf.z_min - 1.0)
+    assert surf.within_outer_boundary(p[:, 0], p[:, 1]).all()

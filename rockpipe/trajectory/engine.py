@@ -201,14 +201,22 @@ def check_release(release: Release, surf: TriSurface) -> None:
 
 
 def _fell_through_hole(surf: TriSurface, reason, stop_pos) -> np.ndarray:
-    """Boulders that left through a nodata hole: ended at the floor level inside the vertices' xy box."""
+    """Boulders that fell through a hole: ended at the floor level over an inner hole of the surface.
+
+    DEM: inside the vertices' xy box (any nodata cell is a hole). Mesh: inside an outer boundary loop
+    (:attr:`TriSurface.outer_boundaries`), so a boulder that leaves across the outer boundary of a mesh
+    whose outline is not its xy box is ``left_terrain``, one that falls through an inner gap ``hole``.
+    """
     z_floor = surf.z_min - bl.FLOOR_MARGIN
     v = surf.vertices
     p = stop_pos
     with np.errstate(invalid="ignore"):
-        return ((reason == LEFT) & (np.abs(p[:, 2] - z_floor) < 1e-6)
+        cand = ((reason == LEFT) & (np.abs(p[:, 2] - z_floor) < 1e-6)
                 & (p[:, 0] > v[:, 0].min()) & (p[:, 0] < v[:, 0].max())
                 & (p[:, 1] > v[:, 1].min()) & (p[:, 1] < v[:, 1].max()))
+    if surf.dem_spec is None and cand.any():
+        cand[cand] = surf.within_outer_boundary(p[cand, 0], p[cand, 1])
+    return cand
 
 
 class _NumpyRoller:

@@ -286,6 +286,7 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
     has_forest = f_rate.shape[0] > 0
     tx_turn = np.nan
     ty_turn = np.nan
+    crossed = False                                 # a triangle edge was crossed since the last turning point
     a = np.empty(3)
     u = np.empty(3)
     code = ROLL_STOPPED
@@ -422,13 +423,19 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
                 v[0] = v[1] = v[2] = 0.0
                 code = ROLL_STOPPED
                 break
-            # turning point on a facet too steep to hold: rolls back; oscillations narrower than the
-            # boulder's radius mean it rests in a pit (a sphere bridges it)
-            if np.isfinite(tx_turn) and math.hypot(p[0] - tx_turn, p[1] - ty_turn) < R:
+            # turning point on a facet too steep to hold: rolls back (from near rest it accelerates down
+            # the fall line); oscillations narrower than the boulder's radius mean it rests in a pit (a
+            # sphere bridges it). A pit needs two facets: an edge crossed since the previous turning point
+            # and this facet's fall line leading back to it. Two turning points on one plane are an
+            # artefact of the resistance direction lagging by a step (a slow boulder's direction turns
+            # within the step), not a rest: a boulder released almost at rest on a steep facet rolls on.
+            if (crossed and np.isfinite(tx_turn) and math.hypot(p[0] - tx_turn, p[1] - ty_turn) < R
+                    and gtx * (tx_turn - p[0]) + gty * (ty_turn - p[1]) > 0):
                 v[0] = v[1] = v[2] = 0.0
                 code = ROLL_STOPPED
                 break
             tx_turn, ty_turn = p[0], p[1]
+            crossed = False
         elif ev >= 4:
             if ev == 4:
                 i += 1
@@ -478,6 +485,7 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
             v[1] -= w * m1
             v[2] -= w * m2
             tri = nb
+            crossed = True
             if not _inside(tp0, minv, nb, p[0], p[1]):
                 # crossed next to a vertex: continue on the triangle that holds the point
                 bk = j * ncols + i

@@ -11,7 +11,7 @@ Both terrain kinds use the same representation, :class:`TriSurface`:
   by ``ncols - 1``, corners at DEM cell centres, i.e. offset by half a
   cell, two triangles per bucket). A quad with a NODATA
   corner keeps the triangle(s) whose three vertices are valid; the rest is
-  a hole that boulders fall through (reason ``left_terrain``).
+  a hole that boulders fall through (reason ``hole``).
 * a triangulated mesh (:func:`surface_from_mesh`, :func:`read_mesh` through meshio): each
   triangle is listed in every bucket its xy bounding box overlaps.
 
@@ -110,6 +110,32 @@ class TriSurface:
             self._neighbours = nb
         return nb
 
+    @property
+    def outer_boundaries(self) -> list:
+        """Outer boundary loops of the surface in xy, a list of (m, 2) arrays [m] (one per connected part).
+
+        Boundary edges (one triangle only) are directed with their triangle on the left (triangles taken
+        counter-clockwise in xy) and chained into loops: a loop with the surface on its left and a
+        positive signed area is an outer boundary; a negative one is an inner hole (a gap in a mesh,
+        a nodata patch inside a DEM).
+        """
+        ob = getattr(self, "_outer", None)
+        if ob is None:
+            ob = [loop for loop in boundary_loops(self.vertices, self.triangles) if _signed_area(loop) > 0]
+            self._outer = ob
+        return ob
+
+    def within_outer_boundary(self, x, y) -> np.ndarray:
+        """Whether points ``(x, y)`` [m] lie inside an outer boundary loop (on the surface or over an inner hole)."""
+        from matplotlib.path import Path as MplPath
+
+        pts = np.column_stack([np.ravel(x), np.ravel(y)]).astype(float)
+        out = np.zeros(len(pts), bool)
+        ok = np.isfinite(pts).all(1)
+        for loop in self.outer_boundaries:
+            out[ok] |= MplPath(loop, closed=False).contains_points(pts[ok])
+        return out.reshape(np.shape(x))
+
     def inside(self, tri, x, y) -> np.ndarray:
         """Whether points ``(x, y)`` [m] lie in triangles ``tri`` (-1 = none -> False), in xy."""
         q0 = x - self._p0_s[tri, 0]
@@ -144,6 +170,48 @@ class TriSurface:
         ok = tri >= 0
         out[ok] = self.normals[tri[ok]]
         return out
+
+
+def _signed_area(loop) -> float:
+    """Signed xy area [m^2] of a closed polygon (m, 2): positive counter-clockwise (shoelace formula)."""
+    x, y = loop[:, 0], loop[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def boundary_loops(vertices, triangles) -> list:
+    """Closed boundary loops (xy, (m, 2) arrays [m]) of a triangle mesh, each with the surface on its left.
+
+    Boundary edges belong to one triangle only. Each triangle is taken counter-clockwise in xy, so its
+    boundary edges run with the surface on their left: outer boundaries come out counter-clockwise
+    (positive area), inner holes clockwise (negative area). Where two loops touch at a vertex they are
+    chained in the order met (the signed areas stay the sum of the parts).
+    """
+    v = np.asarray(vertices, float)
+    t = np.asarray(triangles, np.int64)
+    if len(t) == 0:
+        return []
+    p = v[t]
+    cw = ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+          - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])) < 0
+    t = np.where(cw[:, None], t[:, [0, 2, 1]], t)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])          # directed edges
+    key = np.sort(e, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    b = e[counts[inv.reshape(-1)] == 1]                                      # boundary edges, surface on the left
+    nxt = {}
+    for a, c in b:
+        nxt.setdefault(int(a), []).append(int(c))
+    loops = []
+    for start in list(nxt):
+        while nxt.get(start):
+            ring = [start]
+            cur = nxt[start].pop()
+            while cur != start and nxt.get(cur):
+                ring.append(cur)
+                cur = nxt[cur].pop()
+            if len(ring) >= 3:
+                loops.append(v[ring, :2])
+    return loops
 
 
 def surface_from_dem(dem: Raster, cells: str = "dem") -> TriSurface:

@@ -293,8 +293,8 @@ def _report(res, terrain, run, sim_xy, obs_xy, rockable, frame, drops) -> Report
              "Coordinates: the files use y as vertical (Rockable convention); rockpipe uses (x, -z, y). The measured "
              f"stop points lie a median {res['observed']['z_above_terrain_median_m']:.2f} m above the STL surface "
              "(Rockable's about a boulder radius), so only their horizontal position is compared.",
-             f"End reasons: {res['end_reasons']} ('hole': left across the concave edge of the STL, inside its "
-             "bounding box); boulders that left the terrain are compared at their exit point (a lower bound of "
+             f"End reasons: {res['end_reasons']} ('hole': fell through an inner gap of the STL; 'left_terrain': "
+             "left across its outer border); boulders that left the terrain are compared at their exit point (a lower bound of "
              f"their runout): {res['share_left_terrain']:.1%}. Impacts clamped to the law's fitted R_b/R_m range: "
              f"{res['n_clamped']}.")
     rep.table("Zone soils (rule: R_m puts the median boulder at the target R_b/R_m)", res["zones"])
