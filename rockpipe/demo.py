@@ -522,15 +522,29 @@ def find_shipped_library(data_dir: Path = DATA_DIR) -> Path | None:
     return found[0] if found else None
 
 
+def describe_library(lib, shapes: dict, needed: dict) -> str:
+    """One line on the nodes a law uses and the R_b/R_m the scenario needs."""
+    parts = []
+    for shape in sorted({v for v in shapes.values() if v}):
+        es = [e for e in lib.index.values() if str(e.get("grain_shape")) == shape and e.get("rb_rm") is not None]
+        rs = sorted({float(e["rb_rm"]) for e in es})
+        pors = sorted({round(float(e["porosity"]), 3) for e in es if e.get("porosity") is not None})
+        pts = sorted({int(e["n_points"]) for e in es if e.get("n_points")})
+        parts.append(f"{shape} grains at R_b/R_m {', '.join(f'{r:g}' for r in rs)}"
+                     + (f" (porosity {', '.join(f'{p:g}' for p in pors)})" if pors else "")
+                     + (f", {'/'.join(str(n) for n in pts)} impact points per node" if pts else ""))
+    need = ", ".join(f"{s} grains at R_b/R_m {a:.2f}-{b:.2f}" for s, (a, b) in needed.items())
+    return f"{'; '.join(parts)}; the scenario needs {need}"
+
+
 def _library_law(lib, shapes: dict, porosity: dict):
     """``lib.to_bounce_law`` on the mapped shapes; one porosity per shape, the scenario's if several."""
-    from .errors import InputError as _IE
     wanted = sorted({v for v in shapes.values() if v})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)    # clamping / porosity notes go into the report instead
         try:
             return lib.to_bounce_law(grain_shapes=wanted)
-        except _IE:
+        except InputError:
             por = {v: porosity.get(k) for k, v in shapes.items() if v and porosity.get(k) is not None}
             return lib.to_bounce_law(grain_shapes=wanted, porosity=por or None)
 
@@ -552,6 +566,7 @@ def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path
     identity = {s: s for s in needed}
     if covers(fit.index, needed):
         info.update(source="demo fit", library=str(fit_folder), substitute=False, shape_map=identity,
+                    description=describe_library(fit, identity, needed),
                     note="The demo's own posterior covers the scenario's grain shape and R_b/R_m range.")
         return _library_law(fit, identity, porosity), identity, info
     if shipped is not None:
@@ -571,6 +586,7 @@ def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path
                              f"the fitted range R_b/R_m is clamped to the nearest node.")
             # a 2D-analogue shape is the paper's own practice (2D DEM for a 3D slope): noted, not a stand-in
             info.update(source="shipped library", library=str(shipped), substitute=False, analogue=analogue,
+                        description=describe_library(lib, shapes, needed),
                         shape_map=shapes, library_ranges=ranges, covers=full, note=" ".join(notes))
             return _library_law(lib, shapes, porosity), shapes, info
     cid = fit.config_ids[0]
@@ -580,6 +596,7 @@ def choose_bounce_law(fit_folder: Path, soils: dict, needed: dict, shipped: Path
     why = "no library is shipped in rockpipe/data" if shipped is None else \
         f"the shipped library ({shipped}) has no posterior for these grains"
     info.update(source="demo fit (one-node stand-in)", library=str(fit_folder), substitute=True, shape_map=identity,
+                description=describe_library(fit, {e.get("grain_shape"): e.get("grain_shape")}, needed),
                 fitted={"grain_shape": e.get("grain_shape"), "rb_rm": e.get("rb_rm"), "porosity": e.get("porosity")},
                 note=(f"No posterior covers the scenario ({', '.join(f'{s} at R_b/R_m {a:.2f}-{b:.2f}' for s, (a, b) in needed.items())}) "
                       f"and {why}: the demo's own fit ({e.get('grain_shape')} grains, R_b/R_m = {e.get('rb_rm'):g}, "

@@ -9,7 +9,6 @@ records' ``data`` dicts (see :mod:`rockpipe.demo`), so they run on synthetic inp
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -58,7 +57,8 @@ def summary_lines(stages: dict) -> list[str]:
                      f"radius {t['boulder_radius']['p1']:.2f}-{t['boulder_radius']['p99']:.2f} m, "
                      f"{t.get('fall_height', 0):g} m free fall; soil {soils}.")
         law = t.get("law", {})
-        lines.append(f"Bounce law: {law.get('source', '?')}. "
+        lines.append(f"Bounce law: {law.get('source', '?')}"
+                     + (f" ({law['description']})" if law.get("description") else "") + ". "
                      + (law.get("note", "") if law.get("substitute") or law.get("analogue") or
                         law.get("covers") is False else ""))
         el1 = t.get("el1")
@@ -208,7 +208,10 @@ def _trajectory_section(d: dict, folder: Path) -> Section:
     law = d.get("law", {})
     blocks = [Paragraph(f"{d['n_boulders']:,} boulders on {d['scenario']} (paper section 4.2), seed {d['seed']}, "
                         f"engine {d.get('engine')}, simulated in {d.get('simulate_seconds')} s.")]
-    blocks.append(Note(f"Bounce law: {law.get('source')}. {law.get('note', '')}", bad=bool(law.get("substitute"))))
+    blocks.append(Note(f"Bounce law: {law.get('source')}"
+                       + (f" ({law['description']})" if law.get("description") else "")
+                       + f". {law.get('note', '')} Library folder: {law.get('library')}.",
+                       bad=bool(law.get("substitute"))))
     if d.get("n_clamped"):
         blocks.append(Note(f"{d['n_clamped']:,} impacts had their R_b/R_m clamped to the fitted range of the law."))
     if d.get("energy_gain_share"):
