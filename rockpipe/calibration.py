@@ -21,7 +21,7 @@ soil and the 2D porosity of the numerical one. The calibration therefore
 Selection rule
 --------------
 For each candidate and component c in {x, y}, ``D_c`` is the two-sample
-Kolmogorov-Smirnov distance sup |F_sim - F_rec| between the candidate's
+Kolmogorov-Smirnov distance sup abs(F_sim - F_rec) between the candidate's
 ECDF (conditions weighted as in the recordings) and the recordings' ECDF.
 The candidate's ECDF lies inside the recordings' band of half-width
 ``eps = sqrt(ln(2 / (1 - confidence)) / (2 n))`` (Dvoretzky-Kiefer-
@@ -94,7 +94,7 @@ def ecdf_at(values, points, weights=None) -> np.ndarray:
 def dkw_halfwidth(n: int, confidence: float = 0.95) -> float:
     """Half-width of the DKW band of an ECDF of ``n`` values.
 
-    P(sup |F_n - F| > eps) <= 2 exp(-2 n eps^2) = 1 - confidence.
+    P(sup abs(F_n - F) > eps) <= 2 exp(-2 n eps^2) = 1 - confidence.
     """
     if n < 1:
         raise InputError("n", n, "at least 1 value")
@@ -111,7 +111,7 @@ def dkw_band(values, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray, 
 
 
 def ks_distance(a, b, weights_a=None, weights_b=None) -> float:
-    """Two-sample Kolmogorov-Smirnov distance sup |F_a - F_b| (weighted ECDFs)."""
+    """Two-sample Kolmogorov-Smirnov distance sup abs(F_a - F_b) (weighted ECDFs)."""
     grid = np.union1d(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
     return float(np.max(np.abs(ecdf_at(a, grid, weights_a) - ecdf_at(b, grid, weights_b))))
 

@@ -20,6 +20,8 @@ paper's (15,000 impacts per configuration), so the posterior intervals are
 wide; the code paths are the paper-sized ones.
 """
 
+import contextlib
+import io
 import os
 from pathlib import Path
 
@@ -61,9 +63,11 @@ for name, (grid_spec, bed) in campaigns.items():
 # the diagnostics are recorded in the library's index).
 library_dir = WORK / "bouncing" / "library"
 chains, warmup, draws = (2, 300, 300) if QUICK else (4, 500, 500)
-for name in campaigns:
-    library = fit_library(WORK / "bouncing" / f"campaign_{name}", library_dir, model="hierarchical", chains=chains,
-                          warmup=warmup, draws=draws, seed=1)
+# PyStan reports compilation and sampling progress on the console: keep it off the page
+with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    for name in campaigns:
+        library = fit_library(WORK / "bouncing" / f"campaign_{name}", library_dir, model="hierarchical",
+                              chains=chains, warmup=warmup, draws=draws, seed=1)
 print(library.table()[["grain_shape", "rb_rm", "n_points", "n_impacts", "diagnostics_ok"]].to_string())
 
 # %%

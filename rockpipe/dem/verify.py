@@ -156,15 +156,15 @@ def sliding_rebound(v_t: float, v_n: float, spin: float, mu: float, restitution:
     velocity is u = v_t + omega_z R (omega_z x r = (omega_z R, 0)). Friction
     opposes the slip: F_t = -sign(u) mu F_n. Its torque about the centre is
     r x F = R F_t (z component), so I d(omega_z)/dt = R F_t. Integrating over
-    the contact with the normal impulse J_n = m (1 + e) |v_n|:
+    the contact with the normal impulse J_n = m (1 + e) abs(v_n):
 
-        v_t_out       = v_t       - sign(u) mu (1 + e) |v_n|
-        R omega_out   = R omega_in - sign(u) mu (1 + e) |v_n| / k
+        v_t_out       = v_t       - sign(u) mu (1 + e) abs(v_n)
+        R omega_out   = R omega_in - sign(u) mu (1 + e) abs(v_n) / k
 
     A disc moving in +x with no spin thus leaves spinning clockwise
     (omega_z < 0), as a ball rolls forward. The slip keeps its sign until
     the end, i.e. the contact slides throughout, when
-    |u| >= (1 + 1/k) mu (1 + e) |v_n|.
+    abs(u) >= (1 + 1/k) mu (1 + e) abs(v_n).
 
     Examples
     --------
@@ -283,7 +283,7 @@ def measure_impact(track: pd.DataFrame, radius: float, timestep: float) -> dict:
     -------
     dict
         ``max_overlap`` [m] (R - min y), ``peak_force`` [N] (max f_y),
-        ``contact_duration`` [s], ``restitution`` [-] (|v_y out| / |v_y in|),
+        ``contact_duration`` [s], ``restitution`` [-] (abs(v_y out) / abs(v_y in)),
         ``vx_in``, ``vy_in``, ``vx_out``, ``vy_out`` [m/s] and ``spin_in``,
         ``spin_out`` (R omega_z) [m/s]; "in" is the first dumped step,
         "out" the last one (in free flight).
@@ -302,7 +302,7 @@ def measure_impact(track: pd.DataFrame, radius: float, timestep: float) -> dict:
 
 
 def compare(measured: dict, expected: dict, tolerance: dict) -> tuple[dict, bool]:
-    """Relative errors |m - e| / |e| of the keys of ``expected``, and whether all pass."""
+    """Relative errors abs(m - e) / abs(e) of the keys of ``expected``, and whether all pass."""
     errors = {key: float(abs(measured[key] - value) / abs(value)) for key, value in expected.items()}
     return errors, all(errors[key] <= tolerance[key] for key in expected)
 

@@ -64,7 +64,7 @@ def incoming_spin(events: pd.DataFrame, trajectories: pd.DataFrame | None) -> np
 
 
 def local_components(v, t, n) -> np.ndarray:
-    """(v.t, v.n, v.w, |v|) [m/s] of velocities ``v`` (..., 3) in the frame (t, n, w = t x n)."""
+    """(v.t, v.n, v.w, abs(v)) [m/s] of velocities ``v`` (..., 3) in the frame (t, n, w = t x n)."""
     w = np.cross(t, n)
     v = np.asarray(v, float)
     return np.stack([v @ t, v @ n, v @ w, np.linalg.norm(v, axis=-1)], axis=-1)

@@ -17,7 +17,7 @@ frame stays right-handed). In that frame the STL terrain is a height field
 near-vertical quarry faces).
 
 Chant Sura (EnviDat doi 10.16904/envidat.174) and Tschamut (EnviDat doi 10.16904/envidat.34)
-------------------------------------------------------------------------------------------
+--------------------------------------------------------------------------------------------
 Already z-up: Chant Sura in CH1903+ / LV95 (EPSG:2056), Tschamut in local
 LPS coordinates (elevations shifted by -1600 m).
 """
