@@ -10,8 +10,9 @@ reported.
   for CI.
 * ``--check``: build a second time, from scratch, into ``OUT/check`` and
   compare the SHA-256 of every image of the two builds; exit 1 if any
-  differs (the figures must depend on the commit only), 2 if the sources
-  (package, Stan programs, decks, scenarios, examples) changed meanwhile.
+  differs (the figures must depend on the commit only), 2 if some differ
+  but the sources (package, Stan programs, decks, scenarios, examples)
+  changed meanwhile (inconclusive).
 
 Output: ``OUT/html`` (default ``OUT = docs/_build``) and
 ``OUT/figure-hashes.json`` (image -> SHA-256, and the build's wall time).
@@ -98,10 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     for name in differ:
         print(f"docs: DIFFERS between the two builds: {name}", flush=True)
     changed = compare(sources, source_digest())
-    if changed:   # someone edited the tree meanwhile: the comparison says nothing
-        print(f"docs: the check is VOID: {len(changed)} source file(s) changed between the builds: "
-              f"{', '.join(changed[:10])}{' ...' if len(changed) > 10 else ''}", flush=True)
-        return 2
+    if changed:
+        listed = f"{', '.join(changed[:10])}{' ...' if len(changed) > 10 else ''}"
+        print(f"docs: note: {len(changed)} source file(s) changed between the builds: {listed}", flush=True)
+        if differ:   # the tree was edited meanwhile: a difference proves nothing
+            print("docs: the check is INCONCLUSIVE: run it again on an unchanged tree", flush=True)
+            return 2
     return code or code2 or (1 if differ else 0)
 
 
