@@ -21,6 +21,9 @@ Tolerances (see docs/liggghts.md for the measurements behind them):
   to 0.3 V_in (v_x), so a real bias of a third of it fails, while one
   chaotic outlier among 12 impacts (at most 0.4 V_in / 12 = 0.035 V_in)
   passes.
+* Clump beds have their own, tighter thresholds, measured with the LAMMPS
+  stop rule applied to the LIGGGHTS track: see
+  :func:`assert_clump_engines_agree`.
 """
 
 from __future__ import annotations
@@ -167,6 +170,7 @@ def test_clump_deck_uses_fix_rigid_with_the_slab_inertia(flat_clump_sample, tmp_
     ours = read_rigid_bodies(run.file(LIGGGHTS_RIGID_FILE))
     rows = [l.split() for l in run.file(LIGGGHTS_RIGID_FILE).read_text().splitlines()[3:]]
     assert len(rows) == 7 and all(len(r) == len(RIGID_COLUMNS) for r in rows)
+    assert max(len(l) for l in run.file(LIGGGHTS_RIGID_FILE).read_text().splitlines()) < 256  # its fgets buffer
     pd.testing.assert_frame_equal(ours, lammps)
     disc_mass = 2650.0 * math.pi * 0.09
     spheres_3d = 2 * disc_mass * (0.4 * 0.09 + 0.31 ** 2)  # what LIGGGHTS would sum by itself
@@ -196,6 +200,15 @@ def test_bedrock_stays_frozen_and_has_a_material(flat_sample, tmp_path):
     assert len(props["youngsModulus"]) == 1 + 3 and props["coefficientFriction"][:2] == ["peratomtypepair", "3"]
     assert len(props["coefficientFriction"]) == 2 + 9
     assert ["group", "soil", "type", "1"] in commands  # only type 1 is integrated, as in LAMMPS
+
+
+def test_one_disc_clumps_are_refused_with_a_reason(flat_clump_sample, tmp_path):
+    bed, box = read_bed(flat_clump_sample.bed_file)
+    bed.loc[bed["id"] == 14, "mol"] = 8  # LIGGGHTS' fix rigid stops on one-atom bodies
+    write_bed(flat_clump_sample.bed_file, bed, box, velocities=True)
+    sample = Sample(**{**flat_clump_sample.__dict__, "_bed": None})
+    with pytest.raises(InputError, match="2 discs or more"):
+        render_liggghts_impact(sample, ImpactSettings(point=1), RunFolder.create(tmp_path / "run"))
 
 
 def test_rigid_file_errors_name_the_file(tmp_path):
@@ -312,7 +325,7 @@ def test_engines_agree_on_a_wider_bed_and_three_angles(engine, liggghts, tmp_pat
 
 
 CLUMP_PAIRED_TOLERANCE = 0.05  # the same thresholds as for discs: see the module docstring
-CLUMP_MEDIAN_TOLERANCE = 0.01
+CLUMP_MEDIAN_TOLERANCE = 0.005
 CLUMP_MEAN_TOLERANCE = 0.03
 
 
@@ -324,10 +337,12 @@ def assert_clump_engines_agree(a: pd.DataFrame, b: pd.DataFrame):
     (largest difference 0.046 in e_n, one impact at 60 degrees with five
     contact phases), median paired difference 0.0002-0.002 V_in, means
     within 0.005 V_in. A wrong clump inertia (LIGGGHTS' own sum of 2/5 m r^2
-    spheres instead of the slab inertia of bed.rigid: tried) gave paired
-    differences up to 0.1 V_in and a median of about 0.01 V_in. So all
-    impacts but one in ten must agree within 0.05 V_in, the median
-    difference must stay below 0.01 V_in, and the means within 0.03 V_in.
+    spheres instead of the slab inertia of bed.rigid: tried at 30 degrees)
+    gave paired differences up to 0.12 V_in, medians of 0.010-0.012 V_in
+    and 8 of 10 impacts within 0.05 V_in. So at least 9 impacts in ten must
+    agree within 0.05 V_in, the median difference must stay below 0.005
+    V_in (2.5 times the largest measured, half the wrong-inertia one), and
+    the means within 0.03 V_in (one chaotic outlier of 0.3 V_in among 10).
     """
     assert (a["status"] == "ok").all() and (b["status"] == "ok").all()
     columns = ["e_n", "vx", "spin"]

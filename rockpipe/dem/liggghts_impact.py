@@ -35,7 +35,7 @@ from ..rundir import RunFolder
 from ..templates import deck_hash, render
 from .datafile import density_for_mass, read_bed
 from .impact import DUMP_FILE, RESULT_FILE, ImpactResult, analyse_trajectory, impact_values
-from .sample import GRAVITY, Sample
+from .sample import BEDROCK_TYPE, GRAVITY, Sample
 from .settings import ContactLaw, ImpactSettings
 
 log = logging.getLogger(__name__)
@@ -50,6 +50,8 @@ LIGGGHTS_RIGID_FILE = "bed.liggghts.rigid"
 #: adds the centre's velocity, angular momentum and image flags); the first
 #: 11 are the same quantities in the same order.
 RIGID_COLUMNS = ["id", "mass", "xcm", "ycm", "zcm", "ixx", "iyy", "izz", "ixy", "ixz", "iyz"]
+#: LIGGGHTS 3.8 reads the infile with fgets into 256-character lines.
+RIGID_MAX_LINE = 256
 #: Values of :func:`liggghts_impact_values` kept for the record, not placeholders.
 NOT_IN_DECK = ("youngs_modulus", "poisson_ratio", "mu", "restitution", "n_types")
 #: Atom styles of the two bed layouts.
@@ -156,6 +158,8 @@ def write_liggghts_rigid(path: str | Path, bodies: pd.DataFrame) -> Path:
              "# " + " ".join(RIGID_COLUMNS), str(len(bodies))]
     for row in bodies[RIGID_COLUMNS].itertuples(index=False):
         lines.append(f"{int(row[0])} " + " ".join(repr(float(v)) for v in row[1:]))
+    if max(len(line) for line in lines) >= RIGID_MAX_LINE:  # fgets would split the line
+        raise InputError("rigid file line", max(len(line) for line in lines), f"< {RIGID_MAX_LINE} characters")
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -204,11 +208,12 @@ def liggghts_impact_values(sample: Sample, settings: ImpactSettings, run: RunFol
     :func:`write_liggghts_rigid`) and exclude contacts within a clump.
     """
     clumps = sample.settings.grain_shape == "clump"
+    bed = sample.bed() if bed is None else bed
     lmp, x = impact_values(sample, settings, run, bed)
     dt = float(lmp["timestep"])
     chunk = settings.output_every * max(1, math.ceil(settings.free_flight / dt / settings.output_every))
     radius = 0.5 * float(lmp["boulder_diameter"])
-    n_types = max(2, int(bed["type"].max())) if bed is not None and "type" in bed else 2
+    n_types = max(2, int(bed["type"].max())) if "type" in bed else 2
     integrator = ("fix             move_soil soil rigid molecule infile " + str(run.file(LIGGGHTS_RIGID_FILE))
                   if clumps else "fix             move_soil soil nve/sphere")
     values = {
@@ -237,8 +242,22 @@ def render_liggghts_impact(sample: Sample, settings: ImpactSettings, run: RunFol
     write_liggghts_bed(run.file(LIGGGHTS_BED_FILE), with_boulder(atoms, boulder),
                        (box[0], box[1], box[2], boulder["box_top"]), n_types=values["n_types"], molecules=clumps)
     if clumps:
+        check_clump_sizes(atoms)
         write_liggghts_rigid(run.file(LIGGGHTS_RIGID_FILE), read_rigid_bodies(sample.rigid_file()))
     return render(TEMPLATE, {k: v for k, v in values.items() if k not in NOT_IN_DECK}), values, x
+
+
+def check_clump_sizes(atoms: pd.DataFrame) -> None:
+    """Refuse a clump bed with a one-disc clump among its moving grains.
+
+    LIGGGHTS' ``fix rigid`` stops with "One or zero atoms in rigid body"
+    (LAMMPS' rigid/small accepts them); such a bed is a disc bed.
+    """
+    moving = atoms[atoms["type"] != BEDROCK_TYPE] if "type" in atoms else atoms
+    sizes = moving.groupby("mol").size()
+    if (sizes < 2).any():
+        raise InputError("grain_shape", "clump", f"clumps of 2 discs or more for LIGGGHTS' fix rigid "
+                         f"(molecule {int(sizes.idxmin())} has one disc)")
 
 
 def with_boulder(atoms: pd.DataFrame, boulder: dict) -> pd.DataFrame:
