@@ -315,7 +315,45 @@ def incident_frame(v, n):
     return t, np.where(small, 0.0, vt), vn
 
 
-def reflect(v, omega, n, A, radius, delta_deg, rng=None, vn_min: float = 0.0, clamp: bool = True):
+def cap_energy(V_re, v, omega, radius):
+    """Energy cap of an impact: scale the reflected generalized velocity so that energy is not created.
+
+    The linear law ``V_re = A V_in`` has no energy bound; a soil impact cannot create energy, so
+    ``(v_t, v_n, R_b omega)`` after the impact is scaled as a whole (its direction in the reflected
+    plane is kept) until ``0.5 m |v_re|^2 + 0.5 I omega_re^2 <= 0.5 m |v|^2 + 0.5 I |omega|^2``
+    with ``I = 2/5 m R_b^2`` (the incident energy counts the whole spin vector). Draws nothing.
+
+    Parameters
+    ----------
+    V_re : ndarray, shape (m, 3)
+        Reflected generalized velocities (v_t, v_n, R_b omega) [m/s].
+    v : ndarray, shape (m, 3)
+        Incident velocity [m/s].
+    omega : ndarray, shape (m, 3)
+        Incident angular velocity [rad/s].
+    radius : ndarray, shape (m,)
+        Boulder radius R_b [m].
+
+    Returns
+    -------
+    V_capped : ndarray (m, 3)
+        Scaled generalized velocities [m/s] (unchanged where no energy is gained).
+    capped : ndarray of bool (m,)
+        Impacts that were scaled.
+    """
+    V_re = np.asarray(V_re, float)
+    radius = np.asarray(radius, float)
+    lim = (v ** 2).sum(1) + 0.4 * radius ** 2 * (omega ** 2).sum(1)      # 2 E_in / m [m^2/s^2]
+    e2 = V_re[:, 0] ** 2 + V_re[:, 1] ** 2 + 0.4 * V_re[:, 2] ** 2          # 2 E_re / m
+    capped = e2 > lim
+    out = V_re.copy()
+    if capped.any():
+        out[capped] *= np.sqrt(lim[capped] / e2[capped])[:, None]
+    return out, capped
+
+
+def reflect(v, omega, n, A, radius, delta_deg, rng=None, vn_min: float = 0.0, clamp: bool = True,
+            energy_cap: bool = False, capped_out=None):
     """Apply the 2D operator in the incident plane and rebuild the 3D state.
 
     Parameters
@@ -341,6 +379,12 @@ def reflect(v, omega, n, A, radius, delta_deg, rng=None, vn_min: float = 0.0, cl
         is scaled down so that the translational speed is not increased.
     clamp : bool
         See :func:`deviate`.
+    energy_cap : bool
+        Scale ``A V_in`` with :func:`cap_energy` (before the ``vn_min`` rule, which never adds
+        energy) so that the impact creates no energy. Off (default here) = the paper's law;
+        :func:`rockpipe.trajectory.engine.simulate` turns it on by default.
+    capped_out : ndarray of bool (m,), optional
+        Filled with the impacts that were capped.
 
     Returns
     -------
@@ -357,6 +401,12 @@ def reflect(v, omega, n, A, radius, delta_deg, rng=None, vn_min: float = 0.0, cl
     w = np.cross(t, n)
     V_in = np.column_stack([vt, vn, radius * np.einsum("ij,ij->i", omega, w)])
     V_re = np.einsum("nij,nj->ni", A, V_in)
+    if energy_cap:
+        V_re, capped = cap_energy(V_re, v, omega, radius)
+        if capped_out is not None:
+            capped_out[...] = capped
+    elif capped_out is not None:
+        capped_out[...] = False
     rolled = V_re[:, 1] < vn_min
     if vn_min > 0 and rolled.any():
         s2 = V_re[rolled, 0] ** 2 + V_re[rolled, 1] ** 2

@@ -29,6 +29,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help="random seed (overrides simulation.seed)")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
+    run.add_argument("--energy-cap", dest="energy_cap", action=argparse.BooleanOptionalAction, default=None,
+                     help="cap the kinetic energy after a bounce at its value before (overrides "
+                          "simulation.energy_cap; default on; --no-energy-cap = the paper's law)")
     run.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="run the boulder chunks on this Dask scheduler (tcp://host:port); same results")
     run.set_defaults(func=cmd_run)
@@ -53,6 +56,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     tr.add_argument("--fall-height", type=float, default=0.0, help="free-fall height [m] (0)")
     tr.add_argument("--crs", default=None, help="CRS of the terrain when the file has none")
     tr.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
+    tr.add_argument("--energy-cap", dest="energy_cap", action=argparse.BooleanOptionalAction, default=None,
+                    help="cap the kinetic energy after a bounce at its value before (default on; "
+                         "--no-energy-cap = the paper's law)")
     tr.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="run the boulder chunks on this Dask scheduler (tcp://host:port); same results")
     tr.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -123,12 +129,14 @@ def cmd_trajectories(args) -> int:
         sc.simulate_kwargs["workers"] = args.workers
     if getattr(args, "scheduler", None):
         sc.simulate_kwargs["scheduler"] = args.scheduler
+    if getattr(args, "energy_cap", None) is not None:
+        sc.simulate_kwargs["energy_cap"] = bool(args.energy_cap)
     result, man = run_loaded(sc, Path(args.out))
     return _print_summary(args, Path(args.out), man)
 
 
 def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int | None = None,
-                 workers: int | None = None, scheduler: str | None = None):
+                 workers: int | None = None, scheduler: str | None = None, energy_cap: bool | None = None):
     """Load, simulate and write; returns ``(result, manifest)``."""
     from .engine import simulate
     from .outputs import write_outputs
@@ -145,6 +153,8 @@ def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int |
         sc.simulate_kwargs["workers"] = workers
     if scheduler:
         sc.simulate_kwargs["scheduler"] = scheduler
+    if energy_cap is not None:
+        sc.simulate_kwargs["energy_cap"] = bool(energy_cap)
     return run_loaded(sc, out)
 
 
@@ -182,7 +192,8 @@ def _fmt(v, unit=""):
 def cmd_run(args) -> int:
     out = Path(args.out)
     result, man = run_scenario(args.scenario, out, boulders=args.boulders, seed=args.seed, workers=args.workers,
-                               scheduler=getattr(args, "scheduler", None))
+                               scheduler=getattr(args, "scheduler", None),
+                               energy_cap=getattr(args, "energy_cap", None))
     return _print_summary(args, out, man)
 
 
@@ -206,6 +217,8 @@ def _print_summary(args, out, man) -> int:
               f"H^max p50 {_fmt(ln['H_max_p50'], ' m')} p95 {_fmt(ln['H_max_p95'], ' m')}  "
               f"Ec^max p50 {_fmt(ln['Ec_max_p50'] and ln['Ec_max_p50'] / 1e3, ' kJ')} "
               f"p95 {_fmt(ln['Ec_max_p95'] and ln['Ec_max_p95'] / 1e3, ' kJ')}")
+    if man.get("n_capped"):
+        print(f"  energy cap: {man['n_capped']} bounces scaled down so that they create no energy")
     if man["n_clamped"]:
         print(f"  warning: {man['n_clamped']} impacts had R_b/R_m clamped to the bounce law's fitted range")
     print(f"  run folder {out.resolve()} (manifest.json, rasters/, stops, lines, trajectories.vtu, "

@@ -81,6 +81,8 @@ class SimulationResult:
         Ec^max [J] (translational) over the crossings, first crossing time [s].
     n_clamped : int
         Impacts whose R_b/R_m was clamped to the fitted range of the law.
+    n_capped : int
+        Bounces whose reflected velocity was scaled by the energy cap (``energy_cap=True``) [-].
     settings : dict
         Run settings.
     n_steps : ndarray of int
@@ -110,6 +112,7 @@ class SimulationResult:
     n_clamped: int
     settings: dict = field(default_factory=dict)
     n_steps: np.ndarray | None = None
+    n_capped: int = 0
 
     @property
     def n_boulders(self) -> int:
@@ -274,7 +277,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
              max_steps: int = 200_000, record_paths: int = 100, rolling: str = "friction",
              vn_roll: float = 1.0, mu_roll: float = 0.3, vn_hop: float | None = None, g: float = bl.G,
              record_impacts: int | None = None, engine: str = "auto", workers: int | None = None, chunk_size: int = 1024,
-             progress=None, extensions=None, scheduler=None) -> SimulationResult:
+             progress=None, extensions=None, scheduler=None, energy_cap: bool = True) -> SimulationResult:
     """Simulate ``n_boulders`` 3D rockfall trajectories.
 
     Parameters
@@ -359,6 +362,13 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     scheduler : distributed.Client or str, optional
         Run the chunks of ``chunk_size`` boulders as Dask tasks on this client / scheduler address
         (compiled kernel); same bytes as the local run for the same seed.
+    energy_cap : bool
+        Default True: a bounce never creates kinetic energy. After ``A V_in`` (and zone dissipation)
+        the reflected ``(v_t, v_n, R_b omega)`` is scaled as a whole so that
+        ``0.5 m |v|^2 + 0.5 I omega^2`` (``I = 2/5 m R_b^2``) does not exceed its value before the
+        impact (:func:`~rockpipe.trajectory.bounce.cap_energy`); counted in
+        :attr:`SimulationResult.n_capped`. It draws nothing, so the random streams are unchanged.
+        False: exactly the paper's linear law (some draws of A gain energy).
 
     Returns
     -------
@@ -372,6 +382,9 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         raise InputError("engine", engine, "'auto', 'numba' or 'numpy'")
     if not (0 <= mu_roll <= 10):
         raise InputError("mu_roll", mu_roll, "a rolling resistance in [0, 10]")
+    if not isinstance(energy_cap, (bool, np.bool_)):
+        raise InputError("energy_cap", energy_cap, "true or false")
+    energy_cap = bool(energy_cap)
     from . import fast
     from .extensions import Extensions
     if extensions is not None and not isinstance(extensions, Extensions):
@@ -433,10 +446,11 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                        stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
                        record_paths=record_paths, record_impacts=record_impacts, rolling=rolling, vn_roll=vn_roll,
                        mu_roll=mu_roll, g=g, workers=workers, chunk_size=chunk_size, progress=progress,
-                       extensions=extensions if ext_on else None, scheduler=scheduler)
+                       extensions=extensions if ext_on else None, scheduler=scheduler, energy_cap=energy_cap)
         reason, stop_pos, stop_time, n_imp = res["reason"], res["stop_pos"], res["stop_time"], res["n_imp"]
         steps = res["n_steps"]
         max_energy = res["max_energy"]
+        n_capped = int(res["n_capped"].sum())
         l_cross, l_h, l_e, l_t = res["l_cross"], res["l_h"], res["l_e"], res["l_t"]
         cell_rows = [res["cell"]]
         imp_rows = [res["impacts"]]
@@ -444,6 +458,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         act = np.zeros(0, np.int64)
     else:
         act = np.nonzero(reason == 0)[0]
+        n_capped = 0
         roller = _NumpyRoller(surf, zones, S0, S1, seg_line, nl, vn_min, vn_roll, mu_roll, max_steps, g)
 
     def crossings(idx, T):
@@ -530,8 +545,10 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             rb_rm = radius[idx] / zones.mean_radius[zi]
             A = bounce_law.draw_A(params[idx], zones.grain_shape[zi], rb_rm, rng)
             delta = sample_deviation(len(idx), rng, deviation_classes) if deviation else np.zeros(len(idx))
+            capped = np.zeros(len(idx), bool)
             v_re, om_re, V_in, V_re, rolled = reflect(vi, omega[idx], nrm, A, radius[idx], delta, rng,
-                                                      vn_min=vn_min, clamp=clamp_deviation)
+                                                      vn_min=vn_min, clamp=clamp_deviation,
+                                                      energy_cap=energy_cap, capped_out=capped)
             roll = (np.abs(V_in[:, 1]) < vn_roll) if rolling == "friction" else np.zeros(len(idx), bool)
             if roll.any():
                 # rolling onset: rolling without slip, angular momentum about the contact point kept
@@ -542,6 +559,8 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                 V_re[roll] = np.column_stack([vr, np.zeros(roll.sum()), -vr])
                 delta[roll] = 0.0
                 rolled = rolled | roll
+                capped &= ~roll                                     # a rolling onset is not a bounce
+            n_capped += int(capped.sum())
             E_in = 0.5 * mass[idx] * (vi ** 2).sum(1) + 0.5 * inertia[idx] * (omega[idx] ** 2).sum(1)
             E_out = 0.5 * mass[idx] * (v_re ** 2).sum(1) + 0.5 * inertia[idx] * (om_re ** 2).sum(1)
             n_imp[idx] += 1
@@ -639,7 +658,8 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     settings = dict(n_boulders=n, seed=seed, engine="numba" if compiled else "numpy", use_posterior_mean=use_posterior_mean, deviation=deviation,
                     deviation_classes=tuple(deviation_classes), clamp_deviation=clamp_deviation, vn_min=vn_min,
                     stop_energy=stop_energy, stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
-                    rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, g=g, bounce_law=type(bounce_law).__name__,
+                    rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, g=g, energy_cap=energy_cap,
+                    bounce_law=type(bounce_law).__name__,
                     extensions=extensions.to_dict() if ext_on else None,
                     scheduler=None if scheduler is None else _scheduler_address(scheduler))
     return SimulationResult(seed=seed, reason=reason, stop_position=stop_pos, stop_time=stop_time,
@@ -648,4 +668,5 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                             pass_count=pass_count, energy_max=e_max.reshape(grid.nrows, grid.ncols),
                             height_max=h_max.reshape(grid.nrows, grid.ncols), cell_records=cell_df,
                             line_crossed=l_cross, line_hmax=l_h, line_ecmax=l_e, line_first_time=l_t,
-                            n_clamped=int(bounce_law.n_clamped), settings=settings, n_steps=np.asarray(steps))
+                            n_clamped=int(bounce_law.n_clamped), settings=settings, n_steps=np.asarray(steps),
+                            n_capped=n_capped)

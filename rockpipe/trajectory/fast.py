@@ -107,7 +107,7 @@ def _ext_arrays(ext, surf, zones, mu_roll):
 
 def pack(surf, zones, law, *, S0, S1, seg_line, deviation, deviation_classes, clamp_deviation, vn_min, stop_energy,
          stop_speed, max_impacts, max_steps, record_paths, rolling, vn_roll, mu_roll, g, n, record_impacts=None,
-         extensions=None) -> dict:
+         extensions=None, energy_cap=True) -> dict:
     """All run-wide kernel inputs as one dict of arrays and scalars (shipped once to Dask workers)."""
     b = surf.buckets
     gp = np.array([b.x0, b.y0, b.dx, b.dy], float)
@@ -127,7 +127,7 @@ def pack(surf, zones, law, *, S0, S1, seg_line, deviation, deviation_classes, cl
     lin = (np.ascontiguousarray(S0, float), np.ascontiguousarray(S1, float), np.asarray(seg_line, np.int64))
     prm = (float(vn_min), float(np.inf if stop_energy is None else stop_energy), float(stop_speed), int(max_impacts),
            int(max_steps), int(record_paths), int(n if record_impacts is None else record_impacts),
-           rolling == "friction", float(vn_roll), float(g))
+           rolling == "friction", float(vn_roll), bool(energy_cap), float(g))
     return dict(args=ter + zon + law_arr + dev + lin + ext + prm, nl=int(seg_line.max()) + 1 if len(seg_line) else 0)
 
 
@@ -144,7 +144,8 @@ def _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p):
     nl = shared["nl"]
     o = dict(reason=np.zeros(m, np.int64), stop_pos=np.full((m, 3), np.nan), stop_time=np.full(m, np.nan),
              n_imp=np.zeros(m, np.int64), n_steps=np.zeros(m, np.int64), max_energy=np.zeros(m),
-             n_clamped=np.zeros(m, np.int64), err=np.zeros(m, np.int64), l_cross=np.zeros((m, nl), bool),
+             n_clamped=np.zeros(m, np.int64), n_capped=np.zeros(m, np.int64), err=np.zeros(m, np.int64),
+             l_cross=np.zeros((m, nl), bool),
              l_h=np.full((m, nl), np.nan), l_e=np.full((m, nl), np.nan), l_t=np.full((m, nl), np.nan))
     bufs = (np.empty((m, cap_i, kn.N_IMP_COLS)), np.zeros(m, np.int64), np.empty((m, cap_c), np.int64),
             np.empty((m, cap_c)), np.empty((m, cap_c)), np.zeros(m, np.int64),
@@ -152,7 +153,7 @@ def _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p):
     with _KERNEL_LOCK:
         kn.run_chunk(idx, states, P, V, radius, mass, upar, *shared["args"],
                      o["reason"], o["stop_pos"], o["stop_time"], o["n_imp"], o["n_steps"], o["max_energy"],
-                     o["n_clamped"], o["err"], o["l_cross"], o["l_h"], o["l_e"], o["l_t"], *bufs)
+                     o["n_clamped"], o["n_capped"], o["err"], o["l_cross"], o["l_h"], o["l_e"], o["l_t"], *bufs)
     return o, bufs
 
 
@@ -215,7 +216,7 @@ def _distributed_client(scheduler):
 def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_line, nl, deviation,
         deviation_classes, clamp_deviation, vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths,
         rolling, record_impacts=None, vn_roll, mu_roll, g, workers=None, chunk_size=1024, progress=None,
-        extensions=None, scheduler=None):
+        extensions=None, scheduler=None, energy_cap=True):
     """Run the kernel for all boulders; returns a dict of per-boulder arrays and the concatenated rows.
 
     With ``scheduler`` (a ``distributed.Client`` or an address) the chunks run as Dask tasks, the
@@ -237,7 +238,7 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
                   deviation_classes=deviation_classes, clamp_deviation=clamp_deviation, vn_min=vn_min,
                   stop_energy=stop_energy, stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,
                   record_paths=record_paths, rolling=rolling, vn_roll=vn_roll, mu_roll=mu_roll, g=g, n=n,
-                  record_impacts=record_impacts, extensions=extensions)
+                  record_impacts=record_impacts, extensions=extensions, energy_cap=energy_cap)
     states_all = kn.boulder_streams(seed, np.arange(n))
     upar = np.asarray(params, float)
     P = np.ascontiguousarray(pos, float)
@@ -291,7 +292,8 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
 
     out = dict(reason=np.zeros(n, np.int64), stop_pos=np.full((n, 3), np.nan), stop_time=np.full(n, np.nan),
                n_imp=np.zeros(n, np.int64), n_steps=np.zeros(n, np.int64), max_energy=np.zeros(n),
-               n_clamped=np.zeros(n, np.int64), err=np.zeros(n, np.int64), l_cross=np.zeros((n, nl), bool),
+               n_clamped=np.zeros(n, np.int64), n_capped=np.zeros(n, np.int64), err=np.zeros(n, np.int64),
+               l_cross=np.zeros((n, nl), bool),
                l_h=np.full((n, nl), np.nan), l_e=np.full((n, nl), np.nan), l_t=np.full((n, nl), np.nan))
     imp_rows, cells, path_rows = [], [], []
     for idx, parts in results:

@@ -558,8 +558,9 @@ def _one(k, b, s, P, V, radius, mass, u_par,
          deviation, dev_lo, dev_hi, dev_cdf, clamp,
          S0, S1, seg_line,
          drag_c, fidx, f_rate, f_dbh, f_ht, f_loss,
-         vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll, g,
-         reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, err,
+         vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll,
+         energy_cap, g,
+         reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, n_capped, err,
          l_cross, l_h, l_e, l_t,
          imp_buf, imp_n, cell_bk, cell_E, cell_H, cell_n, path_buf, path_n):
     cap_i = imp_buf.shape[1]
@@ -577,6 +578,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
     nimp = 0
     emax = 0.5 * m * (v0[0] ** 2 + v0[1] ** 2 + v0[2] ** 2)
     ncl = 0
+    ncap = 0
     cnt = np.zeros(3, np.int64)                     # cells, path rows, steps (shared with roll())
     st = np.zeros(1)
     tau = np.zeros(1)
@@ -902,6 +904,17 @@ def _one(k, b, s, P, V, radius, mass, u_par,
                 if f_z > 0:
                     for q in range(3):
                         Vre[q] *= 1.0 - f_z         # zone dissipation: a fraction of the reflected velocity
+                if energy_cap:
+                    # a soil impact cannot create energy: scale (v_t, v_n, R w) together (same direction in
+                    # the reflected plane) so that 0.5 m |v|^2 + 0.5 I w^2 does not exceed its incident value
+                    # (in units of m / 2: I / (m R^2) = 0.4); draws nothing
+                    lim = _dot(vi, vi) + 0.4 * R * R * _dot(om, om)
+                    e2 = Vre[0] ** 2 + Vre[1] ** 2 + 0.4 * Vre[2] ** 2
+                    if e2 > lim:
+                        sc = math.sqrt(lim / e2)
+                        for q in range(3):
+                            Vre[q] *= sc
+                        ncap += 1
                 rolled = Vre[1] < vn_min
                 if vn_min > 0 and rolled:
                     s2 = Vre[0] ** 2 + Vre[1] ** 2
@@ -1019,6 +1032,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
     n_steps[k] = cnt[2]
     max_energy[k] = emax
     n_clamped[k] = ncl
+    n_capped[k] = ncap
     imp_n[k] = nI
     cell_n[k] = cnt[0]
     path_n[k] = cnt[1]
@@ -1033,8 +1047,8 @@ def run_chunk(bidx, states, P, V, radius, mass, u_par,
               S0, S1, seg_line,
               drag_c, fidx, f_rate, f_dbh, f_ht, f_loss,
               vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll,
-              g,
-              reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, err,
+              energy_cap, g,
+              reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, n_capped, err,
               l_cross, l_h, l_e, l_t,
               imp_buf, imp_n, cell_bk, cell_E, cell_H, cell_n, path_buf, path_n):
     """Simulate the boulders ``bidx`` (outputs indexed by position in ``bidx``)."""
@@ -1048,7 +1062,7 @@ def run_chunk(bidx, states, P, V, radius, mass, u_par,
              S0, S1, seg_line,
              drag_c, fidx, f_rate, f_dbh, f_ht, f_loss,
              vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll,
-             g,
-             reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, err,
+             energy_cap, g,
+             reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, n_capped, err,
              l_cross, l_h, l_e, l_t,
              imp_buf, imp_n, cell_bk, cell_E, cell_H, cell_n, path_buf, path_n)

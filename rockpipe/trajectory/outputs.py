@@ -328,6 +328,7 @@ def write_outputs(result: SimulationResult, folder: str | Path, terrain: TriSurf
         "end_reasons": counts,
         "n_impacts": int(result.n_impacts.sum()),
         "n_clamped": int(result.n_clamped),
+        "n_capped": int(getattr(result, "n_capped", 0)),
         "runout_stopped": ({"p5": float(np.percentile(runout, 5)), "p50": float(np.percentile(runout, 50)),
                             "p95": float(np.percentile(runout, 95)), "max": float(runout.max())}
                            if runout.size else None),

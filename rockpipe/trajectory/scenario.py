@@ -30,7 +30,8 @@ BOUNCE_KEYS = ("law", "R_n", "R_t", "rolling_spin", "nodes", "library")
 NODE_KEYS = ("grain_shape", "rb_rm", "M_a", "Sigma_a", "Sigma_a_sd")
 DIST_KEYS = ("mean", "sd")
 SIM_KEYS = ("n_boulders", "seed", "use_posterior_mean", "deviation", "clamp_deviation", "vn_min", "stop_energy",
-            "stop_speed", "max_impacts", "max_steps", "rolling", "vn_roll", "mu_roll", "vn_hop", "record_impacts", "workers")
+            "stop_speed", "max_impacts", "max_steps", "rolling", "vn_roll", "mu_roll", "vn_hop", "record_impacts", "workers",
+            "energy_cap")
 LINE_KEYS = ("name", "points")
 OUTPUT_KEYS = ("trajectories", "contour_level", "percentiles", "histogram_bins", "png")
 #: Keys of a [terrain] / ... table that hold file paths (hashed in the manifest).
@@ -327,7 +328,7 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
     for key in ("max_impacts", "max_steps"):
         if key in sim:
             kw[key] = _int(sim, key, f"simulation.{key}", None, 1)
-    for key in ("use_posterior_mean", "deviation", "clamp_deviation"):
+    for key in ("use_posterior_mean", "deviation", "clamp_deviation", "energy_cap"):
         if key in sim:
             kw[key] = _bool(sim, key, f"simulation.{key}", False)
     if "rolling" in sim:

@@ -15,7 +15,7 @@ Both terrain kinds use the same representation, :class:`TriSurface`:
 * a triangulated mesh (:func:`surface_from_mesh`, :func:`read_mesh` through meshio): each
   triangle is listed in every bucket its xy bounding box overlaps.
 
-The surface is a height field: near-vertical triangles (|n_z| < 1e-9) are
+The surface is a height field: near-vertical triangles (abs(n_z) < 1e-9) are
 dropped. The bucket grid is also the raster of the per-cell statistics.
 """
 
