@@ -693,7 +693,10 @@ def stage_trajectories(out: Path, plan: DemoPlan, scenario, shipped: Path | None
             gain = float((imp.loc[law_bounce, "E_out"] > imp.loc[law_bounce, "E_in"]).mean())
     data = {"scenario": str(scenario.source_path), "n_boulders": int(result.n_boulders), "seed": int(result.seed),
             "engine": result.settings.get("engine"), "simulate_seconds": round(t2 - t1, 2),
-            "law": law_info, "n_clamped": int(result.n_clamped), "energy_gain_share": gain, "warnings": result.settings["warnings"][:5],
+            "law": law_info, "n_clamped": int(result.n_clamped), "energy_gain_share": gain,
+            "energy_cap": bool(result.settings.get("energy_cap", False)),
+            "n_capped": int(getattr(result, "n_capped", 0)),
+            "warnings": result.settings["warnings"][:5],
             "end_reasons": manifest["end_reasons"], "n_impacts": manifest["n_impacts"],
             "runout_stopped": manifest["runout_stopped"], "lines": line_stats, "el1": el1,
             "table2": table2_comparison(el1) if el1 is not None else [], "table2_reference": PAPER_EL1,

@@ -214,6 +214,11 @@ def _trajectory_section(d: dict, folder: Path) -> Section:
                        bad=bool(law.get("substitute"))))
     if d.get("n_clamped"):
         blocks.append(Note(f"{d['n_clamped']:,} impacts had their R_b/R_m clamped to the fitted range of the law."))
+    if d.get("energy_cap"):
+        blocks.append(Note(f"Energy cap on: {d.get('n_capped', 0):,} bounces whose draw of A would have left with "
+                           f"more kinetic energy than they came in with were scaled back to the incoming energy "
+                           f"(the paper's law has no cap; the scenario key [simulation] energy_cap = false "
+                           f"switches it off)."))
     if d.get("energy_gain_share"):
         blocks.append(Note(f"{100 * d['energy_gain_share']:.1f} % of the bounces drawn from the law (rolling hops "
                            f"excluded) left with more kinetic energy than they came in with: the linear operator "

@@ -84,7 +84,8 @@ def predict_outgoing(law, v_in, omega_in, normal, radius: float, shape: str, rb_
     params = law.draw_parameters(rng, m)
     A = law.draw_A(params, np.full(m, shape, dtype=object), np.full(m, rb_rm), rng)
     delta = sample_deviation(m, rng)
-    v_re, *_ = reflect(v, om, nrm, A, np.full(m, radius), delta, rng, vn_min=VN_MIN)
+    v_re, *_ = reflect(v, om, nrm, A, np.full(m, radius), delta, rng, vn_min=VN_MIN,
+                       energy_cap=True)  # as the trajectory engine's default
     return v_re
 
 
