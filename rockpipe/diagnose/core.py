@@ -292,13 +292,15 @@ class Diagnosis:
 def explains(table_after, chi2_before: float, chi2_after: float) -> bool:
     """Whether a modelled mechanism explains the mismatch.
 
-    It must remove at least :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no
-    significant component with an effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise
-    recordings can still detect a small residual offset: that is an estimate off by a little, not
-    missing physics).
+    It must lower the deviance and either leave no significant component at all, or remove at least
+    :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no significant component with an
+    effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise recordings can still detect a small
+    residual offset: that is an estimate off by a little, not missing physics).
     """
     if not chi2_after < chi2_before or chi2_before <= 0:
         return False
+    if not table_after["significant"].any():
+        return True
     if 1.0 - chi2_after / chi2_before < MIN_DEVIANCE_REMOVED:
         return False
     sig = table_after[table_after["significant"]]

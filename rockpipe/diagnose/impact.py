@@ -232,9 +232,11 @@ class ImpactLevel:
             for c in comps:
                 xs = sample[c].to_numpy(float)[is_]
                 xo = observed[c].to_numpy(float)[io]
+                # a cell of a few near-identical impacts must not give a spike: floor at 10 % of the overall sd
+                floor = 0.1 * float(np.nanstd(sample[c].to_numpy(float))) + 1e-6
                 for d in range(draws):
                     b = xs[rng.integers(0, len(xs), len(xs))]
-                    sd = max(b.std(ddof=1), 1e-3 * (abs(b.mean()) + 1e-3))
+                    sd = max(b.std(ddof=1), floor)
                     ll[d, io] += stats.norm.logpdf(xo, b.mean(), sd)
         return ll
 

@@ -41,8 +41,9 @@ def summary_text(r: DiagnosisResult) -> str:
         return (lead + f" The mismatch is explained by <b>{r.mechanism['name']}</b> at {r.mechanism['location']}: "
                 f"{p['name']} = {p['estimate']:.3g} {p['units']} (95 % interval {p['low']:.3g} to {p['high']:.3g}; "
                 f"absent = {p['baseline']:.3g}). With it, {r.fit_after.get('n_significant', 0)} checks disagree, "
-                f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f} and PSIS-LOO "
-                f"gains {loo.get('elpd_diff', float('nan')):.1f} (SE {loo.get('dse', float('nan')):.1f}).")
+                f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f}; the PSIS-LOO "
+                f"elpd difference (fitted - baseline) is {loo.get('elpd_diff', float('nan')):+.1f} "
+                f"(SE {loo.get('dse', float('nan')):.1f}).")
     closest = r.fit_after.get("closest_candidate")
     return (lead + " <b>No catalogued mechanism explains it</b>" +
             (f" (the closest, {closest}, still leaves {r.fit_after.get('n_significant', '?')} checks in "
