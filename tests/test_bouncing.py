@@ -5,7 +5,8 @@ Stan skip with a reason when PyStan cannot build a model (no C++ compiler).
 Compiling a program costs ~50-90 s the first time on a 2-core machine; httpstan
 caches it afterwards (a rebuild takes < 1 s). The default suite compiles two
 programs (hierarchical_suffstat, hierarchical_impacts); the non-centred and
-classical programs are exercised by the @slow tests.
+classical programs are exercised by the @slow tests. Shared helpers
+(PyStan check, builds, interval coverage) are in ``tests/bouncing_data.py``.
 """
 
 from __future__ import annotations

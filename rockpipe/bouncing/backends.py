@@ -66,7 +66,7 @@ def program_code(name: str) -> str:
 class SamplerResult:
     """Draws of one NUTS run, backend-independent.
 
-    ``draws[name]`` has shape (chain, draw, *variable shape) for every
+    ``draws[name]`` has shape ``(chain, draw, *variable_shape)`` for every
     parameter, transformed parameter and generated quantity; ``stats`` holds
     the sampler statistics (chain, draw) named as in :data:`STAT_NAMES`.
     """

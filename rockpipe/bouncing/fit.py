@@ -73,7 +73,7 @@ class ConvergenceError(RockpipeError):
 
 def choose_parametrization(counts: np.ndarray, parametrization: str = "auto",
                            min_impacts: int = AUTO_MIN_IMPACTS) -> tuple[str, str]:
-    """Resolve ``parametrization`` -> (``"centred"``|``"non_centred"``, reason)."""
+    """Resolve ``parametrization`` -> (``"centred"`` or ``"non_centred"``, reason)."""
     if parametrization not in PARAMETRIZATIONS:
         raise InputError("parametrization", parametrization, "'centred', 'non_centred' or 'auto'")
     if parametrization != "auto":

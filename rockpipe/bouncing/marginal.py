@@ -2,13 +2,13 @@
 
 ``stan/hierarchical_marginal.stan`` integrates every A_p out, so NUTS only
 samples theta = (M_a, Sigma_a, Sigma). Given a posterior draw of theta,
-a_p = vec(A_p) (row-major) has the exact conditional posterior
+a_p = vec(A_p) (row-major) has the exact conditional posterior::
 
     a_p | y_p, theta ~ N(M_a + L B^-1 g, L B^-1 L'),
     L = chol(Sigma_a) = diag(tau_a) L_a,   B = I_9 + L' (Sigma^-1 kron S_xx,p) L,
     g = L' vec(Sigma^-1 (S_yx,p - M_A S_xx,p)),
 
-and the marginal log-likelihood of the point is
+and the marginal log-likelihood of the point is::
 
     log p(y_p | theta) = ell_p(M_A) + 1/2 |L_B^-1 g|^2 - sum(log diag L_B),
     ell_p(A) = -n_p/2 (3 log(2 pi) + log|Sigma|) - 1/2 tr(Sigma^-1 (S_yy - A S_yx' - S_yx A' + A S_xx A')),

@@ -1,7 +1,7 @@
 """The diagnosis, common to both levels: locate, name, model it, report.
 
 :class:`Diagnosis` runs one level (an object implementing :class:`Level`,
-see :mod:`.trajectory` and :mod:`.impact`) against observations and returns
+see :mod:`rockpipe.diagnose.trajectory` and :mod:`rockpipe.diagnose.impact`) against observations and returns
 a :class:`DiagnosisResult` whose fields are the keys of ``report.json``.
 See docs/diagnose.md for the method and its equations.
 """
@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from . import fit as fitmod
-from .locate import FDR, Component, chi2_discrepancy, compare_components, mismatch_list
+from .locate import FDR, Component, chi2_discrepancy, compare_components, mismatch_list, realisation_variance
 from .name import Candidate, component_moments, rank_candidates
 
 log = logging.getLogger(__name__)
@@ -39,7 +39,8 @@ REFINE = 5
 
 
 class Level(Protocol):
-    """What a level provides to :class:`Diagnosis` (see :mod:`.trajectory`, :mod:`.impact`)."""
+    """What a level provides to :class:`Diagnosis` (see :mod:`rockpipe.diagnose.trajectory`,
+    :mod:`rockpipe.diagnose.impact`)."""
 
     name: str
 
@@ -173,9 +174,9 @@ class Diagnosis:
             est = fitmod.profile_estimate(grid, chi2, cand.allowed)
             est.update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
             fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
-            fit_f = lv.features(fitted)
-            table1 = compare_components(obs_f, fit_f, comps)
-            chi2_1 = chi2_discrepancy(obs_f, fit_f, comps)
+            fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
+            table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
+            chi2_1 = chi2_discrepancy(obs_f, fit_f, comps, rv)
             entry["grid"] = {"values": [float(v) for v in grid], "chi2": [round(float(c), 3) for c in chi2]}
             entry["estimate"] = est
             entry["chi2_fitted"] = round(chi2_1, 3)
@@ -225,7 +226,7 @@ class Diagnosis:
         """
         lv = self.level
         seed = self._seed(cand, cands, 10)
-        values, feats = [], []
+        values, feats, rvs = [], [], []
 
         sims = []
 
@@ -234,13 +235,14 @@ class Diagnosis:
             values.append(float(v))
             sims.append(sim)
             feats.append(lv.features(sim))
+            rvs.append(self._realisation_var(sim, comps))
 
         for v in lv.grid(cand):
             add(v)
         for _ in range(self.refine):
             order = np.argsort(values)
             x = np.asarray(values)[order]
-            c = np.array([chi2_discrepancy(obs_f, feats[k], comps) for k in order])
+            c = np.array([chi2_discrepancy(obs_f, feats[k], comps, rvs[k]) for k in order])
             i = int(np.argmin(c))
             lo_a, hi_a = cand.allowed
             left = x[i - 1] if i > 0 else max(lo_a, x[i] - (x[1] - x[0]))
@@ -250,7 +252,7 @@ class Diagnosis:
                     add(v)
         order = np.argsort(values)
         grid = np.asarray(values)[order]
-        chi2 = [chi2_discrepancy(obs_f, feats[k], comps) for k in order]
+        chi2 = [chi2_discrepancy(obs_f, feats[k], comps, rvs[k]) for k in order]
         return grid, chi2, [sims[k] for k in order]
 
     def _bootstrap_interval(self, observed, grid, grid_s, comps, allowed) -> dict:
@@ -265,20 +267,33 @@ class Diagnosis:
         """
         lv = self.level
         rng = np.random.default_rng(self.seed + 99)
+        rvs = [self._realisation_var(gs, comps) for gs in grid_s]
         ests = []
         for _ in range(self.bootstrap):
             ob_f = lv.features(lv.resample(observed, rng))
             sim_seed = int(rng.integers(0, 2**31))
-            c = [chi2_discrepancy(ob_f, lv.features(lv.resample(gs, np.random.default_rng(sim_seed))), comps)
-                 for gs in grid_s]
+            c = [chi2_discrepancy(ob_f, lv.features(lv.resample(gs, np.random.default_rng(sim_seed))), comps, rv)
+                 for gs, rv in zip(grid_s, rvs)]
             ests.append(fitmod.profile_estimate(grid, c, allowed)["estimate"])
         lo, hi = np.percentile(ests, [2.5, 97.5])
         # the resolution of the evaluated values around the minimum is a floor of the uncertainty
-        i = int(np.argmin([chi2_discrepancy(lv.features(observed), lv.features(gs), comps) for gs in grid_s]))
+        i = int(np.argmin([chi2_discrepancy(lv.features(observed), lv.features(gs), comps, rv)
+                           for gs, rv in zip(grid_s, rvs)]))
         step = 0.5 * max(grid[min(i + 1, len(grid) - 1)] - grid[i], grid[i] - grid[max(i - 1, 0)])
         lo, hi = min(lo, grid[i] - step), max(hi, grid[i] + step)
         return {"low": float(max(lo, allowed[0])), "high": float(min(hi, allowed[1])),
                 "interval": f"bootstrap percentile ({self.bootstrap} resamples), at least +/- half the local grid step"}
+
+    def _realisation_var(self, sample, comps) -> dict | None:
+        """Between-realisation variance of the component means of an ensemble sample (else None).
+
+        An ensemble over random fields (``sample.parts``) predicts the mean of one unknown
+        realisation only up to the realisations' scatter; see :func:`locate.realisation_variance`.
+        """
+        parts = getattr(sample, "parts", ())
+        if len(parts) < 2:
+            return None
+        return realisation_variance([self.level.features(p) for p in parts], comps)
 
     def _seed(self, cand, cands, j):
         return self.seed + 1000 * (cands.index(cand) + 1) + j
