@@ -15,7 +15,8 @@ import pytest
 
 from rockpipe.diagnose import diagnose_impact, diagnose_trajectory
 from rockpipe.diagnose.fit import kde_log_likelihood, loo_compare, profile_estimate
-from rockpipe.diagnose.locate import Component, benjamini_hochberg, compare_components
+from rockpipe.diagnose.locate import (Component, benjamini_hochberg, chi2_discrepancy, compare_components,
+                                      realisation_variance)
 from rockpipe.errors import InputError
 
 
@@ -44,6 +45,27 @@ def test_compare_components_finds_a_shift_and_only_it():
     t = compare_components(obs, sim, comps).set_index("quantity")
     assert bool(t.loc["a", "significant"]) and abs(t.loc["a", "effect_size"] - 0.5) < 0.2
     assert not t.loc["b", "significant"] and not t.loc["c", "significant"]
+
+
+def test_realisation_variance_makes_one_realisation_consistent_with_its_ensemble():
+    # each random-field realisation shifts the mean by N(0, 1); the recordings are one realisation
+    rng = np.random.default_rng(5)
+    comps = [Component("a", "all")]
+    offsets = rng.normal(0, 1, 5)
+    parts = [{("a", "all"): rng.normal(m, 0.5, 750)} for m in offsets[:4]]
+    sim = {("a", "all"): np.concatenate([p[("a", "all")] for p in parts])}
+    obs = {("a", "all"): rng.normal(offsets[4], 0.5, 300)}
+    rv = realisation_variance(parts, comps)
+    spread = np.var([p[("a", "all")].mean() for p in parts], ddof=1)
+    assert rv[("a", "all")] == pytest.approx(spread * 1.25)
+    plain = compare_components(obs, sim, comps)
+    with_rv = compare_components(obs, sim, comps, realisation_var=rv)
+    assert abs(with_rv["z"].iloc[0]) < abs(plain["z"].iloc[0])
+    assert chi2_discrepancy(obs, sim, comps, rv) < chi2_discrepancy(obs, sim, comps)
+    assert bool(plain["significant"].iloc[0]) and not bool(with_rv["significant"].iloc[0])
+    # a shift far beyond the realisations' scatter is still located
+    far = {("a", "all"): rng.normal(sim[("a", "all")].mean() + 8 * np.sqrt(spread), 0.5, 300)}
+    assert bool(compare_components(far, sim, comps, realisation_var=rv)["significant"].iloc[0])
 
 
 def test_profile_estimate_recovers_the_minimum_and_an_interval():

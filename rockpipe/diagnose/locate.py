@@ -48,13 +48,16 @@ class Component:
         return (self.quantity, self.where)
 
 
-def welch_z(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+def welch_z(a: np.ndarray, b: np.ndarray, extra_var: float = 0.0) -> tuple[float, float]:
     """Welch z statistic of ``mean(a) - mean(b)`` and its standard error.
 
     Parameters
     ----------
     a, b : ndarray
         Samples [unit of the quantity].
+    extra_var : float
+        Further variance of ``mean(b)`` as a predictor of ``mean(a)`` [unit^2], e.g. the
+        between-realisation variance of a random-field ensemble (:func:`realisation_variance`).
 
     Returns
     -------
@@ -62,7 +65,7 @@ def welch_z(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """
     va = a.var(ddof=1) / len(a) if len(a) > 1 else 0.0
     vb = b.var(ddof=1) / len(b) if len(b) > 1 else 0.0
-    se = float(np.sqrt(va + vb))
+    se = float(np.sqrt(va + vb + max(float(extra_var), 0.0)))
     diff = float(a.mean() - b.mean())
     if se == 0.0:
         return (0.0 if diff == 0.0 else np.sign(diff) * np.inf), 0.0
@@ -84,10 +87,15 @@ def standardized_mean_difference(obs: np.ndarray, sim: np.ndarray, binary: bool 
     return float((obs.mean() - sim.mean()) / sd)
 
 
-def component_pvalue(obs: np.ndarray, sim: np.ndarray, binary: bool) -> float:
-    """Two-sided p-value of "same distribution": Welch z of the means, combined with KS when continuous."""
-    z, _ = welch_z(obs, sim)
-    if binary:
+def component_pvalue(obs: np.ndarray, sim: np.ndarray, binary: bool, extra_var: float = 0.0) -> float:
+    """Two-sided p-value of "same distribution": Welch z of the means, combined with KS when continuous.
+
+    With a between-realisation variance (``extra_var`` > 0, an ensemble over random fields) only the
+    z-test is used: the recordings come from one realisation, so they are not an i.i.d. sample of
+    the ensemble's mixture distribution, which is what KS would test.
+    """
+    z, _ = welch_z(obs, sim, extra_var)
+    if binary or extra_var > 0:
         # Fisher's exact test for small counts would be nicer; the z-test is fine with MIN_COUNT per side.
         return float(2 * stats.norm.sf(abs(z))) if np.isfinite(z) else 0.0
     p_z = float(2 * stats.norm.sf(abs(z))) if np.isfinite(z) else 0.0
@@ -109,7 +117,42 @@ def benjamini_hochberg(p: np.ndarray) -> np.ndarray:
     return out
 
 
-def compare_components(obs: dict, sim: dict, components: list[Component], fdr: float = FDR) -> pd.DataFrame:
+def realisation_variance(part_features: list[dict], components: list[Component]) -> dict:
+    """Between-realisation variance of each component's mean [unit^2] of an ensemble simulation.
+
+    A candidate whose mechanism is a random field (terrain roughness) is simulated as an ensemble
+    over R realisations, while the recordings come from one unknown realisation. The recordings'
+    mean then differs from the ensemble mean by the realisation-to-realisation scatter of the mean
+    (variance ``v``) plus the error of the ensemble mean (``v / R``), which the Welch z must include.
+    ``v`` is estimated by the sample variance of the R part means (a slight over-estimate: it also
+    holds the Monte Carlo error of each part).
+
+    Parameters
+    ----------
+    part_features : list of dict
+        ``{component key: ndarray}`` of each realisation's simulated values (R >= 2 of them).
+    components : list of Component
+
+    Returns
+    -------
+    dict
+        ``{component key: v (1 + 1/R)}`` for the components with at least 2 values in at least 2 parts.
+    """
+    out = {}
+    for c in components:
+        means = []
+        for f in part_features:
+            a = np.asarray(f.get(c.key, []), float)
+            a = a[np.isfinite(a)]
+            if len(a) >= 2:
+                means.append(float(a.mean()))
+        if len(means) >= 2:
+            out[c.key] = float(np.var(means, ddof=1)) * (1.0 + 1.0 / len(means))
+    return out
+
+
+def compare_components(obs: dict, sim: dict, components: list[Component], fdr: float = FDR,
+                       realisation_var: dict | None = None) -> pd.DataFrame:
     """Stratified predictive check of every component.
 
     Parameters
@@ -120,6 +163,9 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         Components to test (those with fewer than :data:`MIN_COUNT` values on a side are skipped).
     fdr : float
         Benjamini-Hochberg false-discovery rate.
+    realisation_var : dict, optional
+        ``{component key: variance [unit^2]}`` added to the variance of the simulated mean (an
+        ensemble over random-field realisations, :func:`realisation_variance`).
 
     Returns
     -------
@@ -134,11 +180,12 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         a, b = a[np.isfinite(a)], b[np.isfinite(b)]
         if len(a) < MIN_COUNT or len(b) < 2:   # an observed stratum the model hardly reaches is still tested
             continue
-        z, _ = welch_z(a, b)
+        ev = (realisation_var or {}).get(c.key, 0.0)
+        z, _ = welch_z(a, b, ev)
         rows.append({"quantity": c.quantity, "where": c.where, "binary": c.binary, "position": c.position,
                      "n_obs": len(a), "n_sim": len(b), "mean_obs": float(a.mean()), "mean_sim": float(b.mean()),
                      "effect_size": standardized_mean_difference(a, b, c.binary), "z": float(z),
-                     "p": component_pvalue(a, b, c.binary)})
+                     "p": component_pvalue(a, b, c.binary, ev)})
     table = pd.DataFrame(rows, columns=["quantity", "where", "binary", "position", "n_obs", "n_sim", "mean_obs",
                                         "mean_sim", "effect_size", "z", "p"])
     table["q"] = benjamini_hochberg(table["p"].to_numpy())
@@ -155,8 +202,12 @@ def mismatch_list(table: pd.DataFrame) -> list[dict]:
              "n_observed": int(r.n_obs), "n_simulated": int(r.n_sim)} for r in sig.itertuples()]
 
 
-def chi2_discrepancy(obs: dict, sim: dict, components: list[Component]) -> float:
-    """Sum over components of the squared Welch z of the means [-] (the synthetic-likelihood deviance)."""
+def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
+                     realisation_var: dict | None = None) -> float:
+    """Sum over components of the squared Welch z of the means [-] (the synthetic-likelihood deviance).
+
+    ``realisation_var`` as in :func:`compare_components`.
+    """
     total = 0.0
     for c in components:
         a = np.asarray(obs.get(c.key, []), float)
@@ -167,6 +218,6 @@ def chi2_discrepancy(obs: dict, sim: dict, components: list[Component]) -> float
         if len(b) < 2:
             total += 25.0      # the model (almost) never reaches an observed stratum: a 5-sigma miss
             continue
-        z, _ = welch_z(a, b)
+        z, _ = welch_z(a, b, (realisation_var or {}).get(c.key, 0.0))
         total += min(float(z) ** 2, 1e4) if np.isfinite(z) else 1e4
     return total

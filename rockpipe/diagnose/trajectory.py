@@ -107,11 +107,14 @@ class TrajectorySample:
         Line records: line (name), height [m], energy [kJ], speed [m/s] (NaN when not measured).
     n_released : int
         Boulders released (the number of stop points when observed).
+    parts : tuple of TrajectorySample
+        The per-realisation samples of an ensemble simulation (terrain roughness), else empty.
     """
 
     stops: pd.DataFrame
     lines: pd.DataFrame
     n_released: int
+    parts: tuple = ()
 
     def line_arrays(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(height [m], energy [kJ], speed [m/s]) of the records of line ``name`` (cached)."""
@@ -384,7 +387,7 @@ class TrajectoryLevel:
                      for k in range(ROUGHNESS_REALISATIONS)]
             sample = TrajectorySample(pd.concat([p.stops for p in parts], ignore_index=True),
                                       pd.concat([p.lines for p in parts], ignore_index=True),
-                                      sum(p.n_released for p in parts))
+                                      sum(p.n_released for p in parts), parts=tuple(parts))
         else:
             sample = self._sample(self._run(candidate, value, seed, extra))
         self._cache[key] = sample
