@@ -30,7 +30,6 @@ campaign: a 150 R_m bed, 100 points x the whole Table 2 grid = 15,000 impacts; h
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import math
@@ -48,7 +47,7 @@ import pandas as pd
 
 from . import __version__
 from .errors import InputError, RockpipeError, SampleError
-from .rundir import write_json_atomic
+from .rundir import sha256_file, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -185,15 +184,6 @@ class StageRecord:
         d = asdict(self)
         d.pop("reused")
         return d
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 hex digest of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _canonical(obj):

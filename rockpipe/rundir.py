@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -59,3 +60,12 @@ class RunFolder:
     def write_json(self, name: str, payload: dict) -> Path:
         """Write ``payload`` atomically (see :func:`write_json_atomic`)."""
         return write_json_atomic(self.path / name, payload)
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 hex digest of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()

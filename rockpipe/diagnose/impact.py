@@ -26,7 +26,7 @@ import pandas as pd
 
 from rockpipe.errors import InputError
 
-from .locate import Component
+from .locate import Component, read_observed_table
 from .name import Candidate
 
 log = logging.getLogger(__name__)
@@ -40,13 +40,7 @@ N_BINS = 3
 
 def read_impact_observations(source) -> pd.DataFrame:
     """Recorded impacts from a CSV path or a DataFrame, validated (schema in docs/diagnose.md)."""
-    if isinstance(source, (str, Path)):
-        path = Path(source)
-        if not path.is_file():
-            raise InputError("observed", str(path), "an existing CSV file")
-        df = pd.read_csv(path, comment="#")
-    else:
-        df = pd.DataFrame(source).copy()
+    df = read_observed_table(source)
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
         raise InputError(f"observed column '{missing[0]}'", "missing", f"the columns {list(REQUIRED)}")

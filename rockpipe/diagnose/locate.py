@@ -20,10 +20,13 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy import stats
+
+from rockpipe.errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +49,19 @@ class Component:
     @property
     def key(self) -> tuple[str, str]:
         return (self.quantity, self.where)
+
+
+
+def read_observed_table(source) -> pd.DataFrame:
+    """Recordings from a CSV path (``#`` comments allowed) or a copy of a table-like object."""
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputError("observed", str(path), "an existing CSV file")
+        df = pd.read_csv(path, comment="#")
+    else:
+        df = pd.DataFrame(source).copy()
+    return df
 
 
 def welch_z(a: np.ndarray, b: np.ndarray, extra_var: float = 0.0) -> tuple[float, float]:

@@ -35,7 +35,7 @@ import pandas as pd
 
 from rockpipe.errors import InputError
 
-from .locate import Component
+from .locate import Component, read_observed_table
 from .name import Candidate
 
 log = logging.getLogger(__name__)
@@ -140,13 +140,7 @@ def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
     A row with a ``line`` value is a line record (``height`` [m], ``energy`` [kJ], optional
     ``speed`` [m/s]); a row without one is a stop point (``x``, ``y`` [m]).
     """
-    if isinstance(source, (str, Path)):
-        path = Path(source)
-        if not path.is_file():
-            raise InputError("observed", str(path), "an existing CSV file")
-        df = pd.read_csv(path, comment="#")
-    else:
-        df = pd.DataFrame(source).copy()
+    df = read_observed_table(source)
     if "line" not in df.columns and not {"x", "y"} <= set(df.columns):
         raise InputError("observed columns", list(df.columns), "stop points (x, y [m]) and/or line records "
                                                                "(line, height [m], energy [kJ])")

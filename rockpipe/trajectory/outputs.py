@@ -17,7 +17,6 @@ Files (see docs/trajectory.md, "Outputs"):
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -28,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from rockpipe.errors import InputError
+from rockpipe.rundir import sha256_file as sha256
 
 from .engine import REASONS, SimulationResult, cell_statistics
 from .grid import Raster
@@ -36,15 +36,6 @@ from .terrain import TriSurface
 #: Time step of the parabola samples written to the VTK trajectories [s].
 VTK_DT = 0.05
 MANIFEST = "manifest.json"
-
-
-def sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 hex digest of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _jsonable(obj):
