@@ -66,6 +66,34 @@ def test_rank_helpers():
         rank_uniformity(np.array([0, 100]), L=99, bins=10)       # rank out of range
 
 
+def test_rank_helpers_name_the_bad_argument():
+    with pytest.raises(InputError, match=r"n = 6 .*an integer in \[1, 5\] \(at most the number of draws\)"):
+        thin(np.arange(5), 6)
+    with pytest.raises(InputError, match="bins = 7 .*a divisor of L \\+ 1 = 100"):
+        rank_uniformity(np.array([0, 3]), L=99, bins=7)
+    with pytest.raises(InputError, match=r"eta = 0.0 .*> 0.0"):
+        lkj_corr_cholesky_draw(3, 0.0, np.random.default_rng(0))
+    with pytest.raises(InputError, match=r"K = 0 .*an integer >= 1"):
+        lkj_corr_cholesky_draw(0, 1.0, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("kwargs, parameter, allowed", [
+    ({"replications": 0}, "replications", "an integer >= 1"),
+    ({"L": 2.5}, "L", "an integer >= 1"),
+    ({"bins": 7}, "bins", "a divisor of L + 1 = 100"),
+    ({"bins": 200}, "bins", "an integer in [1, 100]"),
+    ({"chains": 2, "draws": 49}, "draws", "an integer >= 50"),
+    ({"warmup": -1}, "warmup", "an integer >= 0"),
+    ({"seed": "1"}, "seed", "an integer >= 0"),
+])
+def test_sbc_settings_fail_before_any_fit(kwargs, parameter, allowed):
+    """A bad setting is reported by run() at once (no Stan needed), not after the replications."""
+    SBC().validate()
+    with pytest.raises(InputError) as err:
+        SBC(**kwargs).run()
+    assert err.value.parameter == parameter and allowed in err.value.allowed
+
+
 def test_lkj_draws_have_the_lkj_marginals():
     """Off-diagonal r of LKJ(eta) in K dims: (r + 1)/2 ~ Beta(eta - 1 + K/2, eta - 1 + K/2)."""
     rng = np.random.default_rng(3)

@@ -6,9 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rockpipe.cli import main
-from rockpipe.demo import DemoPlan, StageRunner, check_record, covers, library_range, load_record, needed_rb_rm, \
+from rockpipe.bounce_law_choice import choose_bounce_law, covers, library_range, needed_rb_rm, relabel_zones, \
     volume_to_radius
+from rockpipe.cli import main
+from rockpipe.demo import DemoPlan, StageRunner, check_record, load_record
 from rockpipe.errors import InputError
 
 
@@ -142,7 +143,6 @@ def _fake_library(folder, entries):
 
 
 def test_bounce_law_choice_prefers_a_covering_posterior(tmp_path):
-    from rockpipe.demo import choose_bounce_law, relabel_zones
     from rockpipe.trajectory.zones import SoilParams, Zones
 
     soils = {1: SoilParams(0.25, "sphere", {"porosity": 0.2})}

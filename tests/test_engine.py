@@ -1,4 +1,3 @@
-import shutil
 import sys
 from pathlib import Path
 
@@ -6,6 +5,7 @@ import pytest
 
 from rockpipe.engine import ENV_VAR, find_engine, run_and_check
 from rockpipe.engine.external import ExternalEngine, describe_returncode
+from rockpipe.engine.locate import search_order
 from rockpipe.errors import EngineError, EngineNotFoundError
 from rockpipe.rundir import RunFolder
 
@@ -31,6 +31,57 @@ def test_env_var_naming_a_missing_executable_says_how_to_fix(monkeypatch):
 def test_explicit_argument_wins_over_env_var(monkeypatch, engine):
     monkeypatch.setenv(ENV_VAR, "/nonexistent/lmp")
     assert find_engine("python").name == "lammps-python"
+
+
+def _fail(message):
+    def factory():
+        raise EngineNotFoundError(message)
+    return factory
+
+
+def test_search_order_argument_then_variable_then_fallbacks(monkeypatch):
+    made = []
+
+    def make(spec):
+        made.append(spec)
+        return f"engine:{spec}"
+
+    fallbacks = (("first", _fail("no first")), ("second", lambda: "engine:second"), ("third", lambda: "never"))
+    kw = dict(env_var="ROCKPIPE_TEST_ENGINE", make=make, fallbacks=fallbacks, program="X", how_to_fix="Fix it.")
+    monkeypatch.delenv("ROCKPIPE_TEST_ENGINE", raising=False)
+    assert search_order(None, **kw) == "engine:second"            # a failing fallback passes to the next
+    monkeypatch.setenv("ROCKPIPE_TEST_ENGINE", "from-env")
+    assert search_order(None, **kw) == "engine:from-env"          # the variable beats the fallbacks
+    assert search_order("given", **kw) == "engine:given"          # the argument beats the variable
+    assert made == ["from-env", "given"]
+
+    def broken(spec):
+        raise EngineNotFoundError(f"{spec} is broken")
+    with pytest.raises(EngineNotFoundError, match="given is broken"):   # an explicit choice is never skipped
+        search_order("given", **{**kw, "make": broken})
+
+
+def test_no_lammps_anywhere_lists_what_was_tried(monkeypatch, tmp_path):
+    import rockpipe.engine.inprocess as inprocess
+
+    class NoBinding:
+        def __init__(self):
+            raise EngineNotFoundError("the lammps module cannot be imported")
+
+    monkeypatch.setattr(inprocess, "InProcessEngine", NoBinding)
+    monkeypatch.delenv(ENV_VAR, raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(EngineNotFoundError) as err:
+        find_engine()
+    msg = str(err.value)
+    assert msg.startswith("no LAMMPS engine found (ROCKPIPE_LMP is not set; in-process binding: the lammps module "
+                          "cannot be imported; lmp on the PATH: 'lmp' is not on the PATH). Install")
+    # then lmp on the PATH is the last place looked at
+    lmp = tmp_path / "lmp"
+    lmp.write_text("#!/bin/sh\n")
+    lmp.chmod(0o755)
+    found = find_engine()
+    assert isinstance(found, ExternalEngine) and found.executable == lmp.resolve()
 
 
 def test_returncode_in_words():

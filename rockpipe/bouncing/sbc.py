@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
 
+from ..checks import check_range
 from ..errors import InputError
 from .data import Priors
 from .simulate import COEFFICIENTS, TrueParameters, simulate_table
@@ -44,8 +46,8 @@ def lkj_corr_cholesky_draw(K: int, eta: float, rng: np.random.Generator) -> np.n
     eta + (K-2)/2. Each off-diagonal correlation then has
     (r + 1)/2 ~ Beta(eta - 1 + K/2, eta - 1 + K/2).
     """
-    if K < 1 or not eta > 0:
-        raise InputError("K, eta", (K, eta), "K >= 1 and eta > 0")
+    check_range("K", K, 1, integer=True)
+    check_range("eta", eta, 0.0, low_open=True, high_open=True)
     L = np.zeros((K, K))
     L[0, 0] = 1.0
     if K == 1:
@@ -82,8 +84,7 @@ def draw_prior(priors: Priors, rng: np.random.Generator) -> TrueParameters:
 def thin(draws: np.ndarray, n: int) -> np.ndarray:
     """``n`` draws taken at even spacing from ``draws`` (first axis: draw, chains flattened)."""
     draws = np.asarray(draws)
-    if not 1 <= n <= len(draws):
-        raise InputError("n", n, f"1..{len(draws)} (the number of draws)")
+    check_range("n", n, 1, len(draws), integer=True, note="at most the number of draws")
     idx = np.floor(np.arange(n) * len(draws) / n).astype(int)
     return draws[idx]
 
@@ -104,8 +105,7 @@ def rank_uniformity(ranks: np.ndarray, L: int, bins: int = 10) -> tuple[np.ndarr
     ranks = np.asarray(ranks)
     if ranks.ndim == 1:
         ranks = ranks[:, None]
-    if (L + 1) % bins:
-        raise InputError("bins", bins, f"a divisor of L + 1 = {L + 1}")
+    _check_bins(bins, L)
     if ranks.min() < 0 or ranks.max() > L:
         raise InputError("ranks", (int(ranks.min()), int(ranks.max())), f"integers in 0..{L}")
     width = (L + 1) // bins
@@ -113,6 +113,13 @@ def rank_uniformity(ranks: np.ndarray, L: int, bins: int = 10) -> tuple[np.ndarr
     expected = len(ranks) / bins
     chi2 = ((counts - expected) ** 2 / expected).sum(axis=0)
     return chi2, stats.chi2.sf(chi2, bins - 1)
+
+
+def _check_bins(bins: int, L: int) -> None:
+    """Every histogram bin must hold the same number of rank values: ``bins`` divides ``L + 1``."""
+    check_range("bins", bins, 1, L + 1, integer=True, note="at most L + 1")
+    if (L + 1) % bins:
+        raise InputError("bins", bins, f"a divisor of L + 1 = {L + 1}")
 
 
 #: Quantities whose ranks :class:`SBC` records, as (name, index) into the posterior.
@@ -189,11 +196,24 @@ class SBC:
     backend: str = "pystan"
     quantities: tuple = DEFAULT_QUANTITIES
 
+    def validate(self) -> None:
+        """Check the sizes, counts and seed (:class:`~rockpipe.errors.InputError` naming the bad one).
+
+        Run by :meth:`run` before the first fit, so that a bad setting fails at once rather than after
+        hours of sampling.
+        """
+        for name in ("n_points", "n_impacts", "replications", "L", "chains"):
+            check_range(name, getattr(self, name), 1, integer=True)
+        check_range("warmup", self.warmup, 0, integer=True)
+        check_range("seed", self.seed, 0, integer=True)
+        _check_bins(self.bins, self.L)
+        check_range("draws", self.draws, math.ceil(self.L / self.chains), integer=True,
+                    note=f"L / chains = {self.L / self.chains:g}, so that L draws can be thinned from them")
+
     def run(self) -> SBCResult:
+        self.validate()
         from .fit import fit_bouncing_model
 
-        if self.chains * self.draws < self.L:
-            raise InputError("draws", self.draws, f">= L / chains = {self.L / self.chains:g}")
         rng = np.random.default_rng(self.seed)
         names = [f"{v}[{','.join(COEFFICIENTS[i] if v != 'sigma' else 'xyw'[i] for i in idx)}]"
                  for v, idx in self.quantities]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from ..checks import check_range
 from ..errors import InputError
 from ..physics import hertz
 
@@ -19,21 +20,8 @@ GRAIN_SHAPES = ("disc", "clump")
 RB_RATIO_RANGE = (0.5, 5.0)
 
 
-def _check_range(name, value, low, high, *, low_open=False, high_open=False):
-    """Raise :class:`InputError` unless low <(=) value <(=) high."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise InputError(name, value, f"a number in {_interval(low, high, low_open, high_open)}") from None
-    bad = (math.isnan(number)
-           or (number <= low if low_open else number < low)
-           or (number >= high if high_open else number > high))
-    if bad:
-        raise InputError(name, value, _interval(low, high, low_open, high_open))
-
-
-def _interval(low, high, low_open, high_open):
-    return f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+#: The former private checker of this module, still imported by :mod:`rockpipe.diagnose.impact_sim`.
+_check_range = check_range
 
 
 @dataclass(frozen=True)
@@ -55,9 +43,9 @@ class RollingResistance:
     friction: float = 0.4
 
     def validate(self) -> None:
-        _check_range("rolling.stiffness", self.stiffness, 0.0, math.inf, low_open=True)
-        _check_range("rolling.damping", self.damping, 0.0, math.inf)
-        _check_range("rolling.friction", self.friction, 0.0, 10.0)
+        check_range("rolling.stiffness", self.stiffness, 0.0, math.inf, low_open=True, unit="N/m")
+        check_range("rolling.damping", self.damping, 0.0, math.inf, unit="N s/m")
+        check_range("rolling.friction", self.friction, 0.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -91,12 +79,12 @@ class ContactLaw:
     rolling: RollingResistance | None = None
 
     def validate(self) -> None:
-        _check_range("shear_modulus", self.shear_modulus, 0.0, math.inf, low_open=True, high_open=True)
-        _check_range("poisson_ratio", self.poisson_ratio, -1.0, 0.5, low_open=True, high_open=True)
-        _check_range("friction_deg", self.friction_deg, 0.0, 90.0, high_open=True)
-        _check_range("density", self.density, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("shear_modulus", self.shear_modulus, 0.0, math.inf, low_open=True, high_open=True, unit="Pa")
+        check_range("poisson_ratio", self.poisson_ratio, -1.0, 0.5, low_open=True, high_open=True)
+        check_range("friction_deg", self.friction_deg, 0.0, 90.0, high_open=True, unit="deg")
+        check_range("density", self.density, 0.0, math.inf, low_open=True, high_open=True, unit="kg/m^3")
         if self.restitution is not None:
-            _check_range("restitution", self.restitution, 0.0, 1.0, low_open=True)
+            check_range("restitution", self.restitution, 0.0, 1.0, low_open=True)
         if self.rolling is not None:
             self.rolling.validate()
 
@@ -189,22 +177,22 @@ class SampleSettings:
     def validate(self) -> None:
         if self.grain_shape not in GRAIN_SHAPES:
             raise InputError("grain_shape", self.grain_shape, f"one of {GRAIN_SHAPES}")
-        _check_range("mean_radius", self.mean_radius, 0.0, math.inf, low_open=True, high_open=True)
-        _check_range("mass_ratio", self.mass_ratio, 1.0, 100.0)
-        _check_range("depth_ratio", self.depth_ratio, 2.0, 100.0)
-        _check_range("width_ratio", self.width_ratio, 10.0, 2000.0)
-        _check_range("generation_friction_deg", self.generation_friction_deg, 0.0, 90.0, high_open=True)
-        _check_range("generation_rolling_friction", self.generation_rolling_friction, 0.0, 2.0)
+        check_range("mean_radius", self.mean_radius, 0.0, math.inf, low_open=True, high_open=True, unit="m")
+        check_range("mass_ratio", self.mass_ratio, 1.0, 100.0)
+        check_range("depth_ratio", self.depth_ratio, 2.0, 100.0)
+        check_range("width_ratio", self.width_ratio, 10.0, 2000.0)
+        check_range("generation_friction_deg", self.generation_friction_deg, 0.0, 90.0, high_open=True, unit="deg")
+        check_range("generation_rolling_friction", self.generation_rolling_friction, 0.0, 2.0)
         if self.bedrock_depth_ratio is not None:
-            _check_range("bedrock_depth_ratio", self.bedrock_depth_ratio, 0.5, self.depth_ratio)
+            check_range("bedrock_depth_ratio", self.bedrock_depth_ratio, 0.5, self.depth_ratio,
+                        note="at most depth_ratio, the whole bed")
         low, high = self.aspect_ratio_range
-        _check_range("aspect_ratio_range[0]", low, 1.0, 10.0)
-        _check_range("aspect_ratio_range[1]", high, low, 10.0)
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError("seed", self.seed, "an integer >= 0")
-        _check_range("timestep_fraction", self.timestep_fraction, 0.0, 0.5, low_open=True)
-        _check_range("settle_energy_ratio", self.settle_energy_ratio, 0.0, 1.0, low_open=True)
-        _check_range("max_settle_time", self.max_settle_time, 0.0, math.inf, low_open=True)
+        check_range("aspect_ratio_range[0]", low, 1.0, 10.0)
+        check_range("aspect_ratio_range[1]", high, low, 10.0, note="at least aspect_ratio_range[0]")
+        check_range("seed", self.seed, 0, integer=True)
+        check_range("timestep_fraction", self.timestep_fraction, 0.0, 0.5, low_open=True)
+        check_range("settle_energy_ratio", self.settle_energy_ratio, 0.0, 1.0, low_open=True)
+        check_range("max_settle_time", self.max_settle_time, 0.0, math.inf, low_open=True, unit="s")
         self.contact.validate()
 
     @property
@@ -296,20 +284,18 @@ class ImpactSettings:
 
     def validate(self) -> None:
         low, high = RB_RATIO_RANGE
-        _check_range("radius_ratio (R_b/R_m)", self.radius_ratio, low, high)
-        _check_range("speed", self.speed, 0.0, 200.0, low_open=True)
-        _check_range("angle_deg", self.angle_deg, 0.0, 90.0, high_open=True)
-        _check_range("spin", self.spin, -1000.0, 1000.0)
+        check_range("radius_ratio (R_b/R_m)", self.radius_ratio, low, high)
+        check_range("speed", self.speed, 0.0, 200.0, low_open=True, unit="m/s")
+        check_range("angle_deg", self.angle_deg, 0.0, 90.0, high_open=True, unit="deg")
+        check_range("spin", self.spin, -1000.0, 1000.0, unit="rad/s")
         if self.x is not None:
-            _check_range("x", self.x, -math.inf, math.inf, low_open=True, high_open=True)
-        if not isinstance(self.point, int) or self.point < 0:
-            raise InputError("point", self.point, "an integer >= 0")
-        _check_range("gap", self.gap, 0.0, 1.0, low_open=True)
-        _check_range("max_time", self.max_time, 0.0, 100.0, low_open=True)
-        _check_range("free_flight", self.free_flight, 0.0, 1.0, low_open=True)
-        if not isinstance(self.output_every, int) or self.output_every < 1:
-            raise InputError("output_every", self.output_every, "an integer >= 1")
-        _check_range("timestep_scale", self.timestep_scale, 0.0, 2.0, low_open=True)
+            check_range("x", self.x, low_open=True, high_open=True, unit="m")
+        check_range("point", self.point, 0, integer=True)
+        check_range("gap", self.gap, 0.0, 1.0, low_open=True, unit="m")
+        check_range("max_time", self.max_time, 0.0, 100.0, low_open=True, unit="s")
+        check_range("free_flight", self.free_flight, 0.0, 1.0, low_open=True, unit="s")
+        check_range("output_every", self.output_every, 1, integer=True)
+        check_range("timestep_scale", self.timestep_scale, 0.0, 2.0, low_open=True)
         self.contact.validate()
 
     @property

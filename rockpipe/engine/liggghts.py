@@ -3,7 +3,7 @@
 LIGGGHTS is a LAMMPS fork with its own granular dialect and no Python
 package, so it only ever runs as a subprocess, like
 :class:`rockpipe.engine.external.ExternalEngine`. The executable is found
-in a fixed order (see :func:`find_liggghts`):
+in the fixed order of :func:`rockpipe.engine.locate.search_order` (see :func:`find_liggghts`):
 
 1. the ``executable`` argument (a path or a name on the ``PATH``),
 2. the ``ROCKPIPE_LIGGGHTS`` environment variable,
@@ -20,14 +20,13 @@ from __future__ import annotations
 import functools
 import os
 import re
-import shutil
 import subprocess
-from pathlib import Path
 
 from ..errors import EngineNotFoundError
 from ..rundir import RunFolder
 from .base import Engine
 from .external import run_executable
+from .locate import on_path, resolve_executable, search_order
 
 #: Environment variable naming the LIGGGHTS executable (a path or a name).
 LIGGGHTS_ENV_VAR = "ROCKPIPE_LIGGGHTS"
@@ -48,11 +47,7 @@ class LiggghtsEngine(Engine):
     name = "liggghts-exe"
 
     def __init__(self, executable: str | os.PathLike):
-        resolved = shutil.which(str(executable))
-        if resolved is None:
-            raise EngineNotFoundError(
-                f"LIGGGHTS executable {str(executable)!r} not found or not executable. {_HOW_TO_FIX}")
-        self.executable = Path(resolved).resolve()  # runs happen in their own folder
+        self.executable = resolve_executable(executable, program="LIGGGHTS", how_to_fix=_HOW_TO_FIX)
 
     @functools.cached_property
     def version(self) -> str:
@@ -94,22 +89,18 @@ def find_liggghts(executable: str | os.PathLike | LiggghtsEngine | None = None) 
     Raises
     ------
     EngineNotFoundError
-        When nothing in the order below works; the message says how to fix it.
+        No executable in any of the places below; the message lists them and
+        says how to install LIGGGHTS.
 
     Notes
     -----
-    Order: the argument, then ``$ROCKPIPE_LIGGGHTS``, then ``liggghts`` on
-    the ``PATH``. Nothing else is guessed.
+    Order (:func:`~rockpipe.engine.locate.search_order`, the one of
+    :func:`~rockpipe.engine.find_engine`): the argument, then
+    ``$ROCKPIPE_LIGGGHTS``, then ``liggghts`` on the ``PATH``. Nothing else
+    is guessed.
     """
     if isinstance(executable, LiggghtsEngine):
         return executable
-    if executable:
-        return LiggghtsEngine(executable)
-    from_env = os.environ.get(LIGGGHTS_ENV_VAR)
-    if from_env:
-        return LiggghtsEngine(from_env)
-    on_path = shutil.which(LIGGGHTS_EXE)
-    if on_path:
-        return LiggghtsEngine(on_path)
-    raise EngineNotFoundError(f"no LIGGGHTS engine found ({LIGGGHTS_EXE!r} is not on the PATH and "
-                              f"{LIGGGHTS_ENV_VAR} is not set). {_HOW_TO_FIX}")
+    return search_order(executable, env_var=LIGGGHTS_ENV_VAR, make=LiggghtsEngine,
+                        fallbacks=((f"{LIGGGHTS_EXE} on the PATH", on_path(LIGGGHTS_EXE, LiggghtsEngine)),),
+                        program="LIGGGHTS", how_to_fix=_HOW_TO_FIX)

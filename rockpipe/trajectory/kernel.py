@@ -145,10 +145,21 @@ def _height_bucket(table, plane, tp0, minv, bk, x, y):
     return np.nan
 
 
+@njit(cache=True, inline="always")
+def _cell_index(x, y, gp):
+    """Column and row of the cell holding ``(x, y)`` [m] on the grid ``gp = (x0, y0, dx, dy)`` (may be outside)."""
+    return int(math.floor((x - gp[0]) / gp[2])), int(math.floor((y - gp[1]) / gp[3]))
+
+
+@njit(cache=True, inline="always")
+def _clamp_cell(i, j, ncols, nrows):
+    """``(i, j)`` moved onto the grid: a point on its border (rounding, or a lift of 1e-6 m) stays in."""
+    return min(max(i, 0), ncols - 1), min(max(j, 0), nrows - 1)
+
+
 @njit(cache=True)
 def _height(table, plane, tp0, minv, gp, ncols, nrows, x, y):
-    i = int(math.floor((x - gp[0]) / gp[2]))
-    j = int(math.floor((y - gp[1]) / gp[3]))
+    i, j = _cell_index(x, y, gp)
     if i < 0 or i >= ncols or j < 0 or j >= nrows:
         return np.nan
     return _height_bucket(table, plane, tp0, minv, j * ncols + i, x, y)
@@ -224,8 +235,7 @@ def _cell_record(k, bk, E, H, cell_bk, cell_E, cell_H, nC):
 def _zone_at(x, y, zkind, zgp, zncols, znrows, zidx, zdefault):
     zi = zdefault
     if zkind == 1:
-        ii = int(math.floor((x - zgp[0]) / zgp[2]))
-        jj = int(math.floor((y - zgp[1]) / zgp[3]))
+        ii, jj = _cell_index(x, y, zgp)
         if ii >= 0 and ii < zncols and jj >= 0 and jj < znrows:
             zz = zidx[jj * zncols + ii]
             if zz >= 0:
@@ -246,6 +256,32 @@ def _path_row(k, nP, path_buf, b, t, p, v, kind):
         path_buf[k, nP, 7] = v[2]
         path_buf[k, nP, 8] = kind
     return nP + 1
+
+
+@njit(cache=True, inline="always")
+def _line_record(k, li, H, E, t, l_cross, l_h, l_e, l_t):
+    """Merge one crossing of evaluation line ``li`` into boulder slot ``k``'s maxima.
+
+    Passing height ``H`` [m] (NaN: no terrain below, not counted), energy ``E`` [J] and time ``t`` [s]:
+    H^max and Ec^max are kept, the first time is the smallest; the flight and the rolling phase share it.
+    """
+    l_cross[k, li] = True
+    if not np.isnan(H) and (np.isnan(l_h[k, li]) or H > l_h[k, li]):
+        l_h[k, li] = H
+    if np.isnan(l_e[k, li]) or E > l_e[k, li]:
+        l_e[k, li] = E
+    if np.isnan(l_t[k, li]) or t < l_t[k, li]:
+        l_t[k, li] = t
+
+
+@njit(cache=True, inline="always")
+def _floor_time(vz, z, z_floor, g):
+    """Time [s] for a flight from height ``z`` [m] with vertical speed ``vz`` [m/s] to reach ``z_floor``; 0 if never.
+
+    The floor lies below the whole terrain: reaching it ends the walk (the boulder left the terrain).
+    """
+    tf = _root(vz, z - z_floor, g)
+    return tf if np.isfinite(tf) else 0.0
 
 
 #: Translational share of the acceleration of a rolling solid sphere, 1 / (1 + I / (m R^2)) [-].
@@ -278,10 +314,8 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
         ``ROLL_TAKEOFF`` (fly from ``p`` with ``v``), ``ROLL_STOPPED``,
         ``ROLL_LEFT`` (left the grid), ``ROLL_LIMIT`` (``max_steps``).
     """
-    i = int(math.floor((p[0] - gp[0]) / gp[2]))
-    j = int(math.floor((p[1] - gp[1]) / gp[3]))
-    i = min(max(i, 0), ncols - 1)
-    j = min(max(j, 0), nrows - 1)
+    i, j = _cell_index(p[0], p[1], gp)
+    i, j = _clamp_cell(i, j, ncols, nrows)
     ns = S0.shape[0]
     has_forest = f_rate.shape[0] > 0
     tx_turn = np.nan
@@ -394,14 +428,8 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
                     if uu >= 0 and uu <= 1:
                         vcx, vcy, vcz = v[0] + a[0] * tc, v[1] + a[1] * tc, v[2] + a[2] * tc
                         Ec = 0.5 * m * (vcx * vcx + vcy * vcy + vcz * vcz)
-                        li = seg_line[si]
-                        l_cross[k, li] = True
-                        if np.isnan(l_h[k, li]) or 0.0 > l_h[k, li]:
-                            l_h[k, li] = 0.0
-                        if np.isnan(l_e[k, li]) or Ec > l_e[k, li]:
-                            l_e[k, li] = Ec
-                        if np.isnan(l_t[k, li]) or st[0] + tc < l_t[k, li]:
-                            l_t[k, li] = st[0] + tc
+                        # rolling: the centre is on the surface, passing height 0
+                        _line_record(k, seg_line[si], 0.0, Ec, st[0] + tc, l_cross, l_h, l_e, l_t)
         for q in range(3):
             p[q] += v[q] * te + 0.5 * a[q] * te * te
             v[q] += a[q] * te
@@ -550,6 +578,19 @@ def drag_factor(k, h, vz, g, T):
     return math.sqrt(max(1.0 - 2.0 * k * flight_speed_cubed_integral(h, vz, g, T) / e2, 0.0))
 
 
+@njit(cache=True, inline="always")
+def _new_flight(k, b, t0, p0, v0, z_floor, g, rec, cnt, path_buf):
+    """Start a flight at ``p0`` [m] with ``v0`` [m/s] at time ``t0`` [s] (after a bounce or a tree hit).
+
+    Records the path sample (kind 1) when the boulder's path is recorded (``rec``; ``cnt[1]`` counts the
+    rows) and returns the walk's fresh state ``(ta, h_end_t, tf)``: bucket entry time 0, no previous
+    step end, time to the floor [s].
+    """
+    if rec:
+        cnt[1] = _path_row(k, cnt[1], path_buf, b, t0, p0, v0, 1.0)
+    return 0.0, -1.0, _floor_time(v0[2], p0[2], z_floor, g)
+
+
 @njit(cache=True)
 def _one(k, b, s, P, V, radius, mass, u_par,
          table, plane, tp0, minv, normals, nbr, gp, ncols, nrows, z_floor,
@@ -601,8 +642,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
     z9 = np.empty(9)
     ns = S0.shape[0]
     # start
-    i = int(math.floor((p0[0] - gp[0]) / gp[2]))
-    j = int(math.floor((p0[1] - gp[1]) / gp[3]))
+    i, j = _cell_index(p0[0], p0[1], gp)
     if i < 0 or i >= ncols or j < 0 or j >= nrows or not np.isfinite(p0[2]):
         reason[k] = 4
         stop_pos[k, :] = p0
@@ -612,9 +652,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
     if rec:
         cnt[1] = _path_row(k, cnt[1], path_buf, b, t0, p0, v0, 0.0)
     ta = 0.0
-    tf = _root(v0[2], p0[2] - z_floor, g)
-    if not np.isfinite(tf):
-        tf = 0.0
+    tf = _floor_time(v0[2], p0[2], z_floor, g)
     code = 0
     T_end = 0.0
     h_end_t = -1.0                                  # time [s] and height [m] at the end of the last step
@@ -762,14 +800,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
                         vzc = vz - g * tc
                         Hc = zc - _height(table, plane, tp0, minv, gp, ncols, nrows, xc, yc)
                         Ec = 0.5 * m * (h2 + vzc * vzc)
-                        li = seg_line[si]
-                        l_cross[k, li] = True
-                        if not np.isnan(Hc) and (np.isnan(l_h[k, li]) or Hc > l_h[k, li]):
-                            l_h[k, li] = Hc
-                        if np.isnan(l_e[k, li]) or Ec > l_e[k, li]:
-                            l_e[k, li] = Ec
-                        if np.isnan(l_t[k, li]) or t0 + tc < l_t[k, li]:
-                            l_t[k, li] = t0 + tc
+                        _line_record(k, seg_line[si], Hc, Ec, t0 + tc, l_cross, l_h, l_e, l_t)
         if left:
             code = 2
             T_end = T
@@ -788,15 +819,8 @@ def _one(k, b, s, P, V, radius, mass, u_par,
                 om[q] *= fac
             t0 += th
             tau[0] = -math.log(1.0 - _uniform(s))
-            i = int(math.floor((p0[0] - gp[0]) / gp[2]))
-            j = int(math.floor((p0[1] - gp[1]) / gp[3]))
-            ta = 0.0
-            h_end_t = -1.0
-            tf = _root(v0[2], p0[2] - z_floor, g)
-            if not np.isfinite(tf):
-                tf = 0.0
-            if rec:
-                cnt[1] = _path_row(k, cnt[1], path_buf, b, t0, p0, v0, 1.0)
+            i, j = _cell_index(p0[0], p0[1], gp)
+            ta, h_end_t, tf = _new_flight(k, b, t0, p0, v0, z_floor, g, rec, cnt, path_buf)
         if hit:
             th = t_hit
             pi_[0] = p0[0] + vx * th
@@ -1000,17 +1024,9 @@ def _one(k, b, s, P, V, radius, mass, u_par,
                     T_end = 0.0
                     break
             p0[2] += LIFT
-            i = int(math.floor((p0[0] - gp[0]) / gp[2]))
-            j = int(math.floor((p0[1] - gp[1]) / gp[3]))
-            i = min(max(i, 0), ncols - 1)
-            j = min(max(j, 0), nrows - 1)
-            ta = 0.0
-            h_end_t = -1.0
-            tf = _root(v0[2], p0[2] - z_floor, g)
-            if not np.isfinite(tf):
-                tf = 0.0
-            if rec:
-                cnt[1] = _path_row(k, cnt[1], path_buf, b, t0, p0, v0, 1.0)
+            i, j = _cell_index(p0[0], p0[1], gp)
+            i, j = _clamp_cell(i, j, ncols, nrows)
+            ta, h_end_t, tf = _new_flight(k, b, t0, p0, v0, z_floor, g, rec, cnt, path_buf)
         if nimp >= max_impacts or cnt[2] >= max_steps:
             code = 3
             T_end = 0.0
@@ -1039,30 +1055,13 @@ def _one(k, b, s, P, V, radius, mass, u_par,
 
 
 @njit(cache=True, parallel=True)
-def run_chunk(bidx, states, P, V, radius, mass, u_par,
-              table, plane, tp0, minv, normals, nbr, gp, ncols, nrows, z_floor,
-              zkind, zgp, zncols, znrows, zidx, zdefault, zR, zshape, zmu, zdiss,
-              law_kind, cl, nodes_r, n_nodes, node_off, node_cnt, Mdraw, Ldraw, Mmean, Lmean,
-              deviation, dev_lo, dev_hi, dev_cdf, clamp,
-              S0, S1, seg_line,
-              drag_c, fidx, f_rate, f_dbh, f_ht, f_loss,
-              vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll,
-              energy_cap, g,
-              reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, n_capped, err,
-              l_cross, l_h, l_e, l_t,
-              imp_buf, imp_n, cell_bk, cell_E, cell_H, cell_n, path_buf, path_n):
-    """Simulate the boulders ``bidx`` (outputs indexed by position in ``bidx``)."""
+def run_chunk(bidx, states, P, V, radius, mass, u_par, *args):
+    """Simulate the boulders ``bidx`` (outputs indexed by position in ``bidx``).
+
+    ``states`` are their xoshiro256** states (:func:`boulder_streams`); ``P, V, radius, mass, u_par``
+    and ``args`` (the terrain, zone, law, line, extension, setting, output and buffer arrays) are
+    :func:`_one`'s arguments after ``k, b, s``, in its order, passed through unchanged.
+    """
     for k in prange(len(bidx)):
         s = states[k].copy()
-        _one(k, bidx[k], s, P, V, radius, mass, u_par,
-             table, plane, tp0, minv, normals, nbr, gp, ncols, nrows, z_floor,
-             zkind, zgp, zncols, znrows, zidx, zdefault, zR, zshape, zmu, zdiss,
-             law_kind, cl, nodes_r, n_nodes, node_off, node_cnt, Mdraw, Ldraw, Mmean, Lmean,
-             deviation, dev_lo, dev_hi, dev_cdf, clamp,
-             S0, S1, seg_line,
-             drag_c, fidx, f_rate, f_dbh, f_ht, f_loss,
-             vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll,
-             energy_cap, g,
-             reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, n_capped, err,
-             l_cross, l_h, l_e, l_t,
-             imp_buf, imp_n, cell_bk, cell_E, cell_H, cell_n, path_buf, path_n)
+        _one(k, bidx[k], s, P, V, radius, mass, u_par, *args)
