@@ -308,3 +308,189 @@ def test_tschamut_release_without_deposition_is_an_error(tmp_path):
     dep.write_text("\n".join(lines[:-1]) + "\n")                   # drop v003's deposition
     with pytest.raises(InputError, match="v003"):
         validate_tschamut(tmp_path, tmp_path / "out", n_each=2, engine="numpy")
+
+
+# ----------------------------------------------------------------------------- calibration step
+def test_split_is_seeded_disjoint_and_stratified():
+    from rockpipe.validation.calibration import split_indices
+    fit, held = split_indices(41, 700)
+    assert len(fit) == 20 and len(held) == 21 and not set(fit) & set(held)
+    assert sorted(set(fit) | set(held)) == list(range(41))
+    again, _ = split_indices(41, 700)
+    np.testing.assert_array_equal(fit, again)                              # same seed, same split
+    assert not np.array_equal(split_indices(41, 701)[0], fit)
+    blocks = np.repeat([1, 2, 4], 6)
+    fit, held = split_indices(18, 3, groups=blocks)
+    for b in (1, 2, 4):                                                    # three of each block on each side
+        assert (blocks[fit] == b).sum() == 3 and (blocks[held] == b).sum() == 3
+    with pytest.raises(InputError, match="fit fraction"):
+        split_indices(10, 0, fraction=1.0)
+    with pytest.raises(InputError, match="recordings to split"):
+        split_indices(1, 0)
+
+
+def test_grid_fit_finds_the_minimum_and_the_zone():
+    from rockpipe.validation.calibration import fit_zone_dissipation, grid_fit, parabola_vertex
+    assert parabola_vertex([0, 1, 2, 3], [9, 4, 1, 0], 0, 3) == 3          # at the end of the grid: the grid value
+    assert parabola_vertex([0, 1, 2], [1.0, 0.0, 1.0], 0, 2) == pytest.approx(1.0)
+    est, at, vals, n = grid_fit(lambda x: (x - 2.6) ** 2, [1, 2, 3, 4, 5], 1, 5)
+    assert est == pytest.approx(2.6) and at == pytest.approx(0.0, abs=1e-12) and n == 6
+    calls = []
+
+    def objective(zone, factor, seed):                                    # zone 2 at 0.37 fits best
+        calls.append(seed)
+        best = {1: (0.2, 1.0), 2: (0.37, 0.5), 3: (0.6, 2.0)}
+        if zone is None or factor == 0:
+            return 3.0
+        f0, floor = best[zone]
+        return floor + 10 * (factor - f0) ** 2
+
+    r = fit_zone_dissipation(objective, [1, 2, 3], seed=11)
+    assert r.zone == 2 and r.factor == pytest.approx(0.37, abs=1e-9) and r.objective_at_factor == pytest.approx(0.5)
+    assert set(calls) == {11} and r.n_simulations == len(calls)            # one seed: common random numbers
+    with pytest.raises(InputError, match="factor grid"):
+        fit_zone_dissipation(objective, [1], seed=0, grid=(0.1, 0.2, 0.3))
+
+
+def test_tschamut_calibration_on_fixture(tmp_path):
+    """The R_b/R_m calibration names the runs it was fitted on and scores both halves, reproducibly."""
+    from rockpipe.validation.tschamut import crps, validate_tschamut
+    assert crps([1.0, 1.0, 1.0], 3.0) == pytest.approx(2.0)               # a point forecast: CRPS = |x - y|
+    x = np.random.default_rng(0).normal(size=20000)
+    assert crps(x, 0.0) == pytest.approx((np.sqrt(2) - 1) / np.sqrt(np.pi), abs=0.01)   # standard normal at 0
+    m = validate_tschamut(FIX, tmp_path, n_each=8, seed=2, engine="numpy", calibrate=True)
+    c = m["calibration"]
+    assert c["status"] == "run" and len(c["fitting_runs"]) + len(c["held_out_runs"]) == 3
+    assert not set(c["fitting_runs"]) & set(c["held_out_runs"])
+    for run_id in c["fitting_runs"]:
+        assert run_id in m["fitted_on_these_data"]
+    assert m["fitted_on_these_data"].startswith("headline comparison: nothing")
+    assert min(c["fit"]["grid"]) <= c["fit"]["estimate"] <= max(c["fit"]["grid"])
+    assert c["fit"]["objective_at_estimate"] <= min(c["fit"]["objective"]) + 1e-12
+    assert set(c["before"]) == {"fitting", "held_out", "all"}
+    assert "Calibration step" in (tmp_path / "report.html").read_text()
+    again = validate_tschamut(FIX, tmp_path / "again", n_each=8, seed=2, engine="numpy", calibrate=True)
+    assert again["calibration"]["fit"] == c["fit"]                          # same seed, same fit
+
+
+def test_authume_calibration_on_fixture(tmp_path):
+    """Zone dissipation fitted on a seeded part of the 5 fixture stops; the rows used are named."""
+    pytest.importorskip("numba")
+    from rockpipe.validation.authume import validate_authume
+    m = validate_authume(FIX, tmp_path, n_boulders=40, seed=0, calibrate=True)
+    c = m["calibration"]
+    assert c["status"] == "run" and c["split_seed"] == 700
+    assert sorted(c["fitting_rows"] + c["held_out_rows"]) == list(range(5))
+    assert f"rows {c['fitting_rows']}" in m["fitted_on_these_data"]
+    assert m["fitted_on_these_data"].startswith("headline comparison: nothing")
+    f = c["fit"]
+    assert str(f["zone"]) in f["objective"] and 0 <= f["factor"] <= 0.75
+    assert f["objective_at_factor"] <= min(min(v) for v in f["objective"].values()) + 1e-12
+    assert set(c["before"]) == set(c["after"]) == set(c["rockable_all_shapes"]) == {"fitting", "held_out", "all"}
+    # the headline is the uncalibrated run: the same as without the step
+    plain = validate_authume(FIX, tmp_path / "plain", n_boulders=40, seed=0)
+    assert plain["rockpipe_vs_observed"] == m["rockpipe_vs_observed"]
+    assert c["before"]["all"]["energy_distance_xy_m"] == \
+        pytest.approx(m["rockpipe_vs_observed"]["energy_distance_xy_m"])
+
+
+def test_authume_calibration_needs_numba_and_says_so(tmp_path):
+    from rockpipe.validation.authume import validate_authume
+    m = validate_authume(FIX, tmp_path, n_boulders=8, seed=0, engine="numpy", calibrate=True)
+    assert m["calibration"]["status"].startswith("not run") and "numba" in m["calibration"]["status"]
+
+
+# ----------------------------------------------------------------------------- impact-level diagnosis
+def test_impact_observations_in_the_local_frame():
+    from rockpipe.validation.diagnosis import impact_observations
+    flat = [[0.0, 0.0, 1.0]]
+    o = impact_observations(["a"], [[3.0, 0.0, -4.0]], [[1.0, 0.0, 2.0]], flat, [[0.0, 2.0, 0.0]], [0.3])
+    assert o.v_in[0] == pytest.approx(5.0) and o.alpha_in[0] == pytest.approx(np.degrees(np.arcsin(0.8)))
+    assert o.omega_in[0] == pytest.approx(2.0)          # spin about +y rolls a boulder moving along +x forward
+    assert (o.vt_out[0], o.vn_out[0], o.vw_out[0]) == pytest.approx((1.0, 2.0, 0.0))
+    # the same impact on a plane tilted 30 deg about y: the components are frame-invariant
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    t = impact_observations(["a"], [R @ [3.0, 0.0, -4.0]], [R @ [1.0, 0.0, 2.0]], [R @ [0, 0, 1.0]],
+                            [R @ [0.0, 2.0, 0.0]], [0.3])
+    for k in ("v_in", "alpha_in", "omega_in", "vt_out", "vn_out"):
+        assert t[k][0] == pytest.approx(o[k][0])
+
+
+def test_impact_setup_round_trips_through_the_toml(tmp_path):
+    pytest.importorskip("rockpipe.diagnose")
+    from rockpipe.diagnose.impact_sim import ImpactSetup
+    from rockpipe.validation.diagnosis import DEFAULT_IMPACT_SOIL, impact_setup, write_setup_toml
+    d = impact_setup(0.27, 2.0, 2670.0)
+    assert d["soil"]["mean_radius"] == pytest.approx(0.135) and d["boulder"]["radius"] == 0.27
+    s = ImpactSetup.from_toml(write_setup_toml(tmp_path / "SETUP.toml", d, "header\nline 2"))
+    assert s.soil.mean_radius == pytest.approx(0.135) and s.soil.grain_shape == DEFAULT_IMPACT_SOIL["grain_shape"]
+    assert s.soil.generation_friction == 0.0 and s.boulder.density == 2670.0 and s.soil.restitution is None
+
+
+def _fake_events(n: int, rng) -> tuple:
+    """``n`` made-up contact events on a flat plane (Chant Sura columns), outgoing with e_n 0.35, R_t 0.5."""
+    import pandas as pd
+    v = rng.uniform(4, 10, n)
+    a = np.radians(rng.uniform(20, 50, n))
+    vin = np.column_stack([v * np.cos(a), np.zeros(n), -v * np.sin(a)])
+    vout = np.column_stack([0.5 * vin[:, 0], np.zeros(n), -0.35 * vin[:, 2]]) + rng.normal(0, 0.05, (n, 3))
+    ev = pd.DataFrame({"event_id": [f"E{k}" for k in range(n)], "radius_m": 0.3, "mass_kg": 300.0,
+                       **{f"incoming_v{c}_mps": vin[:, j] for j, c in enumerate("xyz")},
+                       **{f"outgoing_v{c}_mps": vout[:, j] for j, c in enumerate("xyz")}})
+    return ev, np.tile([0.0, 0.0, 1.0], (n, 1)), np.zeros((n, 3))
+
+
+def test_impact_diagnosis_is_wired_and_names_a_hidden_damping(tmp_path):
+    """diagnose_events -> diagnose_impact with a stand-in DEM: writes the set-up, lists the assumptions, and
+    a restitution hidden in the made-up recordings is named (the stand-in returns e_n = 0.7 * restitution)."""
+    pytest.importorskip("rockpipe.diagnose")
+    from rockpipe.diagnose.impact_sim import ImpactSetup
+    from rockpipe.validation.chant_sura import diagnose_events
+
+    rng = np.random.default_rng(4)
+
+    def stand_in(setup, conditions, *, seed=0, cache_dir=None, progress=False):
+        r = np.random.default_rng(seed)
+        e = 0.7 * (1.0 if setup.soil.restitution is None else setup.soil.restitution)
+        out = conditions.copy()
+        s = np.radians(out["alpha_in"])
+        out["vn_out"] = e * out["v_in"] * np.sin(s) + r.normal(0, 0.05, len(out))
+        out["vt_out"] = 0.5 * out["v_in"] * np.cos(s) + r.normal(0, 0.05, len(out))
+        out["omega_out"] = out["vt_out"] / 0.3
+        out["status"] = "ok"
+        return out
+
+    stand_in.mechanisms = ("contact_damping",)
+    ev, normals, spins = _fake_events(12, rng)                     # recorded e_n 0.35 = 0.7 * 0.5
+    d = diagnose_events(tmp_path, ev, normals, spins, 2.0, ["X"], seed=3, mechanisms=("contact_damping",),
+                        simulator=stand_in)
+    assert d["status"] == "run" and d["n_events"] == 12 and d["mechanisms_simulated"] == ["contact_damping"]
+    assert ImpactSetup.from_toml(tmp_path / "SETUP.toml").soil.mean_radius == pytest.approx(0.15)
+    assert (tmp_path / "observed.csv").is_file() and (tmp_path / "report.html").is_file()
+    assert any("Soil: the recordings describe none" in a for a in d["assumptions"])
+    assert any("['X']" in a for a in d["assumptions"])                  # the excluded event is listed
+    assert d["verdict"] == "missing_physics" and d["mechanism"]["name"] == "contact_damping"
+    assert d["parameters"]["low"] <= 0.5 <= d["parameters"]["high"]
+    assert "recorded contact events" in d["fitted"]
+    few = diagnose_events(tmp_path / "few", ev.iloc[:9], normals[:9], spins[:9], 2.0, [], simulator=stand_in)
+    assert few["status"].startswith("not run") and "at least 10" in few["status"]
+
+
+def test_pooled_comparison_and_detectable_offset():
+    """The Welch z of the pooled means, and the offset the discovery could locate with these counts."""
+    pytest.importorskip("rockpipe.diagnose")
+    import pandas as pd
+    from rockpipe.validation.diagnosis import pooled_comparison
+    rng = np.random.default_rng(1)
+    obs = pd.DataFrame({"v_in": 10.0, "alpha_in": 30.0, "vt_out": rng.normal(3, 1, 10), "vn_out": rng.normal(2, 1, 10)})
+    sim = obs.iloc[np.arange(20) % 10].copy()
+    sim["vt_out"] = rng.normal(5, 1, 20)
+    sim["status"] = ["ok"] * 19 + ["stuck"]                       # a stuck impact is no response
+    rows = {r["quantity"]: r for r in pooled_comparison(obs, sim)}
+    r = rows["vt_out"]
+    se = np.sqrt(obs.vt_out.var(ddof=1) / 10 + sim.vt_out[:19].var(ddof=1) / 19)
+    assert r["n_simulated"] == 19 and r["welch_z"] == pytest.approx((obs.vt_out.mean() - sim.vt_out[:19].mean()) / se)
+    assert r["z_critical"] == pytest.approx(3.144, abs=1e-3) and r["detectable_offset"] == pytest.approx(3.144 * se,
+                                                                                                       rel=1e-3)
+    assert rows["e_n"]["mean_recorded"] == pytest.approx((obs.vn_out / 5.0).mean())   # v_in sin 30 deg = 5 m/s

@@ -104,7 +104,8 @@ def _zones(terrain: loaders.AuthumeTerrain, choice, rb_median: float) -> tuple[Z
 
 
 def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0, library=None,
-                     workers: int | None = None, engine: str = "auto", diagnose: bool = False) -> dict:
+                     workers: int | None = None, engine: str = "auto", diagnose: bool = False,
+                     calibrate: bool | None = None) -> dict:
     """Run the Authume P1 validation and write ``report.html`` and ``metrics.json`` into ``out_dir``.
 
     Parameters
@@ -121,6 +122,9 @@ def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0
         Posterior library (default: see :func:`.common.choose_law`).
     diagnose : bool
         Also run the mismatch discovery on the measured stops (:mod:`.diagnosis`, ``OUT/diagnosis/``).
+    calibrate : bool, optional
+        Also run the calibration step (:func:`calibrate_authume`: a zone's dissipation fitted on a
+        seeded half of the measured stops, scored on the other half); default: as ``diagnose``.
 
     Returns
     -------
@@ -193,10 +197,116 @@ def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0
         if result["diagnosis"].get("status") == "run":
             result["fitted_on_these_data"] = ("main comparison: nothing; mismatch discovery on "
                                               "the 41 measured P1 stop points: " + result["diagnosis"]["fitted"])
+    if diagnose if calibrate is None else calibrate:
+        cal = calibrate_authume(terrain, zones, choice, releases, obs_xy, frame, sim_xy, seed=seed, n_each=n_each,
+                                pass_frequency_before=run.pass_frequency, workers=workers, engine=engine)
+        cal["diagnosis_estimate"] = _diagnosis_zone_estimate(result.get("diagnosis"))
+        if cal.get("status") == "run":      # the peer on the same halves (it is not calibrated on them)
+            cal["rockable_all_shapes"] = {
+                part: {k: v for k, v in stop_metrics(rk_all, obs_xy[np.asarray(rows, int)], frame).items()
+                       if k in CALIBRATION_SCORES}
+                for part, rows in (("fitting", cal["fitting_rows"]), ("held_out", cal["held_out_rows"]),
+                                   ("all", range(len(obs_xy))))}
+        result["calibration"] = cal
+        if cal.get("status") == "run":
+            head = result["fitted_on_these_data"]
+            head = ("headline comparison: nothing; " + head[len("main comparison: nothing; "):]
+                    if head.startswith("main comparison: nothing; ") else "headline comparison: " + head)
+            result["fitted_on_these_data"] = head + "; calibration step: " + cal["fitted_on"]
     result["elapsed_s"] = time.perf_counter() - t_start
     report = _report(result, terrain, run, sim_xy, obs_xy, rockable, frame, drops)
     write_report(out_dir, report, result)
     return result
+
+
+#: Seed offsets of the calibration step: the split uses seed + SPLIT, its fit simulations seed + FIT.
+CALIBRATION_SPLIT_SEED_OFFSET, CALIBRATION_FIT_SEED_OFFSET = 700, 300
+#: Boulders per fit simulation (all drops together): 20 measured stops carry far less information.
+CALIBRATION_BOULDERS = 1000
+#: Scores reported before / after the calibration (keys of :func:`stop_metrics`).
+CALIBRATION_SCORES = ("energy_distance_xy_m", "energy_distance_runout_m", "energy_distance_lateral_m",
+                      "ks_runout", "runout_median_m", "share_obs_runout_in_q0.05", "share_obs_lateral_in_q0.05")
+
+
+def calibrate_authume(terrain, zones, choice, releases, obs_xy, frame, sim_xy_before, *, seed: int, n_each: int,
+                      pass_frequency_before=None,
+                      workers=None, engine: str = "auto", zone_ids=(1, 2, 3),
+                      n_fit_boulders: int = CALIBRATION_BOULDERS,
+                      grid=None) -> dict:
+    """Calibration step: fit one zone's ``zone_dissipation`` factor on half the measured stops.
+
+    The split draws half of the measured stops (seed + :data:`CALIBRATION_SPLIT_SEED_OFFSET`); the
+    factor of every candidate zone is fitted on that half only (:func:`.calibration.fit_zone_dissipation`,
+    objective: 2D energy distance of the stop points [m], ``n_fit_boulders`` per simulation, all with
+    seed + :data:`CALIBRATION_FIT_SEED_OFFSET`); the calibrated model is then run like the headline run
+    (same seeds, ``n_each`` per drop, so before/after are paired) and scored on both halves.
+
+    Returns
+    -------
+    dict
+        ``status``, the split (indices, seed), the fit (zone, factor, grid objective), ``before`` and
+        ``after`` scores per part (``fitting``, ``held_out``, ``all``) and ``fitted_on`` in words.
+    """
+    from rockpipe.trajectory.extensions import Extensions, ZoneDissipation
+
+    from . import calibration
+    if engine == "numpy":
+        return {"status": "not run: zone dissipation (rockpipe.trajectory.extensions) needs the numba engine"}
+    obs_xy = np.asarray(obs_xy, float)
+    split_seed = seed + CALIBRATION_SPLIT_SEED_OFFSET
+    fit, held = calibration.split_indices(len(obs_xy), split_seed)
+    n_fit_each = max(1, int(np.ceil(n_fit_boulders / len(releases))))
+
+    def run(zone, factor, s, n):
+        ext = (None if zone is None or factor <= 0 else
+               Extensions(zone_dissipation=(ZoneDissipation(int(zone), float(factor)),)))
+        return run_point_releases(terrain.surface, zones, choice.law, releases, n, s, workers=workers, engine=engine,
+                                  extensions=ext)
+
+    def objective(zone, factor, s):
+        r = run(zone, factor, s, n_fit_each)
+        return metrics.energy_distance(r.stops[r.ended(), :2], obs_xy[fit])
+
+    fitres = calibration.fit_zone_dissipation(objective, [z for z in zone_ids if z in zones.ids],
+                                              seed + CALIBRATION_FIT_SEED_OFFSET,
+                                              calibration.FACTOR_GRID if grid is None else grid)
+    after_run = run(fitres.zone, fitres.factor, seed, n_each)
+    sim_after = after_run.stops[after_run.ended(), :2]
+    parts = {"fitting": fit, "held_out": held, "all": np.arange(len(obs_xy))}
+    before, after = {}, {}
+    for name, idx in parts.items():
+        for store, sim, pf in ((before, sim_xy_before, pass_frequency_before),
+                               (after, sim_after, after_run.pass_frequency)):
+            m = stop_metrics(sim, obs_xy[idx], frame)
+            store[name] = {k: m[k] for k in CALIBRATION_SCORES}
+            store[name]["observed_runout_median_m"] = float(np.median(frame.project(obs_xy[idx])[0]))
+            if pf is not None:
+                store[name]["share_obs_inside_pass_frequency_0.05"] = metrics.share_inside_frequency(pf, obs_xy[idx],
+                                                                                                     0.05)
+    zone_name = loaders.AUTHUME_ZONES[fitres.zone][1]
+    fitted_on = (f"zone_dissipation factor {fitres.factor:.3f} of zone {fitres.zone} ({zone_name}) "
+                 f"fitted on {len(fit)} of the {len(obs_xy)} measured P1 stop points (rows {fit.tolist()} of "
+                 "Endpoints_P1.txt, "
+                 f"0-based, drawn with seed {split_seed}); scored on the other {len(held)}")
+    better = after["held_out"]["energy_distance_xy_m"] < before["held_out"]["energy_distance_xy_m"]
+    # a zone whose dissipation changes nothing was never hit by a simulated boulder of the fit
+    inert = [int(z) for z, v in fitres.objective.items() if np.allclose(v, v[0], rtol=0, atol=1e-12)]
+    return {"status": "run", "mechanism": "zone_dissipation", "split_seed": split_seed,
+            "fitting_rows": fit.tolist(), "held_out_rows": held.tolist(), "fit": fitres.to_dict(),
+            "n_fit_boulders": int(n_fit_each * len(releases)), "after_seeds": after_run.seeds,
+            "after_end_reasons": after_run.reason_counts(), "before": before, "after": after,
+            "held_out_improved": bool(better), "fitted_on": fitted_on, "zones_without_effect": inert,
+            "objective": "2D energy distance between the simulated stops and the fitting half [m]"}
+
+
+def _diagnosis_zone_estimate(d) -> dict | None:
+    """The diagnosis's own zone_dissipation estimate (all 41 stops), for comparison with the calibration."""
+    if not d or d.get("status") != "run":
+        return None
+    for c in d.get("candidates_modelled", []):
+        if c.get("mechanism") == "zone_dissipation" and c.get("estimate"):
+            return {"location": c["location"], **c["estimate"], "fitted_on": "all 41 measured stops (diagnosis)"}
+    return None
 
 
 def _diagnose(folder: Path, terrain, zones, drops, fall, volumes, choice, obs_xy, seed: int) -> dict:
@@ -273,7 +383,45 @@ def _diagnosis_text(d: dict) -> list[str]:
     if d.get("mechanism"):
         out.append(f"Named: {d['mechanism'].get('name')} at {d['mechanism'].get('location')}; "
                    f"parameters {d.get('parameters')}")
+    for c in d.get("candidates_modelled", []):
+        e = c["estimate"]
+        out.append(f"Modelled: {c['mechanism']} @ {c['location']}: {e['estimate']:.3g} [{e['low']:.3g}, "
+                   f"{e['high']:.3g}], deviance {d.get('chi2_before')} -> {c['chi2_fitted']} with "
+                   f"{c['n_significant_after']} significant components left ("
+                   f"{'explains' if c['explains'] else 'does not explain'} the mismatch)")
     return out
+
+
+def _calibration_section(rep, cal: dict) -> None:
+    """Report section of the calibration step (fitted on half the stops, scored on the other half)."""
+    if cal.get("status") != "run":
+        rep.text("Calibration step", str(cal.get("status")))
+        return
+    f = cal["fit"]
+    d = cal.get("diagnosis_estimate")
+    rep.text("Calibration step (not the headline: the comparison with Rockable above is uncalibrated)",
+             f"Fitted: {cal['fitted_on']}. Objective: {cal['objective']}, {cal['n_fit_boulders']} boulders per fit "
+             f"simulation, all with seed {f['seed']} (common random numbers), grid {f['grid']} per zone then a "
+             "parabolic step; the calibrated model is run like the headline run (same seeds and boulders) and "
+             "scored on both halves. The held-out stops enter no choice of the step.",
+             f"Held-out 2D energy distance: {cal['before']['held_out']['energy_distance_xy_m']:.2f} m before, "
+             f"{cal['after']['held_out']['energy_distance_xy_m']:.2f} m after -> "
+             f"{'improved' if cal['held_out_improved'] else 'not improved'}."
+             + (f" Zones where the factor changed nothing (no simulated impact there): {cal['zones_without_effect']}."
+                if cal.get("zones_without_effect") else ""),
+             "The mismatch discovery's own zone_dissipation estimate (fitted on all 41 stops): "
+             + (f"{d['location']}: {d['estimate']:.3f} [{d['low']:.3f}, {d['high']:.3f}]" if d else "none"))
+    rep.table("Objective on the fitting half [m] per zone and factor",
+              [{"zone": z, **{f"factor {g:g}": v for g, v in zip(f["grid"], vals)}}
+               for z, vals in f["objective"].items()])
+    rows = []
+    for part in ("fitting", "held_out", "all"):
+        for when in ("before", "after"):
+            rows.append({"stops": part, "model": f"rockpipe {when} calibration", **cal[when][part]})
+        if "rockable_all_shapes" in cal:
+            rows.append({"stops": part, "model": "Rockable, 4 shapes (not calibrated)",
+                         **cal["rockable_all_shapes"][part]})
+    rep.table("Scores before / after the calibration, per part of the measured stops", rows)
 
 
 def _report(res, terrain, run, sim_xy, obs_xy, rockable, frame, drops) -> Report:
@@ -313,6 +461,8 @@ def _report(res, terrain, run, sim_xy, obs_xy, rockable, frame, drops) -> Report
     rep.text("rockpipe against the Rockable peer", *res["comparison"])
     if "diagnosis" in res:
         rep.text("Mismatch discovery (rockpipe.diagnose) on the measured stops", *_diagnosis_text(res["diagnosis"]))
+    if "calibration" in res:
+        _calibration_section(rep, res["calibration"])
 
     fig, ax = plt.subplots(figsize=(10, 7))
     s = terrain.surface

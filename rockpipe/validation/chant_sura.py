@@ -22,6 +22,10 @@ Baseline: :class:`rockpipe.trajectory.ClassicalBounceLaw` (R_n 0.35 +- 0.05,
 R_t 0.8 +- 0.05), same frame, same deviation. Soil: R_m from the rule
 R_b/R_m = :data:`RB_RM` (clamped to the fitted range); the score at the
 two ends of the fitted range is reported too (sensitivity).
+
+With ``diagnose``, the impact-level mismatch discovery runs on the scored
+events (:func:`diagnose_events`): DEM impacts on an assumed soil (the
+recordings describe none), each assumption listed in the metrics.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ RB_RM = 2.0
 #: Minimum reflected normal velocity [m/s] (the engine's default).
 VN_MIN = 0.05
 COMPONENTS = ("v_t", "v_n", "v_w", "speed")
+#: Fewest recorded impacts :func:`rockpipe.diagnose.diagnose_impact` accepts.
+MIN_IMPACT_EVENTS = 10
 
 
 def incoming_spin(events: pd.DataFrame, trajectories: pd.DataFrame | None) -> np.ndarray:
@@ -130,9 +136,15 @@ def _public(scores: dict) -> dict:
 def validate_chant_sura(data_dir, out_dir, *, n_draws: int = 4000, seed: int = 0, library=None,
                         events_file: str = "observed_contact_events_extended.csv",
                         trajectories_file: str = "observed_trajectories_contact_extended.csv",
-                        crop_file: str = "terrain_rf16_contact_extended.asc") -> dict:
+                        crop_file: str = "terrain_rf16_contact_extended.asc", diagnose: bool = False,
+                        impact_replicates: int = 2, impact_mechanisms=None, cache_dir=None,
+                        impact_simulator=None) -> dict:
     """Score the bouncing model and the classical baseline on the Chant Sura contact events.
 
+    With ``diagnose``, also run the impact-level mismatch discovery (:func:`diagnose_events`: DEM impacts
+    on an assumed soil, ``impact_replicates`` per event, ``impact_mechanisms`` default
+    :data:`.diagnosis.PAIRED_IMPACT_MECHANISMS`, beds and impacts cached in ``cache_dir``, default
+    ``$ROCKPIPE_CACHE`` or ``~/.cache/rockpipe``; ``impact_simulator`` a stand-in for tests).
     Writes ``report.html`` and ``metrics.json`` into ``out_dir``; returns the metrics.
     """
     t_start = time.perf_counter()
@@ -194,16 +206,102 @@ def validate_chant_sura(data_dir, out_dir, *, n_draws: int = 4000, seed: int = 0
         "spin_from_trajectories": traj is not None, "vn_min_mps": VN_MIN,
         "model": _public(model), "classical": _public(classical), "model_rb_rm_sensitivity": sens,
         "events": rows,
-        "diagnosis": {"status": "not run: the impact-level discovery (rockpipe.diagnose.diagnose_impact) "
-                                "re-simulates the impacts with the DEM of a described soil, and these recordings "
-                                "describe no soil (no grain size, porosity or shape survey)"},
+        "diagnosis": {"status": "not run (pass --diagnose): the impact-level discovery "
+                                "(rockpipe.diagnose.diagnose_impact) re-simulates the events with the DEM of an "
+                                "assumed soil (these recordings describe none)"},
         "winner_log_score": "model" if model["log_score_mean"] > classical["log_score_mean"] else "classical",
         "winner_energy_score": "model" if model["energy_score_mean_mps"] < classical["energy_score_mean_mps"]
         else "classical",
     }
+    if diagnose:
+        from pathlib import Path
+        result["diagnosis"] = diagnose_events(Path(out_dir) / "diagnosis", events, normals, spins, rb_main,
+                                              excluded, seed=seed, replicates=impact_replicates,
+                                              mechanisms=impact_mechanisms, cache_dir=cache_dir,
+                                              simulator=impact_simulator)
+        if result["diagnosis"].get("status") == "run":
+            result["fitted_on_these_data"] = ("bounce-law scores: nothing; impact-level mismatch discovery on the "
+                                              f"{len(events)} scored contact events: " + result["diagnosis"]["fitted"])
     result["elapsed_s"] = time.perf_counter() - t_start
     write_report(out_dir, _report(result, model, classical, events, dem), result)
     return result
+
+
+def diagnose_events(folder, events, normals, spins, rb_rm: float, excluded, *, seed: int = 0, replicates: int = 2,
+                    mechanisms=None, cache_dir=None, simulator=None) -> dict:
+    """Impact-level mismatch discovery (:func:`rockpipe.diagnose.diagnose_impact`) on the scored events.
+
+    The recordings describe no soil, so the set-up is assumed and every assumption is listed in the
+    summary (``assumptions``): the shipped library's soil (:data:`.diagnosis.DEFAULT_IMPACT_SOIL`),
+    R_m = median event radius / ``rb_rm`` (the ratio the bounce-law scores use), the boulder density
+    implied by the events' mass and radius, the incident conditions in the local frame of the 5 cm crop.
+    """
+    from . import diagnosis
+
+    if len(events) < MIN_IMPACT_EVENTS:
+        return {"status": f"not run: {len(events)} scored events, the impact-level discovery needs at least "
+                          f"{MIN_IMPACT_EVENTS}"}
+    vin = events[["incoming_vx_mps", "incoming_vy_mps", "incoming_vz_mps"]].to_numpy(float)
+    vout = events[["outgoing_vx_mps", "outgoing_vy_mps", "outgoing_vz_mps"]].to_numpy(float)
+    radius = events["radius_m"].to_numpy(float)
+    obs = diagnosis.impact_observations(events["event_id"], vin, vout, normals, spins, radius)
+    rb = float(np.median(radius))
+    density = float(np.median(events["mass_kg"].to_numpy(float) / (4.0 / 3.0 * np.pi * radius ** 3)))
+    setup = diagnosis.impact_setup(rb, rb_rm, density)
+    mech = diagnosis.PAIRED_IMPACT_MECHANISMS if mechanisms is None else tuple(mechanisms)
+    soil = setup["soil"]
+    assumptions = [
+        "Soil: the recordings describe none (README and metadata_contact*.json: a 5 cm UAS terrain crop, no grain "
+        "size, porosity, depth or shape survey), so the shipped posterior library's soil is assumed: dense 2D discs "
+        f"deposited without friction, m_max/m_min {soil['mass_ratio']:g}, depth {soil['depth_ratio']:g} R_m, "
+        f"{soil['density']:g} kg/m^3, E {soil['young_modulus']:.3g} Pa (G 40 GPa), nu {soil['poisson']:g}, "
+        f"contact friction {soil['friction']:g} deg, elastic Hertz-Mindlin contacts.",
+        f"Grain size: R_m = R_b / {rb_rm:g} = {soil['mean_radius']:.3f} m, R_b = {rb:.3f} m the median equivalent "
+        f"radius of the scored events and R_b/R_m = {rb_rm:g} the ratio the bounce-law scores use; each event keeps "
+        f"its own radius (R_b/R_m {radius.min() / soil['mean_radius']:.2f}-{radius.max() / soil['mean_radius']:.2f}).",
+        f"Boulder: a 2D disc of the equivalent-sphere radius, density {density:.0f} kg/m^3 (the events' mass / "
+        "sphere volume; block_metadata.csv: radius inferred with 2670 kg/m^3); the real EOTA shapes are not modelled.",
+        "Incident conditions in the local frame of the 5 cm crop (least-squares plane over the boulder's footprint): "
+        "v_in = incoming speed, alpha_in = its angle from the plane, omega_in = the spin at the last sample of the "
+        "incoming segment about n x t (positive rolling forward; NaN -> 0). Recorded responses: vt_out, vn_out "
+        "in the incident frame; the out-of-plane v_w (not simulated by the 2D DEM) and omega_out (missing for "
+        "some events) are not compared.",
+        f"Excluded: {list(excluded) or 'none'} (incoming velocity not pointing into the local plane).",
+        f"DEM: bed {setup['simulation']['width_ratio']:g} R_m wide (docs/dem.md: 150 R_m for production statistics), "
+        f"{setup['simulation']['points']} impact points, {replicates} replicates per event, every simulation on one "
+        f"bed (seed {seed}; diagnosis.OneBedSimulator: paired, but bed-to-bed scatter is left out); "
+        "mechanisms simulated: "
+        f"{', '.join(mech)}" + ("" if set(mech) >= {"porosity", "grain_shape"} else
+                                "; porosity and grain_shape left out (each value regenerates a bed, about a minute "
+                                "each: too slow for the validation's budget)") + ".",
+        "The events are segment-boundary proxies of reconstructed trajectories, not instrumented impacts, and "
+        f"{len(obs)} are few: only large, pooled mismatches can be located.",
+    ]
+    return diagnosis.run_impact(folder, obs, setup, seed=seed, replicates=replicates, mechanisms=mech,
+                                cache_dir=cache_dir, assumptions=assumptions, simulator=simulator)
+
+
+def _diagnosis_section(rep, d: dict) -> None:
+    """Report section of the impact-level diagnosis."""
+    if d.get("status") != "run":
+        rep.text("Mismatch discovery (impact level)", str(d.get("status")))
+        return
+    named = (f"Named: {d['mechanism']['name']} ({d['parameters'].get('name')} = {d['parameters'].get('estimate'):.3g}, "
+             f"95 % [{d['parameters'].get('low'):.3g}, {d['parameters'].get('high'):.3g}])"
+             if d.get("mechanism") else "Named: nothing")
+    rep.text("Mismatch discovery (impact level: DEM re-simulation of the events on an assumed soil)",
+             f"Verdict: {d['verdict']}. {named}. Deviance {d['chi2_before']} before, {d['chi2_after']} after "
+             f"(significant components {d['n_significant_before']} -> {d['n_significant_after']}); seed {d['seed']}, "
+             f"{d['replicates']} DEM impacts per event; {d['elapsed_s']:.0f} s. Full report: {d['report_html']}.",
+             d["note"] + ".", *[f"Assumption: {a}" for a in d["assumptions"]])
+    if d.get("baseline_vs_recorded"):
+        rep.table("Recorded events against the DEM baseline (pooled over the events)", d["baseline_vs_recorded"])
+    if d["mismatch"]:
+        rep.table("Located mismatches (impact level)", d["mismatch"])
+    if d["candidates_modelled"]:
+        rep.table("Modelled candidates (impact level)",
+                  [{"mechanism": c["mechanism"], **c["estimate"], "chi2_fitted": c["chi2_fitted"],
+                    "explains": c["explains"]} for c in d["candidates_modelled"]])
 
 
 def _report(res, model, classical, events, dem) -> Report:
@@ -224,7 +322,7 @@ def _report(res, model, classical, events, dem) -> Report:
              "R_t 0.8 +- 0.05. Both with the engine's deviation of the reflected plane and v_n,min = "
              f"{res['vn_min_mps']} m/s; {model['n_draws']} draws per event, seed {model['seed']}.",
              f"Fitting: {res['fitted_on_these_data']}.",
-             f"Mismatch discovery: {res['diagnosis']['status']}.")
+             f"Mismatch discovery: {res['diagnosis'].get('verdict', res['diagnosis']['status'])} (section below).")
     rows = []
     for name, s in (("bouncing model", model), ("classical R_n/R_t", classical)):
         rows.append({"law": name, "log score (3D, mean)": s["log_score_mean"],
@@ -237,6 +335,7 @@ def _report(res, model, classical, events, dem) -> Report:
     rep.table("Bouncing model, sensitivity to R_b/R_m (ends of the fitted range)",
               [{"R_b/R_m": k, **v} for k, v in res["model_rb_rm_sensitivity"].items()])
     rep.table("Events (incident frame; velocities in m/s)", res["events"])
+    _diagnosis_section(rep, res["diagnosis"])
 
     S, C, O = model["_draws"], classical["_draws"], model["_obs"]
     n = len(O)

@@ -37,7 +37,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="trajectory engine of rockpipe.trajectory.simulate (auto)")
     p.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all)")
     p.add_argument("--diagnose", action="store_true",
-                   help="also run the mismatch discovery (rockpipe.diagnose) on the Authume and Tschamut stops")
+                   help="also run the mismatch discovery (rockpipe.diagnose): trajectory level on the Authume and "
+                        "Tschamut stops, impact level (DEM, an assumed soil) on the Chant Sura events; implies "
+                        "--calibrate")
+    p.add_argument("--calibrate", action="store_true",
+                   help="also run the calibration step on a seeded half of the recordings, scored on the other "
+                        "half (Authume: a zone's dissipation; Tschamut: the soil's R_b/R_m)")
     p.add_argument("--json", action="store_true", help="print the headline metrics as JSON")
     p.set_defaults(func=cmd_validate)
     return p
@@ -51,6 +56,13 @@ def headline(name: str, m: dict) -> dict:
         out["diagnosis"] = {"verdict": d.get("verdict", d.get("status")),
                             "named": (d.get("mechanism") or {}).get("name"),
                             "where": (d.get("mechanism") or {}).get("location")}
+    c = m.get("calibration")
+    if c and c.get("status") == "run":
+        key = "energy_distance_xy_m" if name == "authume" else "crps_mean_m"
+        f = c.get("fit", {})
+        what = (f"zone_dissipation factor, zone {f.get('zone')}" if name == "authume" else c.get("parameter"))
+        out["calibration"] = {"parameter": what, "value": f.get("factor", f.get("estimate")), f"held_out_{key}": {
+            "before": c["before"]["held_out"].get(key), "after": c["after"]["held_out"].get(key)}}
     return out
 
 
@@ -78,14 +90,14 @@ def run_one(name: str, data_dir, out: Path, args) -> dict:
     if name == "authume":
         from .authume import validate_authume
         return validate_authume(data_dir, out, n_boulders=args.boulders or 4000, workers=args.workers,
-                                engine=args.engine,
-                                diagnose=args.diagnose, **kw)
+                                engine=args.engine, diagnose=args.diagnose,
+                                calibrate=bool(args.calibrate or args.diagnose), **kw)
     if name == "chant_sura":
         from .chant_sura import validate_chant_sura
-        return validate_chant_sura(data_dir, out, n_draws=args.boulders or 4000, **kw)
+        return validate_chant_sura(data_dir, out, n_draws=args.boulders or 4000, diagnose=args.diagnose, **kw)
     from .tschamut import validate_tschamut
     return validate_tschamut(data_dir, out, n_each=args.boulders or 200, workers=args.workers, engine=args.engine,
-                             diagnose=args.diagnose, **kw)
+                             diagnose=args.diagnose, calibrate=bool(args.calibrate or args.diagnose), **kw)
 
 
 def cmd_validate(args) -> int:

@@ -44,10 +44,104 @@ def runout(stop_xy, release_xy) -> np.ndarray:
     return np.hypot(d[..., 0], d[..., 1])
 
 
+#: Seed offsets of the calibration step: the split uses seed + SPLIT, its fit simulations seed + FIT.
+CALIBRATION_SPLIT_SEED_OFFSET, CALIBRATION_FIT_SEED_OFFSET = 700, 300
+#: R_b/R_m values of the median block evaluated by the calibration step (clamped to the law's fitted range).
+CALIBRATION_RB_RM_GRID = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+#: Boulders per release in the calibration's fit simulations.
+CALIBRATION_EACH = 60
+
+
+def crps(samples, y: float) -> float:
+    """Continuous ranked probability score ``E|X - y| - 0.5 E|X - X'|`` of ``y`` under ``samples`` [their unit]."""
+    x = np.sort(np.asarray(samples, float))
+    m = len(x)
+    # E|X - X'| over all ordered pairs from the sorted sample: 2 sum_i (2 i - m + 1) x_i / m^2
+    pair = 2.0 * np.sum((2.0 * np.arange(m) - m + 1.0) * x) / m ** 2
+    return float(np.mean(np.abs(x - y)) - 0.5 * pair)
+
+
+def runout_scores(sim_runout, group, ok, obs_runout, idx) -> dict:
+    """Per-release runout scores pooled over releases ``idx``: coverage, error, CRPS [m].
+
+    ``group`` maps each simulated boulder to its release; releases without a finished boulder are skipped.
+    """
+    rows = []
+    for k in idx:
+        r = sim_runout[(group == k) & ok]
+        if len(r) == 0:
+            continue
+        y = float(obs_runout[k])
+        rows.append((bool(metrics.interval_coverage(r[:, None], [y], 0.5)[0]),
+                     bool(metrics.interval_coverage(r[:, None], [y], 0.9)[0]), float(np.median(r) - y), crps(r, y)))
+    if not rows:
+        return {"n_scored": 0}
+    c50, c90, err, sc = (np.array(c, float) for c in zip(*rows))
+    return {"n_scored": len(rows), "coverage_50": float(c50.mean()), "coverage_90": float(c90.mean()),
+            "runout_mae_m": float(np.abs(err).mean()), "runout_bias_m": float(err.mean()),
+            "crps_mean_m": float(sc.mean())}
+
+
+def calibrate_tschamut(terrain, choice, shape: str, releases, rel, obs_runout, rb_median: float, sim_before, *,
+                       seed: int, n_each: int, workers=None, engine: str = "auto", n_fit_each: int = CALIBRATION_EACH,
+                       grid=CALIBRATION_RB_RM_GRID) -> dict:
+    """Calibration step: fit the soil's R_b/R_m (of the median block) on half of the calibration runs.
+
+    The 18 runs are split within each block (when every block has two runs or more; seed +
+    :data:`CALIBRATION_SPLIT_SEED_OFFSET`; the split's
+    holdout ids have no deposition point in the data, so the held-out half comes from the calibration split).
+    Objective: the mean CRPS of the observed runouts of the fitting runs [m] (``n_fit_each`` boulders per run,
+    seed + :data:`CALIBRATION_FIT_SEED_OFFSET` for every value); then the calibrated soil is run like the
+    headline run (same seeds, ``n_each``) and both halves are scored before and after.
+    ``sim_before``: (runout, group, ok) of the headline run.
+    """
+    from . import calibration
+    split_seed = seed + CALIBRATION_SPLIT_SEED_OFFSET
+    blocks = rel["block_id"].to_numpy()
+    _, counts = np.unique(blocks, return_counts=True)
+    fit, held = calibration.split_indices(len(rel), split_seed, groups=blocks if counts.min() >= 2 else None)
+    lo, hi = choice.rb_rm_range(shape)
+    values = sorted({float(np.clip(g, lo, hi)) for g in grid})
+
+    def run(ratio, idx, s, n):
+        zones = Zones.uniform(soil_for_ratio(choice, shape, rb_median, ratio))
+        return run_point_releases(terrain, zones, choice.law, [releases[i] for i in idx], n, s, workers=workers,
+                                  engine=engine)
+
+    def objective(ratio):
+        r = run(ratio, fit, seed + CALIBRATION_FIT_SEED_OFFSET, n_fit_each)
+        sc = runout_scores(runout(r.stops, r.release), r.group, r.ended(), np.asarray(obs_runout)[fit],
+                           range(len(fit)))
+        return sc.get("crps_mean_m", float("inf"))
+
+    est, at, vals, n_sims = calibration.grid_fit(objective, values, lo, hi)
+    after = run(est, range(len(releases)), seed, n_each)
+    after_s = (runout(after.stops, after.release), after.group, after.ended())
+    before, after_sc = {}, {}
+    for name, idx in (("fitting", fit), ("held_out", held), ("all", np.arange(len(rel)))):
+        before[name] = runout_scores(*sim_before, obs_runout, idx)
+        after_sc[name] = runout_scores(*after_s, obs_runout, idx)
+    ids = rel["trajectory_id"].to_numpy()
+    fitted_on = (f"R_b/R_m {est:.2f} of the median block (one soil, R_m {rb_median / est:.3f} m) fitted on {len(fit)} "
+                 f"of the 18 calibration runs ({', '.join(ids[fit])}; split within blocks with seed {split_seed}); "
+                 f"scored on the other {len(held)} ({', '.join(ids[held])})")
+    improved = after_sc["held_out"].get("crps_mean_m", np.inf) < before["held_out"].get("crps_mean_m", np.inf)
+    return {"status": "run", "parameter": "rb_rm of the median block", "split_seed": split_seed,
+            "fitting_runs": ids[fit].tolist(), "held_out_runs": ids[held].tolist(),
+            "fit": {"grid": values, "objective": vals, "estimate": est, "objective_at_estimate": at,
+                    "seed": seed + CALIBRATION_FIT_SEED_OFFSET, "n_simulations": n_sims,
+                    "boulders_per_run": int(n_fit_each)},
+            "objective": "mean CRPS of the observed runouts of the fitting runs [m]",
+            "before": before, "after": after_sc, "after_end_reasons": after.reason_counts(),
+            "held_out_improved": bool(improved), "fitted_on": fitted_on}
+
+
 def validate_tschamut(data_dir, out_dir, *, n_each: int = 200, seed: int = 0, library=None,
-                      workers: int | None = None, engine: str = "auto", diagnose: bool = False) -> dict:
+                      workers: int | None = None, engine: str = "auto", diagnose: bool = False,
+                      calibrate: bool | None = None) -> dict:
     """Simulate the calibration split's releases and compare runouts and stop points.
 
+    With ``calibrate`` (default: as ``diagnose``), also the calibration step (:func:`calibrate_tschamut`).
     Writes ``report.html`` and ``metrics.json`` into ``out_dir``; returns the metrics.
     """
     t_start = time.perf_counter()
@@ -142,6 +236,14 @@ def validate_tschamut(data_dir, out_dir, *, n_each: int = 200, seed: int = 0, li
         if result["diagnosis"].get("status") == "run":
             result["fitted_on_these_data"] = ("main comparison: nothing; mismatch discovery on "
                                               "the 18 calibration deposition points: " + result["diagnosis"]["fitted"])
+    if diagnose if calibrate is None else calibrate:
+        cal = calibrate_tschamut(terrain, choice, shape, releases, rel, obs_run, float(rel["radius_m"].median()),
+                                 (sim_run, run.group, ok), seed=seed, n_each=n_each, workers=workers, engine=engine)
+        result["calibration"] = cal
+        head = result["fitted_on_these_data"]
+        head = ("headline comparison: nothing; " + head[len("main comparison: nothing; "):]
+                if head.startswith("main comparison: nothing; ") else "headline comparison: " + head)
+        result["fitted_on_these_data"] = head + "; calibration step: " + cal["fitted_on"]
     result["elapsed_s"] = time.perf_counter() - t_start
     write_report(out_dir, _report(result, terrain, run, ok, rel_xy, obs_xy, obs_run, pooled), result)
     return result
@@ -173,6 +275,22 @@ def _report(res, terrain, run, ok, rel_xy, obs_xy, obs_run, pooled) -> Report:
         from .authume import _diagnosis_text
         rep.text("Mismatch discovery (rockpipe.diagnose) on the observed deposition points",
                  *_diagnosis_text(res["diagnosis"]))
+    if "calibration" in res:
+        cal = res["calibration"]
+        f = cal["fit"]
+        rep.text("Calibration step (not the headline: the summary above is uncalibrated)",
+                 f"Fitted: {cal['fitted_on']}. Objective: {cal['objective']}, {f['boulders_per_run']} boulders per "
+                 f"run, seed {f['seed']} for every value (common random numbers), grid {f['grid']} then a parabolic "
+                 "step; the calibrated soil is then run like the headline run (same seeds and boulders). The "
+                 "held-out runs enter no choice of the step.",
+                 f"Held-out mean CRPS: {cal['before']['held_out'].get('crps_mean_m', float('nan')):.2f} m before, "
+                 f"{cal['after']['held_out'].get('crps_mean_m', float('nan')):.2f} m after -> "
+                 f"{'improved' if cal['held_out_improved'] else 'not improved'}.")
+        rep.table("Objective on the fitting runs [m]", [{"R_b/R_m": g, "mean CRPS [m]": v}
+                                                        for g, v in zip(f["grid"], f["objective"])])
+        rep.table("Scores before / after the calibration, per part of the runs",
+                  [{"runs": part, "model": f"{when} calibration", **cal[when][part]}
+                   for part in ("fitting", "held_out", "all") for when in ("before", "after")])
 
     fig, ax = plt.subplots(figsize=(8, 8))
     s = terrain.dem_spec
