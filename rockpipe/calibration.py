@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .checks import check_range
 from .dem.sample import MIN_POINT_SPACING, WALL_MARGIN
 from .dem.settings import GRAIN_SHAPES, RB_RATIO_RANGE
 from .errors import InputError
@@ -98,8 +99,7 @@ def dkw_halfwidth(n: int, confidence: float = 0.95) -> float:
     """
     if n < 1:
         raise InputError("n", n, "at least 1 value")
-    if not 0.0 < confidence < 1.0:
-        raise InputError("confidence", confidence, "a number in (0, 1)")
+    check_range("confidence", confidence, 0.0, 1.0, low_open=True, high_open=True)
     return math.sqrt(math.log(2.0 / (1.0 - confidence)) / (2.0 * n))
 
 
@@ -135,10 +135,11 @@ def _finite_column(table: pd.DataFrame, name: str, low: float, high: float, allo
                    low_open=False, high_open=False) -> np.ndarray:
     values = pd.to_numeric(table[name], errors="coerce").to_numpy(dtype=float)
     for i, (raw, v) in enumerate(zip(table[name], values)):
-        bad = (not math.isfinite(v) or (v <= low if low_open else v < low)
-               or (v >= high if high_open else v > high))
-        if bad:
-            raise InputError(f"recordings column '{name}' (row {i + 1})", raw, allowed)
+        try:
+            check_range(name, float(v), low, high, low_open=low_open, high_open=high_open)
+        except InputError:
+            # report the cell as the file has it (text that is not a number was coerced to NaN)
+            raise InputError(f"recordings column '{name}' (row {i + 1})", raw, allowed) from None
     return values
 
 
@@ -269,20 +270,13 @@ _SETUP_KEYS = {
 }
 
 
-def _num(table: dict, key: str, dotted: str, default, low, high, *, low_open=False, high_open=False,
-         required=False) -> float:
+def _num(table: dict, key: str, dotted: str, default, low, high, *, required=False, **range_kw) -> float:
+    """``table[key]`` as a float in [low, high] (``range_kw``: see check_range), or ``default`` if absent."""
     if key not in table:
         if required:
             raise InputError(dotted, None, "a value (the key is required)")
         return default
-    v = table[key]
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-    if ok:
-        ok = not ((v <= low if low_open else v < low) or (v >= high if high_open else v > high))
-    if not ok:
-        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-        raise InputError(dotted, v, f"a number in {interval}")
-    return float(v)
+    return float(check_range(dotted, table[key], low, high, **range_kw))
 
 
 def friction_for_porosity(porosity: float) -> float:
@@ -307,8 +301,8 @@ def setup_from_dict(data: dict) -> CalibrationSetup:
                 raise InputError(f"{section}.{key}", value[key], f"a known key ({', '.join(_SETUP_KEYS[section])})")
     boulder, soil = data.get("boulder", {}), data.get("soil", {})
     cands, sim = data.get("candidates", {}), data.get("simulation", {})
-    radius = _num(boulder, "radius", "boulder.radius", None, 0.0, 100.0, low_open=True, required=True)
-    r_m = _num(soil, "mean_radius", "soil.mean_radius", None, 0.0, 100.0, low_open=True, required=True)
+    radius = _num(boulder, "radius", "boulder.radius", None, 0.0, 100.0, low_open=True, required=True, unit="m")
+    r_m = _num(soil, "mean_radius", "soil.mean_radius", None, 0.0, 100.0, low_open=True, required=True, unit="m")
     low, high = RB_RATIO_RANGE
     if not low <= radius / r_m <= high:
         raise InputError("boulder.radius", radius, f"R_b/R_m in [{low}, {high}], i.e. a radius in "
@@ -325,7 +319,8 @@ def setup_from_dict(data: dict) -> CalibrationSetup:
     if "width" in soil and "width_ratio" in soil:
         raise InputError("soil", sorted(soil), "only one of 'width' [m] and 'width_ratio' [R_m]")
     if "width" in soil:
-        width_ratio = _num(soil, "width", "soil.width", None, 10.0 * r_m, 2000.0 * r_m) / r_m
+        width_ratio = _num(soil, "width", "soil.width", None, 10.0 * r_m, 2000.0 * r_m, unit="m",
+                           note=f"10 to 2000 times soil.mean_radius = {r_m:g} m") / r_m
     else:
         width_ratio = _num(soil, "width_ratio", "soil.width_ratio", 40.0, 10.0, 2000.0)
     width = width_ratio * r_m
@@ -340,7 +335,7 @@ def setup_from_dict(data: dict) -> CalibrationSetup:
     frictions = []
     for i, v in enumerate(values):
         if key == "generation_friction_deg":
-            frictions.append(_num({"v": v}, "v", f"candidates.{key}[{i}]", None, 0.0, 90.0, high_open=True))
+            frictions.append(float(check_range(f"candidates.{key}[{i}]", v, 0.0, 90.0, high_open=True, unit="deg")))
         else:
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 raise InputError(f"candidates.{key}[{i}]", v, "a number")
@@ -356,17 +351,14 @@ def setup_from_dict(data: dict) -> CalibrationSetup:
     points = sim.get("impact_points", 30)
     usable = (1 - 2 * WALL_MARGIN) * width
     most = int(usable / MIN_POINT_SPACING) + 1
-    if isinstance(points, bool) or not isinstance(points, int) or not 1 <= points <= most:
-        raise InputError("simulation.impact_points", points,
-                         f"an integer in [1, {most}] on a {width:g} m wide sample "
-                         f"(points at least {MIN_POINT_SPACING} m apart)")
+    check_range("simulation.impact_points", points, 1, most, integer=True,
+                note=f"on a {width:g} m wide sample, points at least {MIN_POINT_SPACING} m apart")
     confidence = _num(sim, "confidence", "simulation.confidence", 0.95, 0.0, 1.0, low_open=True, high_open=True)
-    speed_step = _num(sim, "speed_step", "simulation.speed_step", 0.5, 0.0, 100.0, low_open=True)
-    angle_step = _num(sim, "angle_step", "simulation.angle_step", 5.0, 0.0, 45.0, low_open=True)
-    workers = sim.get("workers", 0)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
-        raise InputError("simulation.workers", workers, "an integer >= 0 (0: one per core)")
-    phi = _num(data.get("contact", {}), "friction_deg", "contact.friction_deg", 30.0, 0.0, 90.0, high_open=True)
+    speed_step = _num(sim, "speed_step", "simulation.speed_step", 0.5, 0.0, 100.0, low_open=True, unit="m/s")
+    angle_step = _num(sim, "angle_step", "simulation.angle_step", 5.0, 0.0, 45.0, low_open=True, unit="deg")
+    workers = check_range("simulation.workers", sim.get("workers", 0), 0, integer=True, note="0: one per core")
+    phi = _num(data.get("contact", {}), "friction_deg", "contact.friction_deg", 30.0, 0.0, 90.0, high_open=True,
+               unit="deg")
     impact = dict(data.get("impact", {}))
     if impact:
         from .dem.settings import ImpactSettings

@@ -93,7 +93,7 @@ def check_range(name: str, value, low: float = -math.inf, high: float = math.inf
         allowed += f" ({note})"
     if not _is_number(value, integer):
         raise InputError(name, value, allowed)
-    number = float(value)
+    number = int(value) if integer else float(value)   # int stays exact beyond 2**53
     bad = (math.isnan(number)
            or (number <= low if low_open else number < low)
            or (number >= high if high_open else number > high))

@@ -198,6 +198,26 @@ def test_setup_errors_name_the_key(old, new, key):
     assert info.value.parameter == key
 
 
+@pytest.mark.parametrize("old, new, message", [
+    ("\nradius = 0.3", "\nradius = 0.0", "boulder.radius = 0.0 is not allowed: expected a number in (0.0, 100.0] [m]"),
+    ("mass_ratio = 10", "mass_ratio = true", "soil.mass_ratio = True is not allowed: expected a number in [1.0, 100.0]"),
+    ("width_ratio = 40", "width = 2.0", "soil.width = 2.0 is not allowed: expected a number in [3.0, 600.0] [m] "
+                                        "(10 to 2000 times soil.mean_radius = 0.3 m)"),
+    ("generation_friction_deg = [0, 60]", "generation_friction_deg = [0, 90]",
+     "candidates.generation_friction_deg[1] = 90 is not allowed: expected a number in [0.0, 90.0) [deg]"),
+    ("impact_points = 30", "impact_points = 0", "simulation.impact_points = 0 is not allowed: expected an integer "
+                                                "in [1, 144] (on a 12 m wide sample, points at least 0.05 m apart)"),
+    ("impact_points = 30", "workers = -1",
+     "simulation.workers = -1 is not allowed: expected an integer >= 0 (0: one per core)"),
+    ("impact_points = 30", "speed_step = 0", "simulation.speed_step = 0 is not allowed: expected a number in "
+                                             "(0.0, 100.0] [m/s]"),
+])
+def test_setup_range_errors_say_the_key_the_value_and_the_range(old, new, message):
+    with pytest.raises(InputError) as info:
+        cal.load_setup(SETUP.replace(old, new), text=True)
+    assert str(info.value) == message
+
+
 def test_setup_file_errors(tmp_path):
     with pytest.raises(InputError, match="valid TOML") as info:
         cal.load_setup("[boulder\nradius = ", text=True)

@@ -83,6 +83,24 @@ def test_config_sample_errors(samples, key):
     assert info.value.parameter == key
 
 
+@pytest.mark.parametrize("data, message", [
+    ({"grid": {"speed": [10.0, 0.0]}}, "grid.speed[1] = 0.0 is not allowed: expected a number in (0.0, 200.0] [m/s]"),
+    ({"grid": {"angle_deg": [90]}}, "grid.angle_deg[0] = 90 is not allowed: expected a number in [0.0, 90.0) [deg]"),
+    ({"grid": {"spin": [True]}}, "grid.spin[0] = True is not allowed: expected a number in [-1000.0, 1000.0] [rad/s]"),
+    ({"grid": {"radius_ratios": [0.4]}},
+     "grid.radius_ratios[0] = 0.4 is not allowed: expected a number in [0.5, 5.0] (R_b/R_m)"),
+    ({"campaign": {"workers": -1}},
+     "campaign.workers = -1 is not allowed: expected an integer >= 0 (0: one worker process per core)"),
+    ({"campaign": {"chunk_size": 2.0}}, "campaign.chunk_size = 2.0 is not allowed: expected an integer >= 1"),
+    ({"samples": {"seeds": [1, "2"]}}, "samples.seeds[1] = '2' is not allowed: expected an integer >= 0"),
+])
+def test_config_range_errors_say_the_key_the_value_and_the_range(data, message):
+    data = {"samples": {"seeds": [1]}, **data}
+    with pytest.raises(InputError) as info:
+        CampaignConfig.from_dict(data)
+    assert str(info.value) == message
+
+
 def test_config_seeds_make_sample_specs():
     config = load_config('[samples]\nseeds = [3, 4]\nimpact_points = 10\n'
                          '[samples.settings]\nwidth_ratio = 40.0\n', text=True)

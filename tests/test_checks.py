@@ -62,3 +62,10 @@ def test_range_wording():
     assert describe_range(1, integer=True) == "an integer >= 1"
     assert describe_range() == "a number"
     assert describe_range(low_open=True, high_open=True) == "a finite number"
+
+
+def test_large_integers_are_compared_exactly():
+    # A float conversion would round 2**63 - 1 up to 2**63 and reject it.
+    assert check_range("seed", 2**63 - 1, 0, 2**63 - 1, integer=True) == 2**63 - 1
+    with pytest.raises(InputError):
+        check_range("seed", 2**63, 0, 2**63 - 1, integer=True)

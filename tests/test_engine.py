@@ -84,6 +84,22 @@ def test_no_lammps_anywhere_lists_what_was_tried(monkeypatch, tmp_path):
     assert isinstance(found, ExternalEngine) and found.executable == lmp.resolve()
 
 
+def test_external_engine_finds_its_executable_like_every_engine(monkeypatch, tmp_path):
+    with pytest.raises(EngineNotFoundError) as err:
+        ExternalEngine(tmp_path / "no-lmp")
+    assert str(err.value) == (f"LAMMPS executable {str(tmp_path / 'no-lmp')!r} not found or not executable. "
+                              "Give the full path of an lmp binary built with the GRANULAR and RIGID packages.")
+    lmp = tmp_path / "my-lmp"
+    lmp.write_text("#!/bin/sh\n")
+    with pytest.raises(EngineNotFoundError, match="not found or not executable"):   # present but not executable
+        ExternalEngine(lmp)
+    lmp.chmod(0o755)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.chdir(tmp_path.parent)
+    assert ExternalEngine("my-lmp").executable == lmp.resolve()    # a name on the PATH, made absolute
+    assert ExternalEngine(lmp).executable.is_absolute()
+
+
 def test_returncode_in_words():
     assert describe_returncode(-9) == "terminated by signal 9 (SIGKILL)"
     assert describe_returncode(2) == "exited with code 2"

@@ -167,6 +167,36 @@ def test_extensions_validate_their_fields():
         simulate(surf, zones, rel, default_test_law(), 2, engine="numpy", extensions=Extensions(AirDrag(1.0)))
 
 
+_TRIANGLE = ((0, 0), (1, 0), (1, 1))
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: AirDrag(0.0), "air_drag.drag_coefficient = 0.0 is not allowed: expected a number in (0, 2]"),
+    (lambda: AirDrag(1.0, air_density=float("nan")),
+     "air_drag.air_density = nan is not allowed: expected a number in (0, 2] [kg/m^3]"),
+    (lambda: Forest(_TRIANGLE, 0), "forest.stem_density = 0 is not allowed: expected a number in (0, 100000] "
+                                   "[stems/ha]"),
+    (lambda: Forest(_TRIANGLE, 300, mean_dbh="0.3"),
+     "forest.mean_dbh = '0.3' is not allowed: expected a number in (0, 5] [m]"),
+    (lambda: Forest(_TRIANGLE, 300, tree_height=150.0),
+     "forest.tree_height = 150.0 is not allowed: expected a number in (0, 100] [m]"),
+    (lambda: ZoneDissipation(1, True), "zone_dissipation.factor = True is not allowed: expected a number in [0, 1)"),
+    (lambda: roughen_terrain(_flat_raster(), -0.1, 5.0, seed=1),
+     "amplitude = -0.1 is not allowed: expected a number in [0, 100] [m]"),
+    (lambda: roughen_terrain(_flat_raster(), 0.5, float("inf"), seed=1),
+     "correlation_length = inf is not allowed: expected a number in (0, 100000] [m]"),
+    (lambda: roughen_terrain(_flat_raster(), 0.5, 5.0, seed=-1), "seed = -1 is not allowed: expected an integer >= 0"),
+])
+def test_extension_range_errors_say_the_key_the_value_and_the_range(make, message):
+    with pytest.raises(InputError) as err:
+        make()
+    assert str(err.value) == message
+
+
+def _flat_raster():
+    return Raster(np.zeros((8, 8)), GridSpec(0.0, 0.0, 1.0, 1.0, 8, 8))
+
+
 def test_extensions_off_are_byte_identical_and_each_has_its_effect():
     surf, zones, rel, lines = _slope_case()
     law = default_test_law()
@@ -309,6 +339,36 @@ def _scenario(tmp_path, ext):
     f = tmp_path / "s.toml"
     f.write_text(SCEN.format(dem=tmp_path / "dem.asc", ext=ext))
     return load_scenario(f)
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("fall_height = 2.0", "fall_height = -1.0",
+     "release.fall_height = -1.0 is not allowed: expected a number in [0, 1000] [m]"),
+    ("volume = 0.5", "volume = 0", "release.volume = 0 is not allowed: expected a number > 0 [m^3] "
+                                   "(or a table {distribution = ...})"),
+    ("volume = 0.5", 'volume = { distribution = "uniform", min = 0.1, max = 2e5 }',
+     "release.volume.max = 200000.0 is not allowed: expected a number in (0, 100000] [m^3]"),
+    ("seed = 4", "seed = -4", "simulation.seed = -4 is not allowed: expected an integer in [0, 9223372036854775807]"),
+    ("n_boulders = 20", "n_boulders = 2.5",
+     "simulation.n_boulders = 2.5 is not allowed: expected an integer in [1, 10000000]"),
+    ("seed = 4", "seed = 4\nvn_min = 0", "simulation.vn_min = 0 is not allowed: expected a number in (0, 100] [m/s]"),
+    ("seed = 4", "seed = 4\nmax_impacts = 0", "simulation.max_impacts = 0 is not allowed: expected an integer >= 1"),
+    ('law = "classical"', 'law = "classical"\nR_n = { mean = 1.5, sd = 0.1 }',
+     "bounce.R_n.mean = 1.5 is not allowed: expected a number in [0, 1]"),
+    ("seed = 4", "seed = 4\n[outputs]\npercentiles = [50, 100]",
+     "outputs.percentiles[1] = 100 is not allowed: expected a number in (0, 100)"),
+    ("seed = 4", "seed = 4\n[extensions.air_drag]\ndrag_coefficient = 3.0",
+     "extensions.air_drag.drag_coefficient = 3.0 is not allowed: expected a number in (0, 2]"),
+])
+def test_scenario_range_errors_say_the_key_the_value_and_the_range(tmp_path, old, new, message):
+    from rockpipe.trajectory import load_scenario
+    _scenario(tmp_path, "")                                   # writes dem.asc and a valid s.toml
+    text = (tmp_path / "s.toml").read_text()
+    assert old in text
+    (tmp_path / "bad.toml").write_text(text.replace(old, new, 1))
+    with pytest.raises(InputError) as err:
+        load_scenario(tmp_path / "bad.toml")
+    assert str(err.value) == message
 
 
 def test_scenario_extensions_table(tmp_path):

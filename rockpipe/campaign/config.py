@@ -44,11 +44,11 @@ key, e.g. ``grid.angle_deg[2]``; unknown keys are errors.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from ..checks import check_range
 from ..dem.settings import RB_RATIO_RANGE, ContactLaw, ImpactSettings, RollingResistance, SampleSettings
 from ..errors import InputError
 
@@ -112,19 +112,20 @@ class CampaignConfig:
         engine = camp.get("engine", "auto")
         if engine not in ENGINES:
             raise InputError("campaign.engine", engine, f"one of {ENGINES}")
-        workers = _int(camp, "workers", "campaign.workers", 0, 0)
+        workers = _int(camp, "workers", "campaign.workers", 0, 0, note="0: one worker process per core")
         chunk = _int(camp, "chunk_size", "campaign.chunk_size", 50, 1)
-        n_points = _int(camp, "n_points", "campaign.n_points", 0, 0)
+        n_points = _int(camp, "n_points", "campaign.n_points", 0, 0, note="0: all of the sample's impact points")
 
         samples = _samples(data.get("samples"), base)
 
         grid = data.get("grid", {})
         _no_unknown(grid, _GRID_KEYS, "grid.")
+        # the ranges of ImpactSettings.validate(), which every impact of the grid goes through
         low, high = RB_RATIO_RANGE
-        ratios = _numbers(grid, "radius_ratios", (1.0,), lambda v: low <= v <= high, f"[{low}, {high}]")
-        speeds = _numbers(grid, "speed", DEFAULT_SPEEDS, lambda v: 0 < v <= 200, "(0, 200] m/s")
-        angles = _numbers(grid, "angle_deg", DEFAULT_ANGLES, lambda v: 0 <= v < 90, "[0, 90) deg")
-        spins = _numbers(grid, "spin", DEFAULT_SPINS, lambda v: -1000 <= v <= 1000, "[-1000, 1000] rad/s")
+        ratios = _numbers(grid, "radius_ratios", (1.0,), low, high, note="R_b/R_m")
+        speeds = _numbers(grid, "speed", DEFAULT_SPEEDS, 0.0, 200.0, low_open=True, unit="m/s")
+        angles = _numbers(grid, "angle_deg", DEFAULT_ANGLES, 0.0, 90.0, high_open=True, unit="deg")
+        spins = _numbers(grid, "spin", DEFAULT_SPINS, -1000.0, 1000.0, unit="rad/s")
 
         impact = dict(data.get("impact", {}))
         _no_unknown(impact, _IMPACT_KEYS, "impact.")
@@ -178,26 +179,19 @@ def _no_unknown(table: dict, known: tuple[str, ...], prefix: str) -> None:
             raise InputError(f"{prefix}{key}", table[key], f"a known key ({', '.join(known)})")
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+def _int(table: dict, key: str, dotted: str, default: int, minimum: int, note: str = "") -> int:
+    return check_range(dotted, table.get(key, default), minimum, integer=True, note=note)
 
 
-def _int(table: dict, key: str, dotted: str, default: int, minimum: int) -> int:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise InputError(dotted, value, f"an integer >= {minimum}")
-    return value
-
-
-def _numbers(table: dict, key: str, default, ok, allowed: str) -> tuple[float, ...]:
+def _numbers(table: dict, key: str, default, low: float, high: float, **range_kw) -> tuple[float, ...]:
+    """The list ``grid.<key>`` (or ``default``): distinct numbers in [low, high] (``range_kw``: see check_range)."""
     if key not in table:
         return tuple(float(v) for v in default)
     values = table[key]
     if not isinstance(values, list) or not values:
         raise InputError(f"grid.{key}", values, "a non-empty list of numbers")
     for i, v in enumerate(values):
-        if not _is_number(v) or not ok(float(v)):
-            raise InputError(f"grid.{key}[{i}]", v, f"a number in {allowed}")
+        check_range(f"grid.{key}[{i}]", v, low, high, **range_kw)
     if len(set(values)) != len(values):
         raise InputError(f"grid.{key}", values, "distinct values")
     return tuple(float(v) for v in values)
@@ -252,8 +246,7 @@ def _samples(table, base: Path) -> tuple[SampleSpec, ...]:
     if not isinstance(seeds, list) or not seeds:
         raise InputError("samples.seeds", seeds, "a non-empty list of integers >= 0")
     for i, s in enumerate(seeds):
-        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
-            raise InputError(f"samples.seeds[{i}]", s, "an integer >= 0")
+        check_range(f"samples.seeds[{i}]", s, 0, integer=True)
     if len(set(seeds)) != len(seeds):
         raise InputError("samples.seeds", seeds, "distinct seeds")
     n_layout = _int(table, "impact_points", "samples.impact_points", 100, 1)

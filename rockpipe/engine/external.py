@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import re
-import shutil
 import signal
 import subprocess
 from pathlib import Path
@@ -13,6 +12,9 @@ from ..errors import EngineError, EngineNotFoundError
 from ..parsing import scan_log
 from ..rundir import RunFolder
 from .base import Engine
+from .locate import resolve_executable
+
+_HOW_TO_FIX = "Give the full path of an lmp binary built with the GRANULAR and RIGID packages."
 
 
 def describe_returncode(code: int) -> str:
@@ -40,12 +42,7 @@ class ExternalEngine(Engine):
     name = "lammps-exe"
 
     def __init__(self, executable: str | Path):
-        resolved = shutil.which(str(executable))
-        if resolved is None:
-            raise EngineNotFoundError(
-                f"LAMMPS executable {str(executable)!r} not found or not executable; "
-                "give the full path of an lmp binary")
-        self.executable = Path(resolved).resolve()  # runs happen in their own folder
+        self.executable = resolve_executable(executable, program="LAMMPS", how_to_fix=_HOW_TO_FIX)
 
     @functools.cached_property
     def version(self) -> str:

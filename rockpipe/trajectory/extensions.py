@@ -32,18 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 
 log = logging.getLogger(__name__)
-
-
-def _check(name: str, value, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False, unit: str = ""):
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
-    if not ok:
-        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-        raise InputError(name, value, f"a number in {rng}{' ' + unit if unit else ''}")
 
 
 @dataclass(frozen=True)
@@ -62,8 +54,8 @@ class AirDrag:
     air_density: float = 1.225
 
     def __post_init__(self):
-        _check("air_drag.drag_coefficient", self.drag_coefficient, 0, 2, lo_open=True)
-        _check("air_drag.air_density", self.air_density, 0, 2, lo_open=True, unit="kg/m^3")
+        check_range("air_drag.drag_coefficient", self.drag_coefficient, 0, 2, low_open=True)
+        check_range("air_drag.air_density", self.air_density, 0, 2, low_open=True, unit="kg/m^3")
 
 
 @dataclass(frozen=True)
@@ -98,10 +90,10 @@ class Forest:
         if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
             raise InputError("forest.polygon", self.polygon, "at least 3 finite (x, y) points [m]")
         object.__setattr__(self, "polygon", tuple(map(tuple, poly.tolist())))
-        _check("forest.stem_density", self.stem_density, 0, 1e5, lo_open=True, unit="stems/ha")
-        _check("forest.mean_dbh", self.mean_dbh, 0, 5, lo_open=True, unit="m")
-        _check("forest.tree_height", self.tree_height, 0, 100, lo_open=True, unit="m")
-        _check("forest.energy_loss", self.energy_loss, 0, 1)
+        check_range("forest.stem_density", self.stem_density, 0, 100_000, low_open=True, unit="stems/ha")
+        check_range("forest.mean_dbh", self.mean_dbh, 0, 5, low_open=True, unit="m")
+        check_range("forest.tree_height", self.tree_height, 0, 100, low_open=True, unit="m")
+        check_range("forest.energy_loss", self.energy_loss, 0, 1)
 
     def hit_rate(self, radius):
         """Expected tree hits per metre of horizontal path [1/m] for boulders of radius ``radius`` [m]."""
@@ -129,7 +121,7 @@ class ZoneDissipation:
         if isinstance(z, bool) or not isinstance(z, (int, np.integer, float)) or not float(z).is_integer():
             raise InputError("zone_dissipation.zone", z, "an integer zone id")
         object.__setattr__(self, "zone", int(z))
-        _check("zone_dissipation.factor", self.factor, 0, 1, hi_open=True)
+        check_range("zone_dissipation.factor", self.factor, 0, 1, high_open=True)
 
 
 @dataclass(frozen=True)
@@ -240,10 +232,9 @@ def roughen_terrain(terrain, amplitude: float, correlation_length: float, seed: 
     """
     from .grid import Raster
     from .terrain import TriSurface
-    _check("amplitude", amplitude, 0, 100, unit="m")
-    _check("correlation_length", correlation_length, 0, 1e5, lo_open=True, unit="m")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError("seed", seed, "an integer >= 0")
+    check_range("amplitude", amplitude, 0, 100, unit="m")
+    check_range("correlation_length", correlation_length, 0, 100_000, low_open=True, unit="m")
+    check_range("seed", seed, 0, integer=True)
     if isinstance(terrain, Raster):
         xc, yc = terrain.spec.centres()
         X, Y = np.meshgrid(xc, yc)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 
 from .bounce import BounceLaw, ClassicalBounceLaw, MatrixBounceLaw
@@ -168,23 +169,18 @@ def _isnum(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _num(t: dict, key: str, dotted: str, default, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False,
+def _num(t: dict, key: str, dotted: str, default, lo: float, hi: float, lo_open=False, hi_open=False,
          unit: str = ""):
+    """``t[key]`` (or ``default``; None stays None: an unset optional key) as a float in the range."""
     v = t.get(key, default)
     if v is None:
         return None
-    lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
-    ok = _isnum(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
-    if not ok:
-        raise InputError(dotted, v, f"a number in {lb}{lo:g}, {hi:g}{rb}{' ' + unit if unit else ''}")
-    return float(v)
+    return float(check_range(dotted, v, lo, hi, low_open=lo_open, high_open=hi_open, unit=unit))
 
 
-def _int(t: dict, key: str, dotted: str, default, lo: int, hi: int | None = None):
-    v = t.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
-        raise InputError(dotted, v, f"an integer in [{lo}, {hi if hi is not None else 'inf'}]")
-    return v
+def _int(t: dict, key: str, dotted: str, default, lo: int, hi: float = math.inf):
+    """``t[key]`` (or ``default``) as an integer in [lo, hi]."""
+    return check_range(dotted, t.get(key, default), lo, hi, integer=True)
 
 
 def _bool(t: dict, key: str, dotted: str, default: bool) -> bool:
@@ -246,7 +242,7 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
             _crs(crs)
         except InputError as exc:
             raise InputError("terrain.crs", crs, exc.allowed) from None
-    bucket = _num(ter, "bucket_size", "terrain.bucket_size", None, 0, 1e4, lo_open=True, unit="m")
+    bucket = _num(ter, "bucket_size", "terrain.bucket_size", None, 0, 10_000, lo_open=True, unit="m")
 
     zon = _table(data, "zones", "zones")
     _no_unknown(zon, ZONES_KEYS, "zones.")
@@ -298,7 +294,7 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
                       velocity=tuple(_vector(rel_t.get("velocity", [0.0, 0.0, 0.0]), "release.velocity", 3)),
                       velocity_sd=_num(rel_t, "velocity_sd", "release.velocity_sd", 0.0, 0, 100, unit="m/s"),
                       fall_height=_num(rel_t, "fall_height", "release.fall_height", 0.0, 0, 1000, unit="m"),
-                      volume_min=_num(rel_t, "volume_min", "release.volume_min", 1e-3, 0, 1e4, lo_open=True,
+                      volume_min=_num(rel_t, "volume_min", "release.volume_min", 1e-3, 0, 10_000, lo_open=True,
                                       unit="m^3"))
     if np.any(np.abs(release.velocity) > 200):
         raise InputError("release.velocity", list(release.velocity), "components in [-200, 200] m/s")
@@ -320,7 +316,7 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
         if key in sim:
             kw[key] = _num(sim, key, f"simulation.{key}", None, lo, hi, lo_open=lo_open, unit=unit)
     if "stop_energy" in sim:
-        kw["stop_energy"] = _num(sim, "stop_energy", "simulation.stop_energy", None, 0, 1e12, unit="J")
+        kw["stop_energy"] = _num(sim, "stop_energy", "simulation.stop_energy", None, 0, 10 ** 12, unit="J")
     if "record_impacts" in sim:
         kw["record_impacts"] = _int(sim, "record_impacts", "simulation.record_impacts", None, 0)
     if "workers" in sim:
@@ -368,8 +364,10 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
                    histogram_bins=_int(out, "histogram_bins", "outputs.histogram_bins", 30, 1, 10_000),
                    png=_bool(out, "png", "outputs.png", True))
     pct = out.get("percentiles", [50, 95, 99])
-    if not isinstance(pct, list) or not pct or not all(_isnum(q) and 0 < q < 100 for q in pct):
+    if not isinstance(pct, list) or not pct:
         raise InputError("outputs.percentiles", pct, "a non-empty list of numbers in (0, 100)")
+    for i, q in enumerate(pct):
+        check_range(f"outputs.percentiles[{i}]", q, 0, 100, low_open=True, high_open=True)
     outputs["percentiles"] = [float(q) for q in pct]
     kw["record_paths"] = max(outputs["trajectories"], 0)
     if "extensions" in data:
@@ -389,8 +387,7 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
 
 def _volume(v) -> tuple:
     if _isnum(v):
-        if v <= 0:
-            raise InputError("release.volume", v, "a volume > 0 m^3 or a table {distribution = ...}")
+        check_range("release.volume", v, 0, low_open=True, unit="m^3", note="or a table {distribution = ...}")
         return ("fixed", float(v))
     if not isinstance(v, dict):
         raise InputError("release.volume", v, "a number [m^3] or a table {distribution = ...}")
@@ -404,7 +401,7 @@ def _volume(v) -> tuple:
         if key not in v:
             raise InputError(f"release.volume.{key}", None, f"a number (required by distribution '{kind}')")
         lo_open = key != "sd"
-        vals.append(_num(v, key, f"release.volume.{key}", None, 0, 1e5, lo_open=lo_open, unit="m^3"))
+        vals.append(_num(v, key, f"release.volume.{key}", None, 0, 100_000, lo_open=lo_open, unit="m^3"))
     if kind == "uniform" and vals[1] <= vals[0]:
         raise InputError("release.volume.max", vals[1], f"> release.volume.min = {vals[0]}")
     return (kind, *vals)
