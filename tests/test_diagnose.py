@@ -57,7 +57,8 @@ def test_realisation_variance_makes_one_realisation_consistent_with_its_ensemble
     obs = {("a", "all"): rng.normal(offsets[4], 0.5, 300)}
     rv = realisation_variance(parts, comps)
     spread = np.var([p[("a", "all")].mean() for p in parts], ddof=1)
-    assert rv[("a", "all")] == pytest.approx(spread * 1.25)
+    mc = np.mean([p[("a", "all")].var(ddof=1) / 750 for p in parts])     # Monte Carlo part, not counted twice
+    assert rv[("a", "all")] == pytest.approx((spread - mc) * 1.25)
     plain = compare_components(obs, sim, comps)
     with_rv = compare_components(obs, sim, comps, realisation_var=rv)
     assert abs(with_rv["z"].iloc[0]) < abs(plain["z"].iloc[0])
@@ -66,6 +67,97 @@ def test_realisation_variance_makes_one_realisation_consistent_with_its_ensemble
     # a shift far beyond the realisations' scatter is still located
     far = {("a", "all"): rng.normal(sim[("a", "all")].mean() + 8 * np.sqrt(spread), 0.5, 300)}
     assert bool(compare_components(far, sim, comps, realisation_var=rv)["significant"].iloc[0])
+
+
+def test_null_z_is_calibrated_for_a_heavy_tailed_quantity():
+    # passing heights are heavy-tailed: a few hundred recordings usually miss the tail, so their own
+    # variance is too small and a Welch z raises false alarms; the null z uses the simulated variance
+    from rockpipe.diagnose.locate import null_z, welch_z
+    from scipy import stats
+    rng = np.random.default_rng(11)
+    sim = rng.lognormal(0.0, 1.6, 3000)
+    p_null, p_welch = [], []
+    for _ in range(300):
+        obs = rng.lognormal(0.0, 1.6, 300)
+        p_null.append(2 * stats.norm.sf(abs(null_z(obs, sim))))
+        p_welch.append(2 * stats.norm.sf(abs(welch_z(obs, sim)[0])))
+    rate_null, rate_welch = np.mean(np.array(p_null) < 0.01), np.mean(np.array(p_welch) < 0.01)
+    assert rate_null <= 0.025 < rate_welch
+
+
+def test_min_effect_keeps_a_tiny_detected_shift_out_of_the_mismatch():
+    rng = np.random.default_rng(2)
+    comps = [Component("a", "all")]
+    sim = {("a", "all"): rng.normal(0, 1, 200000)}
+    obs = {("a", "all"): rng.normal(0.05, 1, 100000)}        # z ~ 15, effect 0.05 sd
+    assert not compare_components(obs, sim, comps)["significant"].iloc[0]
+    assert compare_components(obs, sim, comps, min_effect=0.0)["significant"].iloc[0]
+
+
+def _realisation_world(rng, K=12, R=16, scale=10.0):
+    """Component means of R realisations whose shifts span two fixed patterns (plus sampling noise)."""
+    patterns = np.linalg.qr(rng.standard_normal((K, K)))[0]
+    span, ortho = patterns[:, :2], patterns[:, 5]
+    n = 400
+
+    def sample(shift):
+        return {(f"q{k}", "all"): rng.normal(shift[k], 1.0, n) for k in range(K)}
+
+    parts = [sample(span @ rng.normal(0, scale, 2)) for _ in range(R)]
+    comps = [Component(f"q{k}", "all") for k in range(K)]
+    return parts, comps, span, ortho, sample
+
+
+def test_realisation_check_accepts_a_new_realisation_and_rejects_another_pattern():
+    from rockpipe.diagnose.locate import realisation_check, realisations
+    rng = np.random.default_rng(8)
+    parts, comps, span, ortho, sample = _realisation_world(rng)
+    new = sample(span @ rng.normal(0, 10.0, 2))
+    other = sample(ortho * 5.0)                                   # a pattern no realisation makes
+    assert realisation_check(new, parts)["p"] >= 0.2
+    assert realisation_check(other, parts)["p"] < 0.1
+    # component by component, a diagonal realisation variance tolerates the other pattern; the
+    # low-rank model (each component given the others) flags it, and not a new realisation
+    rz = realisations(parts, comps)
+    pooled = {c.key: np.concatenate([p[c.key] for p in parts]) for c in comps}
+    assert not compare_components(other, pooled, comps, realisation_var=rz.var)["significant"].any()
+    assert compare_components(other, pooled, comps, realisation_var=rz)["significant"].sum() >= 3
+    assert not compare_components(new, pooled, comps, realisation_var=rz)["significant"].any()
+    assert chi2_discrepancy(new, pooled, comps, rz) + 20 < chi2_discrepancy(other, pooled, comps, rz)
+
+
+def test_signature_fit_charges_a_random_field_for_its_width():
+    from rockpipe.diagnose.name import fit_signature
+    rng = np.random.default_rng(4)
+    K = 10
+    e, w, s = np.full(K, 0.05), np.full(K, 0.001), np.zeros(K)
+    U = rng.standard_normal((K, 3))                                # realisation patterns, standardized
+    along = U @ np.array([0.8, -0.5, 0.3])
+    ortho = rng.standard_normal(K)
+    ortho -= U @ np.linalg.lstsq(U, ortho, rcond=None)[0]
+    ortho *= np.linalg.norm(along) / np.linalg.norm(ortho)
+    fa, fo = fit_signature(along, e, s, w, U=U), fit_signature(ortho, e, s, w, U=U)
+    assert fa["share_explained"] > 0.9 and fo["share_explained"] < 0.2
+    assert fa["penalty"] > 0                                        # the width is paid for
+
+
+def test_kde_loo_does_not_penalise_a_sharp_correct_predictive():
+    # most boulders roll over a line (heights within mm of one value), a few fly: a peaked predictive
+    rng = np.random.default_rng(6)
+
+    def heights(n):
+        fly = rng.random(n) < 0.15
+        h = rng.normal(0.5, 0.004, n)
+        h[fly] += rng.exponential(2.0, fly.sum())
+        return np.column_stack([h, rng.normal(3.0, 0.2, n)])
+
+    obs = heights(300)
+    a = kde_log_likelihood(obs, heights(3000), draws=20, seed=1)
+    b = kde_log_likelihood(obs, heights(3000), draws=20, seed=2)
+    same = loo_compare(a, b)
+    assert abs(same["elpd_diff"]) < 4 * same["dse"] + 10          # same model, another Monte Carlo sample
+    wide = kde_log_likelihood(obs, heights(3000) * [1.0, 1.0] + rng.normal(0, [0.3, 0.0], (3000, 2)), seed=3)
+    assert loo_compare(wide, a)["elpd_diff"] > 50
 
 
 def test_profile_estimate_recovers_the_minimum_and_an_interval():
@@ -269,3 +361,14 @@ def test_benchmark_scores_and_confusion():
     assert s["confusion"]["forest"]["zone_dissipation"] == 1
     assert "forest" in format_confusion(s)
     assert overlap((0, 10), (5, 20)) == 5 and overlap((0, 1), (2, 3)) == 0
+
+
+def test_band_location_is_scored_by_overlap():
+    from rockpipe.diagnose.benchmark import band_located
+    bands = [(0.0, 52.0), (26.0, 78.0), (52.0, 104.0), (78.0, 130.0), (104.0, 156.0)]
+    area = (30.3, 77.2)
+    assert band_located("band 26-78 m", area, bands)          # the most overlapping band
+    assert not band_located("band 0-52 m", area, bands)       # 22 m of 47: less than half
+    assert not band_located("band 104-156 m", area, bands)
+    assert band_located("band 52-104 m", (55.0, 100.0), bands)
+    assert not band_located("zone 2", area, bands)

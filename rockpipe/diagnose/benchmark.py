@@ -16,7 +16,8 @@ recordings and the described set-up; it keeps its root seed across cases, so its
 signature and grid simulations are computed once per set-up and reused (the cache of the level).
 
 Scores: share of effect cases with the right mechanism at the right location (trajectory: the
-named zone, or the named band overlapping the hidden area most), share of null cases found
+named zone, or a named band overlapping the hidden area most or by at least half the shorter of
+the two, :func:`band_located`), share of null cases found
 "consistent", share of out-of-catalogue cases reported "unexplained" (or consistent when the
 effect is too weak to be located), and whether the fit improved (deviance and PSIS-LOO) in every
 correctly named case. Targets: >= 90 %, >= 95 %, all.
@@ -46,6 +47,11 @@ TRAJECTORY_KINDS = {"null": 0.25, "zone_dissipation": 0.25, "forest": 0.15, "ter
 IMPACT_KINDS = {"null": 0.25, "contact_damping": 0.13, "rolling_resistance": 0.13, "porosity": 0.13,
                 "grain_shape": 0.13, "soil_depth": 0.13, "dense_boulder": 0.1}
 OUT_OF_CATALOGUE = ("side_slope", "dense_boulder")
+#: Impact level: recorded conditions per case, beds they are spread over, simulated beds
+#: (replicates) per diagnosis simulation, bisection steps of the fit, bed width / R_m and impact
+#: points per bed of the benchmark's set-up (small beds: a clump bed settles in about 2 min).
+IMPACT_N_OBSERVED, IMPACT_OBS_BEDS, IMPACT_REPLICATES, IMPACT_REFINE = 192, 3, 3, 2
+IMPACT_WIDTH_RATIO, IMPACT_POINTS = 20.0, 30
 
 
 def _kinds(weights: dict, n: int, rng, available) -> list[str]:
@@ -120,8 +126,22 @@ def _trajectory_correct(case: dict, result, bands) -> bool:
         return False
     if case["kind"] == "zone_dissipation":
         return result.mechanism["location"] == case["location"]
-    best = max(bands, key=lambda b: overlap(b, case["area"]))
-    return result.mechanism["location"] == f"band {best[0]:.0f}-{best[1]:.0f} m"
+    return band_located(result.mechanism["location"], case["area"], bands)
+
+
+def band_located(named: str, area: tuple, bands) -> bool:
+    """Whether the named band locates the hidden ``area`` (s0, s1) [m].
+
+    Right when it is the candidate band overlapping the area most, or when it overlaps the area by
+    at least half the shorter of the two (the candidate bands overlap each other, so two of them
+    can locate an area about equally well).
+    """
+    for b in bands:
+        if named == f"band {b[0]:.0f}-{b[1]:.0f} m":
+            best = max(overlap(c, area) for c in bands)
+            ov = overlap(b, area)
+            return ov >= best - 1e-9 or ov >= 0.5 * min(b[1] - b[0], area[1] - area[0])
+    return False
 
 
 def _predicted_label(result) -> str:
@@ -205,66 +225,108 @@ def _row(c, result, correct, seconds):
 
 
 def impact_conditions(rng, n: int) -> pd.DataFrame:
-    """Incident conditions of an impact case: angles 20-80 deg, speeds 4-12 m/s, no spin."""
+    """Incident conditions of an impact case: angles 25-85 deg (4 set angles), speeds 4-12 m/s, no spin."""
     return pd.DataFrame({"v_in": rng.uniform(4.0, 12.0, n).round(2),
                          "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n),
                          "omega_in": np.zeros(n)})
 
 
-def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_obs: int = 24):
-    import dataclasses
+def impact_setup():
+    """The described set-up of the impact benchmark: the default soil on small beds (IMPACT_WIDTH_RATIO)."""
+    from .impact_sim import ImpactSetup, SimulationSpec
+    return ImpactSetup(simulation=SimulationSpec(width_ratio=IMPACT_WIDTH_RATIO, points=IMPACT_POINTS, seed=1))
 
-    from .core import Diagnosis
-    from .impact import ImpactLevel
-    from .name import Candidate
-    from .report import write_report
-    if simulator is None:
-        from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
-        simulator = simulate_impacts
-        setup = setup or ImpactSetup()
-        names = list(IMPACT_MECHANISMS)
-    else:
-        names = list(simulator.mechanisms)
+
+def impact_cases(n: int, seed: int, setup, names) -> list[dict]:
+    """Draw the hidden truth of ``n`` impact cases (kind, magnitude, recording seed)."""
     rng = np.random.default_rng(seed)
     kinds = _kinds(IMPACT_KINDS, n, rng, set(names) | {"null", "dense_boulder"})
-    conds = impact_conditions(np.random.default_rng(seed + 1), n_obs)
-    cache = out / "cache"
-    rows = []
-    bar = _bar(n, progress, "benchmark impact")
-    level = None
+    cases = []
     for i, kind in enumerate(kinds):
-        t = time.perf_counter()
         c = {"case": i, "kind": kind, "obs_seed": int(1_000_000 + 1000 * seed + i), "location": "everywhere",
              "value": None}
-        truth = setup
         if kind == "dense_boulder":
             c["value"] = float(rng.uniform(2.0, 3.0))
-            truth = dataclasses.replace(setup, boulder=dataclasses.replace(
-                setup.boulder, density=setup.boulder.density * c["value"]))
         elif kind != "null":
             spec = setup.mechanism_spec(kind)
             lo, hi = spec.allowed
             far = lo if abs(lo - spec.baseline) > abs(hi - spec.baseline) else hi
             c["value"] = float(spec.baseline + rng.uniform(0.4, 0.9) * (far - spec.baseline))
-            truth = setup.with_mechanism(kind, c["value"])
-        obs = simulator(truth, conds, seed=c["obs_seed"], cache_dir=cache, progress=False)
-        if "status" in obs:
-            obs = obs[obs["status"] == "ok"]
-        obs = obs.reset_index(drop=True)
+        cases.append(c)
+    return cases
+
+
+def impact_truth(case: dict, setup):
+    """The set-up the recordings of ``case`` come from (its hidden mechanism switched on)."""
+    import dataclasses
+    if case["kind"] == "null":
+        return setup
+    if case["kind"] == "dense_boulder":
+        return dataclasses.replace(setup, boulder=dataclasses.replace(
+            setup.boulder, density=setup.boulder.density * case["value"]))
+    return setup.with_mechanism(case["kind"], case["value"])
+
+
+def impact_observations(case: dict, truth, conds: pd.DataFrame, simulator, cache) -> pd.DataFrame:
+    """The recordings of a case: ``conds`` simulated on the truth, spread over IMPACT_OBS_BEDS beds.
+
+    The beds and points come from the case's own seeds (``obs_seed + 100000 k`` for bed k), never
+    from the diagnosis's; a simulator without a ``bed_seed`` argument (a stand-in) gets one call.
+    Impacts that did not end ``ok`` are dropped, as a field campaign drops failed recordings.
+    """
+    import inspect
+    if "bed_seed" in inspect.signature(simulator).parameters:
+        parts = [simulator(truth, conds.iloc[k::IMPACT_OBS_BEDS], seed=case["obs_seed"] + 100_000 * k,
+                           bed_seed=case["obs_seed"] + 100_000 * k, cache_dir=cache, progress=False)
+                 for k in range(IMPACT_OBS_BEDS)]
+        obs = pd.concat(parts).sort_index()
+        case["obs_bed_porosity"] = [round(float(p.attrs.get("impact_sim", {}).get("bed_porosity", np.nan)), 4)
+                                    for p in parts]
+    else:
+        obs = simulator(truth, conds, seed=case["obs_seed"], cache_dir=cache, progress=False)
+    if "status" in obs:
+        obs = obs[obs["status"] == "ok"]
+    return obs.reset_index(drop=True)
+
+
+def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_obs: int = None):
+    from .core import Diagnosis
+    from .impact import ImpactLevel
+    from .report import write_report
+    n_obs = IMPACT_N_OBSERVED if n_obs is None else n_obs
+    if simulator is None:
+        from .impact_sim import IMPACT_MECHANISMS, simulate_impacts
+        simulator = simulate_impacts
+        setup = setup or impact_setup()
+        names = list(IMPACT_MECHANISMS)
+    else:
+        names = list(simulator.mechanisms)
+    specs = impact_cases(n, seed, setup, names)
+    conds = impact_conditions(np.random.default_rng(seed + 1), n_obs)
+    cache = out / "cache"
+    rows = []
+    bar = _bar(n, progress, "benchmark impact")
+    level = None
+    for c in specs:
+        t = time.perf_counter()
+        obs = impact_observations(c, impact_truth(c, setup), conds, simulator, cache)
         if level is None:
-            level = ImpactLevel(obs, setup, simulator=simulator, cache_dir=cache)
+            level = ImpactLevel(obs, setup, simulator=simulator, cache_dir=cache, replicates=IMPACT_REPLICATES)
         else:  # same conditions: keep the level (and its cached simulations), swap the recordings
             level.observed = obs
-        result, samples = Diagnosis(level, seed=0).run(level.observed)
+        result, samples = Diagnosis(level, seed=0, refine=IMPACT_REFINE).run(level.observed)
         if reports:
-            write_report(result, samples, level, out / f"case_{i:03d}")
-        if kind == "null":
+            write_report(result, samples, level, out / f"case_{c['case']:03d}")
+        if c["kind"] == "null":
             correct = result.verdict == "consistent"
-        elif kind in OUT_OF_CATALOGUE:
+        elif c["kind"] in OUT_OF_CATALOGUE:
             correct = result.verdict in ("unexplained", "consistent")
         else:
-            correct = result.verdict == "missing_physics" and result.mechanism["name"] == kind
+            correct = result.verdict == "missing_physics" and result.mechanism["name"] == c["kind"]
         rows.append(_row(c, result, correct, time.perf_counter() - t))
+        log.info("impact case %d (%s %s): %s, %.0f s", c["case"], c["kind"], c["value"], rows[-1]["predicted"],
+                 rows[-1]["seconds"])
+        (out / "cases_so_far.json").write_text(json.dumps(rows, indent=1, default=str))
         if bar is not None:
             bar.update(1)
     if bar is not None:

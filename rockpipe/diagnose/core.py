@@ -17,7 +17,8 @@ from typing import Protocol
 import numpy as np
 
 from . import fit as fitmod
-from .locate import FDR, Component, chi2_discrepancy, compare_components, mismatch_list, realisation_variance
+from .locate import (FDR, Component, Realisations, chi2_discrepancy, compare_components, mismatch_list,
+                     realisation_check, realisations)
 from .name import Candidate, component_moments, rank_candidates
 
 log = logging.getLogger(__name__)
@@ -36,6 +37,10 @@ MIN_DEVIANCE_REMOVED = 0.9
 MAX_RESIDUAL_EFFECT = 0.3
 #: Bisection steps of the parameter fit around the grid minimum (2 simulations each).
 REFINE = 5
+#: Smallest Monte Carlo p-value of the realisation check of an ensemble candidate (:func:`locate.realisation_check`).
+MIN_REALISATION_P = 0.2
+#: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate.
+BOOTSTRAP_VALUES = 7
 
 
 class Level(Protocol):
@@ -156,12 +161,15 @@ class Diagnosis:
         # -- name: signatures of every candidate ------------------------------------------
         cands = lv.candidates()
         obs_m, base_m = component_moments(obs_f, comps), component_moments(base_f, comps)
-        signatures = {}
+        signatures, realisation = {}, {}
         for k, cand in enumerate(cands):
             for j, probe in enumerate(cand.probes):
                 sim = self._sim(cand, probe, self._seed(cand, cands, j), f"signature {cand.label}")
                 signatures[(cand.label, probe)] = component_moments(lv.features(sim), comps)
-        ranked = rank_candidates(obs_m, base_m, signatures, cands, comps)
+                rv = self._realisation_var(sim, comps)
+                if rv:
+                    realisation[(cand.label, probe)] = rv
+        ranked = rank_candidates(obs_m, base_m, signatures, cands, comps, realisation)
 
         # -- model it: grid fit of the leading candidates -------------------------------------
         by_label = {c.label: c for c in cands}
@@ -172,7 +180,7 @@ class Diagnosis:
             cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
             grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
             est = fitmod.profile_estimate(grid, chi2, cand.allowed)
-            est.update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
+            est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
             fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
             fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
             table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
@@ -182,17 +190,27 @@ class Diagnosis:
             entry["chi2_fitted"] = round(chi2_1, 3)
             entry["n_significant_after"] = int(table1["significant"].sum())
             entry["explains"] = explains(table1, chi2_0, chi2_1)
-            modelled.append((entry, cand, fitted, table1, chi2_1))
+            if rv is not None and len(fitted.parts) >= 3:
+                # an ensemble: per-component checks with the realisation variance tolerate any pattern
+                # of shifts; the recordings must also look like one more realisation as a whole
+                check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts],
+                                          [c.key for c in comps])
+                entry["realisation_check"] = check
+                entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
+            modelled.append((entry, cand, fitted, table1, chi2_1, grid, grid_s))
 
         explaining = [m for m in modelled if m[0]["explains"]]
         if explaining:
             verdict = "missing_physics"
-            entry, cand, fitted, table1, chi2_1 = min(explaining, key=lambda m: m[4])
+            entry, cand, fitted, table1, chi2_1, grid, grid_s = min(explaining, key=lambda m: m[4])
         elif modelled:
             verdict = "unexplained"
-            entry, cand, fitted, table1, chi2_1 = min(modelled, key=lambda m: m[4])
+            entry, cand, fitted, table1, chi2_1, grid, grid_s = min(modelled, key=lambda m: m[4])
         else:
             verdict, entry, cand, fitted, table1, chi2_1 = "unexplained", None, None, None, None, None
+        if entry is not None and self.bootstrap > 0:
+            # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
+            entry["estimate"].update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
 
         fit_after = dict(fit_before)
         if fitted is not None:
@@ -267,7 +285,14 @@ class Diagnosis:
         """
         lv = self.level
         rng = np.random.default_rng(self.seed + 99)
+        obs_f = lv.features(observed)
         rvs = [self._realisation_var(gs, comps) for gs in grid_s]
+        dev = [chi2_discrepancy(obs_f, lv.features(gs), comps, rv) for gs, rv in zip(grid_s, rvs)]
+        # the re-fit of a replicate only sees the evaluated values nearest the minimum (the bisection
+        # steps crowd them there): the far grid values cost a re-featurisation each and never win
+        i0 = int(np.argmin(dev))
+        keep = np.sort(np.argsort(np.abs(np.arange(len(grid)) - i0), kind="stable")[:BOOTSTRAP_VALUES])
+        grid, grid_s, rvs = np.asarray(grid)[keep], [grid_s[k] for k in keep], [rvs[k] for k in keep]
         ests = []
         for _ in range(self.bootstrap):
             ob_f = lv.features(lv.resample(observed, rng))
@@ -277,23 +302,23 @@ class Diagnosis:
             ests.append(fitmod.profile_estimate(grid, c, allowed)["estimate"])
         lo, hi = np.percentile(ests, [2.5, 97.5])
         # the resolution of the evaluated values around the minimum is a floor of the uncertainty
-        i = int(np.argmin([chi2_discrepancy(lv.features(observed), lv.features(gs), comps, rv)
-                           for gs, rv in zip(grid_s, rvs)]))
+        i = int(np.argmin([dev[k] for k in keep]))
         step = 0.5 * max(grid[min(i + 1, len(grid) - 1)] - grid[i], grid[i] - grid[max(i - 1, 0)])
         lo, hi = min(lo, grid[i] - step), max(hi, grid[i] + step)
         return {"low": float(max(lo, allowed[0])), "high": float(min(hi, allowed[1])),
-                "interval": f"bootstrap percentile ({self.bootstrap} resamples), at least +/- half the local grid step"}
+                "interval": f"bootstrap percentile ({self.bootstrap} resamples over the {len(grid)} evaluated values "
+                            f"nearest the minimum), at least +/- half the local grid step"}
 
-    def _realisation_var(self, sample, comps) -> dict | None:
-        """Between-realisation variance of the component means of an ensemble sample (else None).
+    def _realisation_var(self, sample, comps) -> Realisations | None:
+        """Per-realisation component means of an ensemble sample (else None).
 
         An ensemble over random fields (``sample.parts``) predicts the mean of one unknown
-        realisation only up to the realisations' scatter; see :func:`locate.realisation_variance`.
+        realisation only up to the realisations' scatter; see :class:`locate.Realisations`.
         """
         parts = getattr(sample, "parts", ())
         if len(parts) < 2:
             return None
-        return realisation_variance([self.level.features(p) for p in parts], comps)
+        return realisations([self.level.features(p) for p in parts], comps)
 
     def _seed(self, cand, cands, j):
         return self.seed + 1000 * (cands.index(cand) + 1) + j
@@ -310,7 +335,8 @@ def explains(table_after, chi2_before: float, chi2_after: float) -> bool:
     It must lower the deviance and either leave no significant component at all, or remove at least
     :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no significant component with an
     effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise recordings can still detect a small
-    residual offset: that is an estimate off by a little, not missing physics).
+    residual offset: that is an estimate off by a little, not missing physics). An ensemble candidate
+    must also pass the realisation check (:data:`MIN_REALISATION_P`, applied in :meth:`Diagnosis.run`).
     """
     if not chi2_after < chi2_before or chi2_before <= 0:
         return False

@@ -10,8 +10,8 @@
   pointwise log-likelihood matrices (draws x observations) of the same
   observations.
 * :func:`kde_log_likelihood`: the pointwise log predictive density of each
-  observation under a simulated sample split into draws (one Gaussian KDE
-  per draw).
+  observation under bootstrap draws of a simulated sample (one Gaussian KDE
+  of the whole sample, bootstrap weights per draw).
 * :func:`energy_distances`: energy distance per component (scipy).
 """
 
@@ -77,16 +77,26 @@ def profile_estimate(values, chi2, allowed) -> dict:
             "high": float(min(high, hi_a)), "chi2_min": float(y[i]), "at_edge": bool(i in (0, len(x) - 1))}
 
 
-def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlier: float = 0.01) -> np.ndarray:
-    """Pointwise log predictive density of observations under draws of a simulated sample.
+def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlier: float = 0.01,
+                       seed: int = 0, bootstrap: bool = True) -> np.ndarray:
+    """Pointwise log predictive density of observations under bootstrap draws of a simulated sample.
 
-    The simulated sample is split into ``draws`` equal parts (the Monte Carlo
-    uncertainty of the predictive stands in for posterior draws); each part
-    gives a Gaussian KDE (Scott's bandwidth). The predictive density is the
-    robust mixture ``(1 - eps) KDE + eps N(mean, 4 cov)`` with the mean and
-    covariance of observations and simulations pooled, so an observation
-    far outside the simulated range (or a model that never reaches it) gets a
-    finite, comparable density.
+    The predictive density is a Gaussian KDE of the whole simulated sample (Scott's bandwidth matrix
+    ``n^(-2/(k+4)) cov``, fixed for every draw), mixed robustly as ``(1 - eps) KDE + eps N(mean, 4 cov)``
+    (mean and covariance of observations and simulations pooled, so an observation far outside the
+    simulated range, or a model that never reaches it, gets a finite, comparable density). The
+    Monte Carlo uncertainty of the predictive stands in for posterior draws: draw ``t`` weights the
+    simulated points by a multinomial bootstrap of the sample (``seed``).
+
+    Why not one KDE per disjoint part of the sample (the earlier construction): the draws of PSIS-LOO
+    are importance-weighted by ``1 / p_t(y_i)``, so ``elpd_i`` is close to the harmonic mean of the
+    draws' densities, dominated by the worst draw. Parts of 150 points each give noisy KDEs with
+    holes, and a narrow, peaked predictive (the stops of a dissipative run-out zone, the heights of
+    rolling boulders at a line) was penalised for its parts' noise, not for its fit: on one
+    zone-dissipation case the heights at a line *above* the zone, identical in distribution under
+    both models, scored -1073 nats against the fitted model. Bootstrap draws of the whole sample
+    with one bandwidth vary only by the Monte Carlo error, so ``elpd_loo`` is close to the log
+    score of the full-sample predictive, and a better fit is not penalised.
 
     Parameters
     ----------
@@ -95,15 +105,20 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
     sim : ndarray (n_sim, k)
         Simulated values.
     draws : int
-        Number of parts.
+        Number of bootstrap draws.
     outlier : float
         Weight ``eps`` of the broad component [-].
+    seed : int
+        Seed of the bootstrap weights.
+    bootstrap : bool
+        False: every draw is the KDE of the whole sample (equal weights).
 
     Returns
     -------
     ndarray (draws, n_obs)
         Log densities [log of 1 / units^k].
     """
+    from scipy.special import logsumexp
     obs = np.asarray(obs, float)
     obs = obs[:, None] if obs.ndim == 1 else obs
     sim = np.asarray(sim, float)
@@ -114,21 +129,26 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
     cov = np.atleast_2d(np.cov(pooled.T)) if len(pooled) > 1 else np.eye(k)
     cov = 4.0 * cov + 1e-9 * np.eye(k)
     broad = stats.multivariate_normal(pooled.mean(0), cov, allow_singular=True).logpdf(obs)
-    broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,))
-    out = np.tile(broad + np.log(outlier), (draws, 1))
-    parts = np.array_split(np.arange(len(sim)), draws)
-    for j, idx in enumerate(parts):
-        part = sim[idx]
-        if len(part) <= k + 1 or np.any(part.std(0) == 0):
-            continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            try:
-                kde = stats.gaussian_kde(part.T)
-                dens = np.atleast_1d(kde.logpdf(obs.T))
-            except (np.linalg.LinAlgError, ValueError):
-                continue
-        out[j] = np.logaddexp(np.log1p(-outlier) + dens, broad + np.log(outlier))
+    broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,)) + np.log(outlier)
+    out = np.tile(broad, (draws, 1))
+    m = len(sim)
+    if m <= k + 1 or np.any(sim.std(0) == 0):
+        return out
+    h = np.atleast_2d(np.cov(sim.T)) * m ** (-2.0 / (k + 4))
+    try:
+        chol = np.linalg.cholesky(h)
+    except np.linalg.LinAlgError:
+        return out
+    # log kernel of every (observation, simulated point) pair, in the whitened coordinates
+    wo = np.linalg.solve(chol, obs.T).T
+    ws = np.linalg.solve(chol, sim.T).T
+    sq = (wo ** 2).sum(1)[:, None] + (ws ** 2).sum(1)[None, :] - 2.0 * wo @ ws.T
+    logk = -0.5 * np.maximum(sq, 0.0) - 0.5 * k * np.log(2 * np.pi) - np.log(np.diag(chol)).sum()
+    rng = np.random.default_rng(seed)
+    for t in range(draws):
+        wgt = rng.multinomial(m, np.full(m, 1.0 / m)) / m if bootstrap else np.full(m, 1.0 / m)
+        dens = logsumexp(logk, b=wgt[None, :], axis=1)
+        out[t] = np.logaddexp(np.log1p(-outlier) + dens, broad)
     return out
 
 

@@ -7,11 +7,14 @@ observed sample of a component is compared with the simulated predictive
 sample of the same component:
 
 * effect size: standardized mean difference ``d = (mean_obs - mean_sim) / sd_sim``;
-* evidence: a Welch z-test of the means and, for continuous quantities, the
-  two-sample Kolmogorov-Smirnov test, combined by Bonferroni
-  (``p = min(1, 2 min(p_z, p_KS))``);
+* evidence: a z-test of the means under the null (:func:`null_z`, the simulated
+  variance for both means) and, for continuous quantities, the two-sample
+  Kolmogorov-Smirnov test, combined by Bonferroni (``p = min(1, 2 min(p_z, p_KS))``);
 * multiplicity: Benjamini-Hochberg over every component of a diagnosis
-  (:func:`benjamini_hochberg`).
+  (:func:`benjamini_hochberg`); a located mismatch also needs ``|d|`` or the KS
+  distance >= :data:`MIN_EFFECT`;
+* ensembles over random fields: :class:`Realisations`, the low-rank deviance
+  :func:`lowrank_deviance` and the Monte Carlo :func:`realisation_check`.
 
 See docs/diagnose.md ("Locate").
 """
@@ -34,17 +37,28 @@ log = logging.getLogger(__name__)
 FDR = 0.01
 #: Fewest values on each side for a component to be tested.
 MIN_COUNT = 8
+#: Smallest effect a located mismatch must have: the absolute standardized mean difference or the KS distance [-].
+#: Below it a "significant" difference is not practically relevant (and, with heavy-tailed quantities,
+#: it is where the tests are least reliable).
+MIN_EFFECT = 0.1
 
 
 @dataclass(frozen=True)
 class Component:
-    """One (quantity, stratum) of a level; ``binary`` for 0/1 indicators (counts, fractions)."""
+    """One (quantity, stratum) of a level; ``binary`` for 0/1 indicators (counts, fractions).
+
+    ``shape_test`` False: only the mean is tested (no KS), for values that are not i.i.d. draws of
+    one distribution, e.g. deviations from the sample's own median, whose distribution depends on
+    the sample size through the median's error (KS then flags a 300-value sample against a
+    3000-value one even when both come from the same model).
+    """
 
     quantity: str
     where: str
     binary: bool = False
     #: Numeric position of the stratum along its covariate (for residual plots), e.g. distance [m].
     position: float = float("nan")
+    shape_test: bool = True
 
     @property
     def key(self) -> tuple[str, str]:
@@ -103,14 +117,33 @@ def standardized_mean_difference(obs: np.ndarray, sim: np.ndarray, binary: bool 
     return float((obs.mean() - sim.mean()) / sd)
 
 
+def null_z(obs: np.ndarray, sim: np.ndarray, extra_var: float = 0.0) -> float:
+    """z statistic of ``mean(obs) - mean(sim)`` under the null "the recordings are draws of the model" [-].
+
+    Under that null both means share the simulated distribution's variance, which the large simulated
+    sample estimates far better than the recordings do: with a heavy-tailed quantity (passing heights,
+    where a few boulders fly high) a sample of a few hundred recordings usually misses the tail, so
+    its own variance is too small and a Welch z would be anti-conservative (it raised 5 of 40 null
+    checks of H_max above p = 0.01 on the synthetic slope). ``extra_var`` as in :func:`welch_z`.
+    """
+    vs = sim.var(ddof=1) if len(sim) > 1 else 0.0
+    if vs == 0.0:
+        vs = np.concatenate([obs, sim]).var(ddof=1) if len(obs) + len(sim) > 1 else 0.0
+    se = float(np.sqrt(vs * (1.0 / len(obs) + 1.0 / len(sim)) + max(float(extra_var), 0.0)))
+    diff = float(obs.mean() - sim.mean())
+    if se == 0.0:
+        return 0.0 if diff == 0.0 else float(np.sign(diff) * np.inf)
+    return diff / se
+
+
 def component_pvalue(obs: np.ndarray, sim: np.ndarray, binary: bool, extra_var: float = 0.0) -> float:
-    """Two-sided p-value of "same distribution": Welch z of the means, combined with KS when continuous.
+    """Two-sided p-value of "same distribution": z of the means (:func:`null_z`), with KS when continuous.
 
     With a between-realisation variance (``extra_var`` > 0, an ensemble over random fields) only the
     z-test is used: the recordings come from one realisation, so they are not an i.i.d. sample of
     the ensemble's mixture distribution, which is what KS would test.
     """
-    z, _ = welch_z(obs, sim, extra_var)
+    z = null_z(obs, sim, extra_var)
     if binary or extra_var > 0:
         # Fisher's exact test for small counts would be nicer; the z-test is fine with MIN_COUNT per side.
         return float(2 * stats.norm.sf(abs(z))) if np.isfinite(z) else 0.0
@@ -140,8 +173,9 @@ def realisation_variance(part_features: list[dict], components: list[Component])
     over R realisations, while the recordings come from one unknown realisation. The recordings'
     mean then differs from the ensemble mean by the realisation-to-realisation scatter of the mean
     (variance ``v``) plus the error of the ensemble mean (``v / R``), which the Welch z must include.
-    ``v`` is estimated by the sample variance of the R part means (a slight over-estimate: it also
-    holds the Monte Carlo error of each part).
+    ``v`` is the method-of-moments (random-effects) estimate: the sample variance of the R part means
+    minus their mean Monte Carlo variance ``var_j / n_j`` (floored at 0), so the sampling error of
+    each part, already in the z's variance, is not counted twice.
 
     Parameters
     ----------
@@ -156,19 +190,207 @@ def realisation_variance(part_features: list[dict], components: list[Component])
     """
     out = {}
     for c in components:
-        means = []
+        means, mc = [], []
         for f in part_features:
             a = np.asarray(f.get(c.key, []), float)
             a = a[np.isfinite(a)]
             if len(a) >= 2:
                 means.append(float(a.mean()))
+                mc.append(float(a.var(ddof=1)) / len(a))
         if len(means) >= 2:
-            out[c.key] = float(np.var(means, ddof=1)) * (1.0 + 1.0 / len(means))
+            v = max(float(np.var(means, ddof=1)) - float(np.mean(mc)), 0.0)
+            out[c.key] = v * (1.0 + 1.0 / len(means))
     return out
 
 
+@dataclass
+class Realisations:
+    """Per-realisation component means of an ensemble over random fields (terrain roughness).
+
+    Attributes
+    ----------
+    means : dict
+        ``{component key: ndarray (R,)}`` mean of each realisation's values [unit of the component],
+        for the components with at least 2 values in every realisation.
+    var : dict
+        ``{component key: v (1 + 1/R)}`` (:func:`realisation_variance`), the diagonal used by the
+        per-component checks.
+    mc : dict
+        ``{component key: mean Monte Carlo variance of a realisation's mean}`` [unit^2].
+    """
+
+    means: dict
+    var: dict
+    mc: dict = None
+
+    @property
+    def n(self) -> int:
+        return len(next(iter(self.means.values()))) if self.means else 0
+
+    def deviations(self, keys) -> np.ndarray:
+        """(K, R) realisation deviations of the component means, rows in ``keys`` order.
+
+        The deviations of the realisation means from their average, each row scaled by
+        ``sqrt(f_k)``, ``f_k = max(0, 1 - mc_k / var_k)`` the share of their scatter that is not the
+        Monte Carlo error of the part means (:func:`realisation_shares`): at a small amplitude the
+        parts differ mostly by sampling noise, whose span would otherwise let the ensemble absorb
+        any pattern (it named forests and a zone dissipation "roughness" in the seed-4099 run).
+        """
+        d = np.array([self.means[k] for k in keys], float).reshape(len(keys), self.n)
+        d = d - d.mean(1, keepdims=True)
+        if self.mc:
+            d = d * realisation_shares(d, np.array([self.mc.get(k, 0.0) for k in keys]))[:, None]
+        return d
+
+
+def realisation_shares(dev: np.ndarray, mc: np.ndarray) -> np.ndarray:
+    """``sqrt(max(0, 1 - mc_k / var_k))`` [-] per row of realisation deviations ``dev`` (K, R).
+
+    ``var_k`` is the sample variance of row k, ``mc_k`` the Monte Carlo variance of one part mean:
+    the method-of-moments share of the scatter due to the realisations (as in
+    :func:`realisation_variance`), as a scale of the standard deviation.
+    """
+    v = dev.var(1, ddof=1) if dev.shape[1] > 1 else np.zeros(len(dev))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(v > 0, 1.0 - np.asarray(mc, float) / v, 0.0)
+    return np.sqrt(np.clip(f, 0.0, 1.0))
+
+
+def realisations(part_features: list[dict], components: list[Component]) -> Realisations:
+    """:class:`Realisations` of an ensemble from its parts' features."""
+    means, mc = {}, {}
+    for c in components:
+        m, v = [], []
+        for f in part_features:
+            a = np.asarray(f.get(c.key, []), float)
+            a = a[np.isfinite(a)]
+            if len(a) < 2:
+                break
+            m.append(float(a.mean()))
+            v.append(float(a.var(ddof=1)) / len(a))
+        else:
+            if len(m) >= 2:
+                means[c.key] = np.array(m)
+                mc[c.key] = float(np.mean(v))
+    return Realisations(means, realisation_variance(part_features, components), mc)
+
+
+def lowrank_deviance(r: np.ndarray, var: np.ndarray, V: np.ndarray) -> tuple[float, float]:
+    """``-2 log`` Gaussian density of residuals ``r`` with covariance ``diag(var) + V V^T`` (up to constants).
+
+    The realisation effect of a random field is one draw shared by every component, so its
+    covariance across components is ``V V^T`` of low rank (V: the realisations' deviations, scaled):
+    it can absorb a mismatch only along the patterns the realisations actually make, not any
+    pattern component by component (a diagonal variance would let a large realisation scatter in
+    lateral position "explain" a side slope). Woodbury identity, ``M = I + V^T diag(var)^-1 V``.
+
+    Returns
+    -------
+    (quadratic form [-], log det M [-]) -- the full criterion is their sum plus ``sum log var``.
+    """
+    r = np.asarray(r, float)
+    var = np.asarray(var, float)
+    V = np.asarray(V, float).reshape(len(r), -1)
+    Vw = V / var[:, None]
+    M = np.eye(V.shape[1]) + V.T @ Vw
+    b = Vw.T @ r
+    quad = float(r @ (r / var) - b @ np.linalg.solve(M, b))
+    return max(quad, 0.0), float(np.linalg.slogdet(M)[1])
+
+
+def conditional_z(obs: dict, sim: dict, components: list[Component], rz: "Realisations") -> dict:
+    """z of each component given all the others under the low-rank realisation model [-].
+
+    With ``C = diag(se^2) + V V^T`` (:func:`lowrank_deviance`) and residuals ``r`` of the means,
+    ``z_k = (C^-1 r)_k / sqrt((C^-1)_kk)`` is the standardized residual of component k against its
+    prediction from the other components (N(0, 1) under the model). A diagonal realisation variance
+    per component tolerates any shift the realisations make in *some* realisation; this asks whether
+    the shift of component k is the one the realisation implied by the *other* components makes.
+
+    Returns
+    -------
+    dict
+        ``{component key: z}`` for the components of ``rz.means`` that are tested.
+    """
+    keys, r, var = [], [], []
+    for c in components:
+        if c.key not in rz.means:
+            continue
+        a = np.asarray(obs.get(c.key, []), float)
+        b = np.asarray(sim.get(c.key, []), float)
+        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+        if len(a) < MIN_COUNT or len(b) < 2:
+            continue
+        _, se = welch_z(a, b)
+        if se <= 0:
+            continue
+        keys.append(c.key)
+        r.append(float(a.mean() - b.mean()))
+        var.append(se * se)
+    if len(keys) < 2 or rz.n < 2:
+        return {}
+    R = rz.n
+    V = rz.deviations(keys) * np.sqrt((1.0 + 1.0 / R) / (R - 1))
+    Ci = np.linalg.inv(np.diag(var) + V @ V.T)
+    z = (Ci @ np.array(r)) / np.sqrt(np.diag(Ci))
+    return dict(zip(keys, z.tolist()))
+
+
+def realisation_check(obs: dict, parts: list[dict], keys=None) -> dict:
+    """Do the recordings look like one more realisation of an ensemble? A Monte Carlo test.
+
+    The statistic is the low-rank deviance (:func:`lowrank_deviance`, quadratic part) of a sample
+    against the other realisations: each realisation j against the R - 1 others (the reference, with
+    its own sampling error), and the recordings against all R. ``p = (1 + #{q_j >= q_obs}) / (R + 1)``.
+
+    Parameters
+    ----------
+    obs : dict
+        Features of the recordings.
+    parts : list of dict
+        Features of each realisation (R >= 3).
+    keys : list, optional
+        Component keys (default: those with >= 2 values in the recordings and in every part).
+
+    Returns
+    -------
+    dict
+        q_obs, q_parts (list), p.
+    """
+    keys = [k for k in (obs if keys is None else keys) if len(np.asarray(obs.get(k, []))) >= MIN_COUNT
+            and all(len(np.asarray(f.get(k, []))) >= 2 for f in parts)]
+    keys = [k for k in keys if np.var(np.concatenate([np.asarray(f[k], float) for f in parts])) > 0]
+    n_obs = {k: len(np.asarray(obs[k])) for k in keys}
+
+    def stat(sample, sample_n, refs):
+        pooled = {k: np.concatenate([np.asarray(f[k], float) for f in refs]) for k in keys}
+        mu = np.array([pooled[k].mean() for k in keys])
+        # the variance of one value: the references', or (a stratum they never reach, e.g. an indicator
+        # that is 0 in all of them) the references' and the sample's together
+        v1 = np.array([pooled[k].var(ddof=1) or np.concatenate([pooled[k], np.asarray(sample[k], float)]).var(ddof=1)
+                       for k in keys])
+        var = v1 * np.array([1.0 / sample_n[k] + 1.0 / len(pooled[k]) for k in keys])
+        sample_means = np.array([np.mean(sample[k]) for k in keys])
+        dev = np.array([[np.mean(f[k]) for f in refs] for k in keys])
+        dev = dev - dev.mean(1, keepdims=True)
+        mc = np.array([np.mean([np.var(np.asarray(f[k], float), ddof=1) / len(f[k]) for f in refs]) for k in keys])
+        dev = dev * realisation_shares(dev, mc)[:, None]
+        R = len(refs)
+        V = dev * np.sqrt((1.0 + 1.0 / R) / (R - 1))
+        return lowrank_deviance(sample_means - mu, np.maximum(var, 1e-300), V)[0]
+
+    q_obs = stat(obs, n_obs, parts)
+    q_parts = []
+    for j in range(len(parts)):
+        others = parts[:j] + parts[j + 1:]
+        q_parts.append(stat(parts[j], {k: len(np.asarray(parts[j][k])) for k in keys}, others))
+    p = (1 + sum(q >= q_obs for q in q_parts)) / (len(parts) + 1)
+    return {"q_obs": round(q_obs, 3), "q_parts": [round(q, 3) for q in q_parts], "p": float(p),
+            "n_components": len(keys)}
+
+
 def compare_components(obs: dict, sim: dict, components: list[Component], fdr: float = FDR,
-                       realisation_var: dict | None = None) -> pd.DataFrame:
+                       realisation_var: dict | None = None, min_effect: float = MIN_EFFECT) -> pd.DataFrame:
     """Stratified predictive check of every component.
 
     Parameters
@@ -181,14 +403,23 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         Benjamini-Hochberg false-discovery rate.
     realisation_var : dict, optional
         ``{component key: variance [unit^2]}`` added to the variance of the simulated mean (an
-        ensemble over random-field realisations, :func:`realisation_variance`).
+        ensemble over random-field realisations, :func:`realisation_variance`), or a
+        :class:`Realisations`: then the components it holds are tested by :func:`conditional_z`.
+    min_effect : float
+        A component is significant when ``q <= fdr`` and its absolute effect size or KS distance is at
+        least this [-] (:data:`MIN_EFFECT`).
 
     Returns
     -------
     pandas.DataFrame
         One row per tested component: quantity, where, binary, position, n_obs, n_sim,
-        mean_obs, mean_sim, effect_size (standardized mean difference), z, p, q, significant.
+        mean_obs, mean_sim, effect_size (standardized mean difference), ks (KS distance, 0 for
+        indicators), z (:func:`null_z`), p, q, significant.
     """
+    cond = {}
+    if isinstance(realisation_var, Realisations):
+        cond = conditional_z(obs, sim, components, realisation_var)
+        realisation_var = realisation_var.var
     rows = []
     for c in components:
         a = np.asarray(obs.get(c.key, []), float)
@@ -197,15 +428,22 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         if len(a) < MIN_COUNT or len(b) < 2:   # an observed stratum the model hardly reaches is still tested
             continue
         ev = (realisation_var or {}).get(c.key, 0.0)
-        z, _ = welch_z(a, b, ev)
+        z = null_z(a, b, ev)
+        mean_only = c.binary or not c.shape_test
+        ks = 0.0 if mean_only else float(stats.ks_2samp(a, b).statistic)
+        p = component_pvalue(a, b, mean_only, ev)
+        if c.key in cond:                       # an ensemble: the component given the others (low-rank)
+            z, ks = cond[c.key], 0.0
+            p = float(2 * stats.norm.sf(abs(z)))
         rows.append({"quantity": c.quantity, "where": c.where, "binary": c.binary, "position": c.position,
                      "n_obs": len(a), "n_sim": len(b), "mean_obs": float(a.mean()), "mean_sim": float(b.mean()),
-                     "effect_size": standardized_mean_difference(a, b, c.binary), "z": float(z),
-                     "p": component_pvalue(a, b, c.binary, ev)})
+                     "effect_size": standardized_mean_difference(a, b, c.binary), "ks": ks, "z": float(z),
+                     "p": p})
     table = pd.DataFrame(rows, columns=["quantity", "where", "binary", "position", "n_obs", "n_sim", "mean_obs",
-                                        "mean_sim", "effect_size", "z", "p"])
+                                        "mean_sim", "effect_size", "ks", "z", "p"])
     table["q"] = benjamini_hochberg(table["p"].to_numpy())
-    table["significant"] = table["q"] <= fdr
+    big = np.maximum(table["effect_size"].abs().to_numpy(float), table["ks"].to_numpy(float)) >= min_effect
+    table["significant"] = (table["q"] <= fdr) & big
     return table
 
 
@@ -222,9 +460,18 @@ def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
                      realisation_var: dict | None = None) -> float:
     """Sum over components of the squared Welch z of the means [-] (the synthetic-likelihood deviance).
 
-    ``realisation_var`` as in :func:`compare_components`.
+    ``realisation_var`` as in :func:`compare_components`. A :class:`Realisations` gives the low-rank
+    Gaussian deviance of :func:`lowrank_deviance` over the components it holds (quadratic form plus
+    ``log det``: the realisation effect is one draw shared by all components). A plain dict of
+    variances (diagonal, one independent realisation effect per component) adds to each component
+    ``log(1 + v_k / se_k^2)`` (``se_k`` the Welch standard error without it): the deviance is then
+    ``-2 log`` of the Gaussian synthetic likelihood up to a constant, log-determinant included, so a
+    random-field ensemble cannot lower it just by widening its own predictive (a larger amplitude
+    means a larger realisation variance, which would otherwise tolerate any mismatch).
     """
     total = 0.0
+    lowrank = isinstance(realisation_var, Realisations) and realisation_var.n >= 2
+    lr_keys, lr_r, lr_var = [], [], []
     for c in components:
         a = np.asarray(obs.get(c.key, []), float)
         b = np.asarray(sim.get(c.key, []), float)
@@ -234,6 +481,24 @@ def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
         if len(b) < 2:
             total += 25.0      # the model (almost) never reaches an observed stratum: a 5-sigma miss
             continue
-        z, _ = welch_z(a, b, (realisation_var or {}).get(c.key, 0.0))
+        if lowrank:
+            z, se = welch_z(a, b)
+            if c.key in realisation_var.means and se > 0:
+                lr_keys.append(c.key)
+                lr_r.append(float(a.mean() - b.mean()))
+                lr_var.append(se * se)
+            else:
+                total += min(float(z) ** 2, 1e4) if np.isfinite(z) else 1e4
+            continue
+        ev = max(float((realisation_var or {}).get(c.key, 0.0)), 0.0)
+        z, se = welch_z(a, b, ev)
         total += min(float(z) ** 2, 1e4) if np.isfinite(z) else 1e4
+        if ev > 0:
+            se0_sq = se * se - ev
+            total += float(np.log(se * se / se0_sq)) if se0_sq > 0 else float(np.log1p(ev / 1e-12))
+    if lr_keys:
+        R = realisation_var.n
+        V = realisation_var.deviations(lr_keys) * np.sqrt((1.0 + 1.0 / R) / (R - 1))
+        quad, logdet = lowrank_deviance(np.array(lr_r), np.array(lr_var), V)
+        total += min(quad, 1e4 * len(lr_keys)) + logdet
     return total

@@ -9,12 +9,13 @@ it at a reference magnitude::
     s_k(theta) = (mean_k[mechanism at theta] - mean_k[baseline]) / sd_k[baseline]
 
 The observed mismatch is ``d_k = (mean_k[obs] - mean_k[baseline]) / sd_k[baseline]``
-with standard error ``e_k``. Each candidate is fitted by weighted least
-squares with one non-negative scale ``beta`` (``d ~ beta s``) at each
-simulated magnitude; the candidates are ranked by the residual chi-square
-``chi2_res = sum ((d_k - beta s_k) / e_k)^2`` (equivalently by the
-information criterion ``AIC = chi2_res + 2``, against ``chi2_0 = sum (d_k /
-e_k)^2`` for the baseline). See docs/diagnose.md ("Name").
+with standard error ``e_k``. Each candidate is fitted with one non-negative
+scale ``beta`` (``d ~ beta s``) at each simulated magnitude by minimising
+``-2 log`` of the Gaussian likelihood of the residual (observation error,
+signature noise and, for a random-field ensemble, the low-rank covariance of
+its realisations; :func:`fit_signature`); the candidates are ranked by that
+``chi2_res`` (equivalently by ``AIC = chi2_res + 2``, against ``chi2_0 =
+sum (d_k / e_k)^2`` for the baseline). See docs/diagnose.md ("Name").
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .locate import MIN_COUNT, Component
+from .locate import MIN_COUNT, Component, Realisations, lowrank_deviance
 
 log = logging.getLogger(__name__)
 
@@ -111,31 +112,77 @@ def signature_vector(sig_m: dict, base_m: dict, keys: list) -> tuple[np.ndarray,
     return np.array(s), np.array(w)
 
 
-def fit_signature(d: np.ndarray, e: np.ndarray, s: np.ndarray, w: np.ndarray, beta_max: float = 3.0) -> dict:
-    """Weighted least-squares scale of one signature: ``d ~ beta s`` with ``0 <= beta <= beta_max``.
+def fit_signature(d: np.ndarray, e: np.ndarray, s: np.ndarray, w: np.ndarray, beta_max: float = 3.0,
+                  U: np.ndarray | None = None) -> dict:
+    """Scale of one signature: ``d ~ beta s`` with ``0 <= beta <= beta_max``.
 
-    The variance of each term is ``e_k^2 + beta^2 w_k^2`` (observation plus signature noise),
-    solved by a few fixed-point iterations.
+    The residual ``d - beta s`` has covariance ``diag(e_k^2 + beta^2 w_k^2) + beta^2 U U^T``: observation
+    error, Monte Carlo noise of the signature and, for a random-field ensemble, the realisation
+    effect, one draw shared by all components whose covariance ``U U^T`` (U: the realisations'
+    standardized deviations, scaled by ``sqrt((1 + 1/R) / (R - 1))``; the shifts grow with the
+    magnitude like the signature) has the rank of the realisations. The criterion is ``-2 log`` of
+    that Gaussian likelihood relative to the observation error alone::
+
+        chi2_res = quad(beta) + log det M + sum_k log((e_k^2 + beta^2 w_k^2) / e_k^2)
+
+    (:func:`rockpipe.diagnose.locate.lowrank_deviance`), so widening the predictive costs its
+    log-determinant, and the realisations can absorb a mismatch only along the patterns they make.
+    ``beta`` minimises it on a grid of 121 values refined by a golden-section search.
 
     Returns
     -------
     dict
-        beta [-], chi2_res [-], chi2_0 [-], share_explained [-] (``1 - chi2_res / chi2_0``).
+        beta [-], chi2_res [-], chi2_0 [-], share_explained [-] (``1 - chi2_res / chi2_0``),
+        penalty [-] (the log-determinant part of chi2_res).
     """
     chi2_0 = float(np.sum((d / e) ** 2))
-    beta = 1.0
-    for _ in range(5):
+
+    def crit(beta):
         var = e ** 2 + beta ** 2 * w ** 2
-        den = float(np.sum(s * s / var))
-        beta = float(np.clip(np.sum(d * s / var) / den, 0.0, beta_max)) if den > 0 else 0.0
-    var = e ** 2 + beta ** 2 * w ** 2
-    chi2 = float(np.sum((d - beta * s) ** 2 / var))
-    return {"beta": beta, "chi2_res": chi2, "chi2_0": chi2_0,
+        pen = float(np.sum(np.log(var / e ** 2)))
+        if U is None or beta == 0.0:
+            return float(np.sum((d - beta * s) ** 2 / var)) + pen, pen
+        quad, logdet = lowrank_deviance(d - beta * s, var, beta * U)
+        return quad + pen + logdet, pen + logdet
+
+    betas = np.linspace(0.0, beta_max, 121)
+    vals = [crit(b)[0] for b in betas]
+    i = int(np.argmin(vals))
+    lo, hi = betas[max(i - 1, 0)], betas[min(i + 1, len(betas) - 1)]
+    g = (np.sqrt(5) - 1) / 2
+    for _ in range(20):
+        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+        if crit(a)[0] < crit(b)[0]:
+            hi = b
+        else:
+            lo = a
+    beta = 0.5 * (lo + hi)
+    if crit(beta)[0] > vals[i]:
+        beta = float(betas[i])
+    chi2, pen = crit(beta)
+    return {"beta": float(beta), "chi2_res": chi2, "chi2_0": chi2_0, "penalty": pen,
             "share_explained": float(1 - chi2 / chi2_0) if chi2_0 > 0 else 0.0}
 
 
+def realisation_matrix(rz: Realisations | None, base_m: dict, keys: list) -> np.ndarray | None:
+    """Scaled realisation deviations ``U`` (K, R) of a signature on ``keys``, in baseline sd units [-].
+
+    Rows of components some realisation does not reach are 0 (no realisation effect assumed there).
+    """
+    if rz is None or rz.n < 2:
+        return None
+    R = rz.n
+    U = np.zeros((len(keys), R))
+    have = [i for i, k in enumerate(keys) if k in rz.means]
+    if have:
+        dev = rz.deviations([keys[i] for i in have])
+        sd = np.array([np.sqrt(base_m[keys[i]][1]) or 1.0 for i in have])
+        U[have] = dev / sd[:, None]
+    return U * np.sqrt((1.0 + 1.0 / R) / (R - 1))
+
+
 def rank_candidates(obs_m: dict, base_m: dict, signatures: dict, candidates: list[Candidate],
-                    components: list[Component]) -> list[dict]:
+                    components: list[Component], realisation: dict | None = None) -> list[dict]:
     """Rank the candidates by how well their simulated signatures explain the observed mismatch.
 
     Parameters
@@ -146,6 +193,9 @@ def rank_candidates(obs_m: dict, base_m: dict, signatures: dict, candidates: lis
         ``{(candidate label, probe value): component moments}`` of the mechanism simulations.
     candidates : list of Candidate
     components : list of Component
+    realisation : dict, optional
+        ``{(candidate label, probe value): Realisations}`` of the ensemble simulations
+        (:func:`rockpipe.diagnose.locate.realisations`).
 
     Returns
     -------
@@ -163,7 +213,8 @@ def rank_candidates(obs_m: dict, base_m: dict, signatures: dict, candidates: lis
             if sig is None:
                 continue
             s, w = signature_vector(sig, base_m, keys)
-            fit = fit_signature(d, e, s, w)
+            U = realisation_matrix((realisation or {}).get((cand.label, probe)), base_m, keys)
+            fit = fit_signature(d, e, s, w, U=U)
             fit["probe"] = probe
             if best is None or fit["chi2_res"] < best["chi2_res"]:
                 best = fit

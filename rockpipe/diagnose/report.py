@@ -194,7 +194,8 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
     cands = [{"rank": c["rank"], "mechanism": c["mechanism"], "location": c["location"],
               "share explained": c["share_explained"], "AIC - baseline": c["delta_aic_baseline"],
               "estimate": (c.get("estimate") or {}).get("estimate"), "deviance fitted": c.get("chi2_fitted"),
-              "checks failing after": c.get("n_significant_after"), "explains": c.get("explains")}
+              "checks failing after": c.get("n_significant_after"),
+              "realisation check p": (c.get("realisation_check") or {}).get("p"), "explains": c.get("explains")}
              for c in result.candidates]
     fit_rows = []
     for lab, f in (("before (baseline)", result.fit_before), ("after (fitted)", result.fit_after)):

@@ -7,11 +7,14 @@ TOML file (:func:`rockpipe.trajectory.scenario.load_scenario`).
 
 Quantities (stratum in brackets): runout ``s`` and lateral position ``l``
 of the stop points along/across the mean downslope direction from the
-release (all), the lateral spread ``|l - l_ref|`` (all), the fraction of
+release (all), the lateral spread ``|l - l_ref|`` (all), the dispersions
+``|s - median s|`` and ``|l - median l|`` about the sample's own medians
+(all; robust to a shift of the whole sample, such as one roughness
+realisation makes), the fraction of
 boulders passing beyond distance ``d`` along the slope (five distances:
 the baseline's 10-90 % runout quantiles), the fraction stopping in each
-zone, and per evaluation line: H^max [m], Ec^max [kJ], speed [m/s] and the
-fraction of boulders crossing it.
+zone, and per evaluation line: H^max [m], its dispersion ``|H - median H|``,
+Ec^max [kJ], speed [m/s] and the fraction of boulders crossing it.
 
 Mechanisms (:data:`TRAJECTORY_MECHANISMS`): ``zone_dissipation`` (per
 zone), ``forest`` and ``terrain_roughness`` (per band along the slope), and
@@ -42,14 +45,21 @@ log = logging.getLogger(__name__)
 
 #: Runout quantiles of the baseline at which the pass-beyond fractions are tested [%].
 PASS_QUANTILES = (10, 30, 50, 70, 90)
-#: Number of bands along the slope for the area-located mechanisms.
-N_BANDS = 3
+#: Length of the candidate bands along the slope for the area-located mechanisms (fraction of the
+#: baseline's 97 % runout) and the step between their starts: overlapping bands, so an area that
+#: straddles the border of two adjacent bands still has a candidate centred on it.
+BAND_LENGTH = 1.0 / 3.0
+BAND_STEP = 1.0 / 6.0
 #: Correlation length of the roughness random field [m].
 ROUGHNESS_CORRELATION = 6.0
 #: Seed of the roughness realisation of the candidates (the field is one realisation of the mechanism).
 ROUGHNESS_SEED = 12345
-#: Random-field realisations averaged in a roughness candidate's simulation.
-ROUGHNESS_REALISATIONS = 4
+#: Random-field realisations averaged in a roughness candidate's simulation (the boulders are shared
+#: between them): the realisation effect is modelled by the span of their deviations, so more
+#: realisations span more of the patterns a new one can make (docs/diagnose.md).
+ROUGHNESS_REALISATIONS = 16
+#: Seed of the bootstrap weights of the PSIS-LOO draws (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
+LOO_SEED = 0
 #: Distances along the slope at which the pass-beyond fractions are tested, besides the quantiles
 #: (fractions of the baseline's 97 % runout).
 PASS_FRACTIONS = (0.15, 0.3, 0.45, 0.6, 0.75)
@@ -361,7 +371,8 @@ class TrajectoryLevel:
                 "extensions": self.ext is not None,
                 "downslope_direction": None if self._axis is None else [round(float(v), 5) for v in self._axis],
                 "release_origin": [float(v) for v in self._origin],
-                "bands": [list(b) for b in getattr(self, "bands", [])]}
+                "bands": [list(b) for b in getattr(self, "bands", [])],
+                "roughness_realisations": ROUGHNESS_REALISATIONS, "loo_bootstrap_seed": LOO_SEED}
 
     # -- simulation ------------------------------------------------------------------------
     def simulate(self, candidate: Candidate | None, value: float | None, seed: int,
@@ -456,8 +467,9 @@ class TrajectoryLevel:
         d = [float(np.round(f * s_end, 1)) for f in PASS_FRACTIONS]
         d += [float(np.round(np.percentile(s, q), 1)) for q in PASS_QUANTILES] if len(s) else []
         self.pass_distances = sorted(set(d))
-        edges = np.linspace(0.0, s_end, N_BANDS + 1)
-        self.bands = [(float(round(a)), float(round(b))) for a, b in zip(edges[:-1], edges[1:])]
+        length, step = BAND_LENGTH * s_end, BAND_STEP * s_end
+        starts = np.arange(0.0, s_end - length + 1e-6 * s_end, step)
+        self.bands = [(float(round(a)), float(round(a + length))) for a in starts]
 
     def _sl(self, xy):
         u = self._axis
@@ -470,7 +482,9 @@ class TrajectoryLevel:
         comps = []
         if observed.has_stops:
             comps += [Component("runout", "all", position=0.0), Component("lateral", "all", position=0.0),
-                      Component("lateral_spread", "all", position=0.0)]
+                      Component("lateral_spread", "all", position=0.0),
+                      Component("runout_dispersion", "all", position=0.0, shape_test=False),
+                      Component("lateral_dispersion", "all", position=0.0, shape_test=False)]
             comps += [Component("pass_beyond", f"s > {d:g} m", binary=True, position=d) for d in self.pass_distances]
             if len(self.zones.ids) > 1:
                 comps += [Component("stops_in_zone", f"zone {z}", binary=True, position=float(z))
@@ -479,6 +493,7 @@ class TrajectoryLevel:
             for k, name in enumerate(self.line_names):
                 pos = float(self._sl(np.asarray(self.line_points[k], float).mean(0)[None])[0][0])
                 comps += [Component("H_max", f"line {name}", position=pos),
+                          Component("H_dispersion", f"line {name}", position=pos, shape_test=False),
                           Component("Ec_max", f"line {name}", position=pos)]
                 if observed.has_speed:
                     comps.append(Component("speed", f"line {name}", position=pos))
@@ -487,7 +502,22 @@ class TrajectoryLevel:
         return comps
 
     def features(self, sample: TrajectorySample) -> dict:
+        """``{component key: per-boulder values}`` of a sample (cached on the sample, which is never mutated).
+
+        An ensemble's features are its parts' features concatenated (the pooled sample is the parts
+        concatenated in order), so each realisation's dispersions are about its own medians: the
+        pooled medians would put the realisations' shifts back into them.
+        """
         self._ensure_axis()
+        cache = sample.__dict__.setdefault("_features", {})
+        if id(self) in cache:
+            return cache[id(self)]
+        if sample.parts:
+            pf = [self.features(p) for p in sample.parts]
+            f = {key: np.concatenate([q.get(key, np.zeros(0)) for q in pf]) for key in dict.fromkeys(
+                k for q in pf for k in q)}
+            cache[id(self)] = f
+            return f
         f = {}
         xy = sample.stops[["x", "y"]].to_numpy()
         if len(xy):
@@ -495,6 +525,8 @@ class TrajectoryLevel:
             f[("runout", "all")] = s
             f[("lateral", "all")] = l
             f[("lateral_spread", "all")] = np.abs(l - self.l_ref)
+            f[("runout_dispersion", "all")] = _dispersion(s)
+            f[("lateral_dispersion", "all")] = _dispersion(l)
             for d in self.pass_distances:
                 f[("pass_beyond", f"s > {d:g} m")] = (s > d).astype(float)
             if len(self.zones.ids) > 1:
@@ -505,10 +537,12 @@ class TrajectoryLevel:
         for name in self.line_names:
             h, e, sp = sample.line_arrays(name)
             f[("H_max", f"line {name}")] = h
+            f[("H_dispersion", f"line {name}")] = _dispersion(h)
             f[("Ec_max", f"line {name}")] = e
             f[("speed", f"line {name}")] = sp
             c = min(len(h), n)
             f[("crossed", f"line {name}")] = np.r_[np.ones(c), np.zeros(n - c)] if len(xy) else np.zeros(0)
+        cache[id(self)] = f
         return f
 
     def marginals(self, sample: TrajectorySample) -> dict:
@@ -525,24 +559,46 @@ class TrajectoryLevel:
         return out
 
     def log_likelihood(self, observed: TrajectorySample, sample: TrajectorySample, draws: int) -> np.ndarray:
-        """Pointwise log density of every observation (stop points in (s, l); line records in (H, log Ec))."""
-        from .fit import kde_log_likelihood
-        parts = []
+        """Pointwise log density of every observation (stop points in (s, l); line records in (H, log Ec)).
+
+        Draws: bootstrap weightings of the simulated sample (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
+
+        An ensemble over random fields predicts one unknown realisation, whose effect is a random
+        effect shared by all the recordings, not i.i.d. scatter: the predictive of recording ``i``
+        given the others is approximated by the within-realisation distribution (each realisation
+        re-centred on the ensemble mean, then pooled) shifted by the realisation's location as the
+        other recordings of the block estimate it (their mean minus the ensemble mean). Scoring the
+        recordings against the pooled mixture instead would treat one realisation's recordings as
+        draws from all realisations at once (tried: elpd -162 and, with one KDE per realisation as
+        the draws, -1723 on a correctly fitted roughness case whose deviance fell 1680 -> 43).
+        """
+        ensemble = len(sample.parts) >= 2
+        blocks = []
         if observed.has_stops:
-            so, lo = self._sl(observed.stops[["x", "y"]].to_numpy())
-            ss, ls = self._sl(sample.stops[["x", "y"]].to_numpy())
-            parts.append(kde_log_likelihood(np.column_stack([so, lo]), np.column_stack([ss, ls]), draws))
+            blocks.append((np.column_stack(self._sl(observed.stops[["x", "y"]].to_numpy())),
+                           [np.column_stack(self._sl(p.stops[["x", "y"]].to_numpy()))
+                            for p in (sample.parts if ensemble else (sample,))]))
         for name in self.line_names:
             ro = observed.lines[observed.lines["line"] == name]
             if not len(ro):
                 continue
-            rs = sample.lines[sample.lines["line"] == name]
-            parts.append(kde_log_likelihood(np.column_stack([ro["height"], np.log1p(ro["energy"])]),
-                                            np.column_stack([rs["height"], np.log1p(rs["energy"])]), draws))
-        return np.concatenate(parts, axis=1) if parts else np.zeros((draws, 0))
+
+            def he(df):
+                rs = df[df["line"] == name]
+                return np.column_stack([rs["height"].to_numpy(float), np.log1p(rs["energy"].to_numpy(float))])
+            blocks.append((he(observed.lines), [he(p.lines) for p in (sample.parts if ensemble else (sample,))]))
+        out = []
+        for b, (obs, sims) in enumerate(blocks):
+            out.append(_block_log_likelihood(obs, sims, draws, LOO_SEED + b, ensemble))
+        return np.concatenate(out, axis=1) if out else np.zeros((draws, 0))
 
     def resample(self, observed: TrajectorySample, rng) -> TrajectorySample:
-        """Bootstrap resample: stop points and line records, each with replacement."""
+        """Bootstrap resample: stop points and line records, each with replacement (an ensemble: per part)."""
+        if observed.parts:
+            parts = tuple(self.resample(p, rng) for p in observed.parts)
+            return TrajectorySample(pd.concat([p.stops for p in parts], ignore_index=True),
+                                    pd.concat([p.lines for p in parts], ignore_index=True),
+                                    sum(p.n_released for p in parts), parts=parts)
         st, li = observed.stops, observed.lines
         st = st.iloc[rng.integers(0, len(st), len(st))].reset_index(drop=True) if len(st) else st
         li = li.iloc[rng.integers(0, len(li), len(li))].reset_index(drop=True) if len(li) else li
@@ -552,6 +608,27 @@ class TrajectoryLevel:
         """Distance along (s) and across (l) the slope [m] of points ``xy``."""
         self._ensure_axis()
         return self._sl(xy)
+
+
+def _block_log_likelihood(obs: np.ndarray, sims: list, draws: int, seed: int, ensemble: bool) -> np.ndarray:
+    """Pointwise log predictive density of one block of recordings (see ``TrajectoryLevel.log_likelihood``)."""
+    from .fit import kde_log_likelihood
+    sims = [s for s in sims if len(s)]
+    if not ensemble or len(sims) < 2 or len(obs) < 2:
+        return kde_log_likelihood(obs, np.concatenate(sims) if sims else np.zeros((0, obs.shape[1])), draws,
+                                  seed=seed)
+    pooled = np.concatenate(sims)
+    centre = pooled.mean(0)
+    within = np.concatenate([s - s.mean(0) + centre for s in sims])
+    n = len(obs)
+    loo_mean = (obs.sum(0)[None, :] - obs) / (n - 1)             # mean of the other recordings
+    return kde_log_likelihood(obs - (loo_mean - centre), within, draws, seed=seed)
+
+
+def _dispersion(a: np.ndarray) -> np.ndarray:
+    """Absolute deviations from the sample's own median [unit of ``a``] (empty stays empty)."""
+    a = np.asarray(a, float)
+    return np.abs(a - np.median(a)) if len(a) else a
 
 
 def tilted_dem(dem, tilt_deg: float, axis):
