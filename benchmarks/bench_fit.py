@@ -11,14 +11,20 @@ Prints, per program: build and sampling wall time (compilation excluded
 from sampling; for the marginal program the numpy draws of A_p after NUTS
 are counted as sampling), min ESS_bulk and max R-hat over the 9 entries of M_a and the
 45 distinct entries of Sigma_a, divergences, ESS/s, and the ESS/s ratio
-against the per-impact program. The per-impact program is slow (about 0.1-
-0.2 s per iteration here), so it runs shorter (``--ref-warmup``,
-``--ref-draws``): the comparison is by ESS per second of sampling. From
-Stan's random inits its first warmup iterations are far slower still (not
-one chain had reached iteration 100 of 300 after 15 min at load ~9), so it
-is started from draws of the marginal fit (``warm_start``, one per chain):
-that favours the per-impact program, i.e. the ratio printed is a lower
-bound of the gain.
+against the per-impact program. The per-impact program is slow (one
+gradient took 5.8-6.4 ms against 0.13-0.18 ms for the marginal program, at
+load ~4-6), so it runs shorter (``--ref-warmup``, ``--ref-draws``): the
+comparison is by ESS per second of sampling. Its per-impact ``log_lik`` is
+switched off (``impact_log_lik=False``): it is not part of the sampling.
+From Stan's random inits its first warmup iterations are far slower still
+(not one chain had reached iteration 100 of 300 after 15 min at load ~9),
+so it is started from draws of the marginal fit (``warm_start``, one per
+chain): that favours the per-impact program, i.e. the ratio printed is a
+lower bound of the gain. Measured (load 3.9-5.7, 2 cores shared): marginal
+2 x (200 + 1000) 1.7 s, min ESS_bulk 1,440; per-impact 2 x (150 + 150)
+598.8 s, min ESS_bulk 135; ESS/s ratio 3,852x; a second run (load
+2.4-4.4, ``--with-suffstat``): 2.0 s / 1,902 against 422.2 s / 133, 3,052x
+(docs/bouncing.md).
 
 Target (issue 4): marginal sampling <= 20 s with ESS_bulk >= 400 on every
 M_a and Sigma_a entry, R-hat < 1.01 and no divergences.
@@ -86,6 +92,8 @@ def measure(name, table, settings, seed, backend, init=None):
               backend=backend, adapt_delta=settings["adapt_delta"], on_failure="ignore", init=init)
     if name == "suffstat":
         kw["parametrization"] = "centred"
+    if name == "impacts":
+        kw["impact_log_lik"] = False     # the 15,000 per-impact log_lik per draw are not timed
     t0 = time.perf_counter()
     idata = fit_bouncing_model(table, model=MODEL_OF[name], **kw)
     total = time.perf_counter() - t0

@@ -735,8 +735,11 @@ def run_demo(out, *, engine=None, mode: str | None = None, quick: bool = False, 
         say("      the bed changed since the last campaign: its database is discarded")
         shutil.rmtree(out / "campaign")
     rec = runner.run("campaign", campaign_key, lambda: stage_campaign(out, plan, say), label="reduced impact campaign")
+    from .bouncing.fit import ADAPT_DELTA, DEFAULT_ADAPT_DELTA   # lazy: Stan stack
+    marginal_adapt_delta = DEFAULT_ADAPT_DELTA.get("marginal", ADAPT_DELTA)
     rec = runner.run("fit", {"impacts": rec.outputs.get("impacts.csv"), "model": "marginal", "chains": plan.chains,
-                             "warmup": plan.warmup, "draws": plan.draws, "seed": plan.seed},
+                             "warmup": plan.warmup, "draws": plan.draws, "seed": plan.seed,
+                             "adapt_delta": marginal_adapt_delta},
                      lambda: stage_fit(out, plan, say), label="bouncing model (Stan)")
     fit_rec = rec
     traj_key = {"scenario": _scenario_digest(sc), "n_boulders": sc.n_boulders, "seed": sc.seed,

@@ -125,7 +125,13 @@ def test_suffstat_and_impacts_log_density_agree(pystan_ok):
     df, _ = simulate_table(5, 8, seed=4)
     imp = D.select_impacts(df)
     m_ss = build("hierarchical_suffstat", D.suffstat_data(imp))
-    m_im = build("hierarchical_impacts", D.impacts_data(imp))
+    m_im = build("hierarchical_impacts", dict(D.impacts_data(imp), compute_log_lik=1))
+    # the switch only sizes the generated log_lik: same log density without it; the program
+    # sorts the impacts by point itself, so their order in the data does not matter either
+    d_im = D.impacts_data(imp)
+    perm = np.random.default_rng(1).permutation(d_im["N"])
+    m_im0 = build("hierarchical_impacts", dict(d_im, compute_log_lik=0, x=d_im["x"][perm], y=d_im["y"][perm],
+                                               point=d_im["point"][perm]))
     rng = np.random.default_rng(0)
     n_par = len(m_ss.unconstrain_pars({"M_a": np.zeros(9).tolist(), "tau_a": np.ones(9).tolist(),
                                        "L_a": np.eye(9).tolist(), "a": np.zeros((5, 9)).tolist(),
@@ -134,6 +140,7 @@ def test_suffstat_and_impacts_log_density_agree(pystan_ok):
         u = rng.normal(0, 0.5, n_par).tolist()
         assert m_ss.log_prob(u) == pytest.approx(m_im.log_prob(u), rel=1e-9, abs=1e-8)
         np.testing.assert_allclose(m_ss.grad_log_prob(u), m_im.grad_log_prob(u), rtol=1e-7, atol=1e-7)
+        assert m_im0.log_prob(u) == pytest.approx(m_im.log_prob(u), rel=1e-12)
 
 
 def test_centred_fit_recovers_parameters(pystan_ok, tmp_path):
@@ -295,3 +302,107 @@ def test_figure7_resolves_narrow_and_wide_coefficients(monkeypatch, tmp_path):
             assert np.abs(np.diff(y)).max() < 0.05 * y.max(), line.get_label()
             # the curve integrates to ~1 over its own grid
             assert np.trapezoid(y, x) == pytest.approx(1.0, abs=0.01)
+
+
+def test_build_lock_serialises_processes(tmp_path):
+    """A second process waits for the build lock of the same program (not for another program's)
+    until the holder ends -- here it is killed: flock is dropped by the kernel, no stale lock."""
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from rockpipe.bouncing.backends import BackendError, build_lock
+    holder = ("import sys, time\nfrom rockpipe.bouncing.backends import build_lock\n"
+              "with build_lock(sys.argv[1], 'prog1'):\n"
+              "    print('locked', flush=True)\n    time.sleep(60)\n")
+    child = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "locked"
+        with pytest.raises(BackendError, match="prog1"):
+            with build_lock(tmp_path, "prog1", timeout_s=0.3):
+                pass
+        with build_lock(tmp_path, "prog2", timeout_s=0.3) as waited:    # another program: no wait
+            assert waited < 0.3
+        killer = threading.Timer(1.0, child.kill)
+        killer.start()
+        t0 = time.monotonic()
+        with build_lock(tmp_path, "prog1", timeout_s=30) as waited:      # waits for the holder
+            assert child.poll() is not None                              # ... which is gone
+        assert waited > 0.9 and time.monotonic() - t0 < 20
+    finally:
+        child.kill()
+        child.wait()
+    with pytest.raises(InputError):
+        with build_lock(tmp_path, "../x"):
+            pass
+
+
+def test_httpstan_progress_parser_tolerates_a_cut_message():
+    """A logger chunk cut inside an "Iteration" line no longer aborts the fit (httpstan 4.13 bug)."""
+    import re
+
+    pytest.importorskip("httpstan")
+    import httpstan.views as views
+
+    from rockpipe.bouncing.backends import _tolerant_httpstan_progress
+    original = views.iteration_info_re
+    cut = b'{"topic": "logger", "values": ["info:Iteration: 3'
+    assert original.findall(cut) == []                  # what made httpstan's .pop() raise
+    with _tolerant_httpstan_progress():
+        found = views.iteration_info_re.findall(cut)
+        assert found
+        # PyStan parses the progress string with this pattern: the stand-in must parse too
+        assert re.findall(r"Iteration:\s+(\d+)\s+/\s+(\d+)", found.pop().decode())
+        whole = b'"info:Iteration: 100 / 800 [ 12%]  (Warmup)"'
+        assert views.iteration_info_re.findall(whole) == original.findall(whole) != []
+    assert views.iteration_info_re is original
+
+
+@pytest.mark.parametrize("model, expected", [("marginal", 0.99), ("hierarchical", 0.9), ("classical", 0.9)])
+def test_default_adapt_delta_per_model(monkeypatch, model, expected):
+    """adapt_delta=None resolves per model (0.99 for the marginal model, see docs); bad values are refused."""
+    from rockpipe.bouncing import fit as F
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_run_nuts(program, data, **kw):
+        seen.update(kw, program=program)
+        raise Stop
+
+    monkeypatch.setattr(F, "run_nuts", fake_run_nuts)
+    df, _ = simulate_table(4, 5)
+    with pytest.raises(Stop):
+        F.fit_bouncing_model(df, model=model)
+    assert seen["adapt_delta"] == expected
+    with pytest.raises(Stop):
+        F.fit_bouncing_model(df, model=model, adapt_delta=0.85)
+    assert seen["adapt_delta"] == 0.85
+    for bad in (1.0, 0, -0.5, "0.9", True):
+        with pytest.raises(InputError) as err:
+            F.fit_bouncing_model(df, model=model, adapt_delta=bad)
+        assert err.value.parameter == "adapt_delta"
+
+
+def test_per_impact_log_lik_switch(monkeypatch):
+    """impact_log_lik sets the data switch of hierarchical_impacts.stan."""
+    from rockpipe.bouncing import fit as F
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_run_nuts(program, data, **kw):
+        seen.update(data)
+        raise Stop
+
+    monkeypatch.setattr(F, "run_nuts", fake_run_nuts)
+    df, _ = simulate_table(4, 5)
+    for flag in (True, False):
+        with pytest.raises(Stop):
+            F.fit_bouncing_model(df, model="hierarchical_impacts", impact_log_lik=flag)
+        assert seen["compute_log_lik"] == int(flag)

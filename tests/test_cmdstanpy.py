@@ -95,6 +95,28 @@ def test_cmdstanpy_matches_pystan_marginal(cmdstan, pystan_ok):
     _means_agree(a, b, ("M_a", "tau_a", "sigma", "A"))
 
 
+def test_every_program_passes_this_cmdstans_stanc(cmdstan, tmp_path):
+    """stanc of the found CmdStan (2.27 from ./run.sh install-cmdstan) translates every program in stan/.
+
+    Only stanc runs (a few seconds per program, no C++ compilation): this is the check that the
+    programs stay within the language of the oldest supported Stan."""
+    import subprocess
+    from pathlib import Path
+
+    from rockpipe.bouncing.backends import stan_dir
+    stanc = Path(cmdstan) / "bin" / "stanc"
+    if not stanc.is_file():
+        pytest.skip(f"{stanc} not found: build CmdStan first (make build)")
+    version = subprocess.run([str(stanc), "--version"], capture_output=True, text=True).stdout.strip()
+    programs = sorted(stan_dir().glob("*.stan"))
+    assert {p.stem for p in programs} >= {"hierarchical_marginal", "hierarchical_impacts", "hierarchical_suffstat",
+                                          "hierarchical_suffstat_nc", "classical"}
+    for program in programs:
+        out = subprocess.run([str(stanc), f"--o={tmp_path / (program.stem + '.hpp')}", str(program)],
+                             capture_output=True, text=True)
+        assert out.returncode == 0, f"{version} rejects {program.name}:\n{out.stderr}"
+
+
 def test_cmdstanpy_backend_is_selectable(cmdstan):
     from rockpipe.bouncing.backends import available_backend
     assert available_backend("cmdstanpy") == "cmdstanpy"

@@ -14,19 +14,29 @@ Compilation caching
   httpstan also caches a *fit* made with the same data, seed and sampler
   arguments, and returns it without sampling again.
 * CmdStanPy: the program is copied into
-  ``~/.cache/rockpipe/cmdstan/<sha256 of the code>/`` and compiled there
+  ``~/.cache/rockpipe/cmdstan/<sha256 of the code and CmdStan path>/`` and compiled there
   once; later runs reuse the executable. The CmdStan installation is taken
   from ``$CMDSTAN`` or cmdstanpy's default location; rockpipe never calls
   ``cmdstanpy.install_cmdstan()``.
 
 ``backend="auto"`` uses CmdStanPy when cmdstanpy is importable and a CmdStan
 installation is found, else PyStan.
+
+Concurrent builds
+-----------------
+Two processes compiling the same program into the same cache at once
+collide (measured: one of two parallel PyStan builds of one program died
+with httpstan's ``TAPE_ERROR``). Every build therefore holds an exclusive
+:func:`build_lock` (``fcntl.flock``) on ``<cache>/<program key>.lock``,
+keyed by the program's cache name: the second process waits, then finds the
+compiled model in the cache. Different programs build in parallel.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 import re
 import time
@@ -35,7 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RockpipeError
+from ..errors import InputError, RockpipeError
+
+log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "pystan", "cmdstanpy")
 #: Sampler statistics of :class:`SamplerResult`, with the names ArviZ uses.
@@ -144,6 +156,76 @@ def run_nuts(name: str, data: dict, *, chains: int = 4, warmup: int = 500, draws
 BUILD_TIMEOUT_S = 3600.0
 
 
+#: Interval between two attempts to take a busy build lock [s].
+LOCK_POLL_S = 0.5
+
+
+@contextlib.contextmanager
+def build_lock(folder: str | Path, key: str, timeout_s: float = BUILD_TIMEOUT_S):
+    """Hold an exclusive lock on ``folder/<key>.lock`` while the block runs.
+
+    ``fcntl.flock`` on a lock file in the build cache folder, one per program
+    (``key``: its cache name), so that two processes never compile the same
+    program into the same cache at once; the kernel drops the lock when the
+    holder exits, even if it crashes, so a stale lock file is harmless.
+    Without ``fcntl`` (Windows) the block runs unlocked.
+
+    Parameters
+    ----------
+    folder : path
+        Build cache folder (created if missing).
+    key : str
+        Program key: letters, digits, ``-``, ``_``, ``.``.
+    timeout_s : float
+        Longest wait for the lock [s]; :class:`BackendError` after that.
+
+    Yields
+    ------
+    float
+        Time spent waiting for the lock [s].
+    """
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", key or ""):
+        raise InputError("key", key, "a non-empty name of letters, digits, '-', '_' or '.'")
+    if not timeout_s >= 0:
+        raise InputError("timeout_s", timeout_s, "a number of seconds >= 0")
+    try:
+        import fcntl
+    except ImportError:          # no flock on this platform: build unlocked, as before
+        yield 0.0
+        return
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{key}.lock"
+    t0 = time.monotonic()
+    with open(path, "a+") as fh:
+        told = False
+        while True:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                waited = time.monotonic() - t0
+                if waited > timeout_s:
+                    raise BackendError(f"another process has been building {key} for more than "
+                                       f"{timeout_s:.0f} s (lock {path}); try again later") from None
+                if not told:
+                    log.info("waiting for another process building %s (lock %s)", key, path)
+                    told = True
+                time.sleep(LOCK_POLL_S)
+        try:
+            yield time.monotonic() - t0
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def pystan_build_key(code: str) -> tuple[Path, str]:
+    """(httpstan's model cache folder, model id) of ``code``: where and under which name it is built."""
+    import httpstan.cache
+    import httpstan.models
+    name = httpstan.models.calculate_model_name(code)          # "models/<id>"
+    return httpstan.cache.cache_directory() / "models", name.split("/")[-1]
+
+
 @contextlib.contextmanager
 def _http_timeout(seconds: float):
     """Raise aiohttp's default client timeout (read when PyStan opens its session)."""
@@ -162,13 +244,52 @@ def build_pystan(code: str, data: dict, seed: int = 1):
     import asyncio
 
     import stan
+    folder, key = pystan_build_key(code)
     try:
-        with _http_timeout(BUILD_TIMEOUT_S):
+        with build_lock(folder, key), _http_timeout(BUILD_TIMEOUT_S):
             return stan.build(code, data=_plain_data(data), random_seed=int(seed))
     except asyncio.TimeoutError as exc:
         raise BackendError(f"PyStan did not finish compiling the model within {BUILD_TIMEOUT_S:.0f} s") from exc
     except (ValueError, RuntimeError) as exc:
         raise BackendError(f"PyStan could not build the model: {exc}") from exc
+
+
+class _TolerantIterationRe:
+    """Stand-in for ``httpstan.views.iteration_info_re`` whose ``findall`` is never empty.
+
+    httpstan 4.13 reads the Stan logger socket in 8 kB chunks and parses the
+    last "Iteration: i / n [p%] (phase)" of a chunk for its progress
+    display; when a burst of long messages (e.g. warmup rejection notes)
+    cuts such a line in two, its ``findall(...).pop()`` raises
+    ``IndexError('pop from empty list')`` and the whole fit is aborted
+    (seen in 3 of 8 runs of the 12 x 20 per-impact test under load, the
+    same seed failing again on retry). A cut line now reads as iteration 0
+    -- the progress display only.
+    """
+
+    FALLBACK = b"Iteration: 0 / 1 [  0%]  (Warmup)"
+
+    def __init__(self, pattern):
+        self.pattern = pattern
+
+    def findall(self, message):
+        return self.pattern.findall(message) or [self.FALLBACK]
+
+
+@contextlib.contextmanager
+def _tolerant_httpstan_progress():
+    """Patch httpstan's progress parser (in-process: PyStan runs httpstan in this process)."""
+    try:
+        import httpstan.views as views
+        original = views.iteration_info_re
+    except (ImportError, AttributeError):       # another httpstan: nothing to patch
+        yield
+        return
+    views.iteration_info_re = _TolerantIterationRe(original)
+    try:
+        yield
+    finally:
+        views.iteration_info_re = original
 
 
 def pystan_stan_version() -> str:
@@ -186,9 +307,10 @@ def _run_pystan(code, data, *, chains, warmup, draws, seed, max_treedepth, adapt
     model = build_pystan(code, data, seed)
     t1 = time.perf_counter()
     try:
-        fit = model.sample(num_chains=chains, num_samples=draws, num_warmup=warmup,
-                           max_depth=max_treedepth, delta=adapt_delta,
-                           **({"init": init} if init is not None else {}))
+        with _tolerant_httpstan_progress():
+            fit = model.sample(num_chains=chains, num_samples=draws, num_warmup=warmup,
+                               max_depth=max_treedepth, delta=adapt_delta,
+                               **({"init": init} if init is not None else {}))
     except RuntimeError as exc:
         raise BackendError(f"PyStan sampling failed: {exc}") from exc
     t2 = time.perf_counter()
@@ -224,15 +346,20 @@ def _run_cmdstanpy(code, data, *, chains, warmup, draws, seed, max_treedepth, ad
     if path is None:
         raise BackendError("no CmdStan installation found")
     cmdstanpy.set_cmdstan_path(path)
-    digest = hashlib.sha256(code.encode()).hexdigest()[:16]
+    # keyed by the code and the CmdStan folder: an executable built by another
+    # CmdStan (version) is not reused
+    digest = hashlib.sha256(f"{code}\0{os.path.realpath(path)}".encode()).hexdigest()[:16]
     folder = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rockpipe" / "cmdstan" / digest
     folder.mkdir(parents=True, exist_ok=True)
     stan_file = folder / "model.stan"
-    if not stan_file.exists():
-        stan_file.write_text(code)
     t0 = time.perf_counter()
     try:
-        model = cmdstanpy.CmdStanModel(stan_file=str(stan_file))   # reuses an up-to-date executable
+        with build_lock(folder, "model"):
+            if not stan_file.exists():
+                stan_file.write_text(code)
+            model = cmdstanpy.CmdStanModel(stan_file=str(stan_file))   # reuses an up-to-date executable
+    except BackendError:
+        raise
     except Exception as exc:
         raise BackendError(f"CmdStan could not compile the model: {exc}") from exc
     t1 = time.perf_counter()

@@ -48,7 +48,8 @@ def add_parser(subparsers) -> tuple[argparse.ArgumentParser, argparse.ArgumentPa
     fit.add_argument("--warmup", type=int, default=500)
     fit.add_argument("--draws", type=int, default=500, help="draws per chain")
     fit.add_argument("--seed", type=int, default=1)
-    fit.add_argument("--adapt-delta", type=float, default=0.9)
+    fit.add_argument("--adapt-delta", type=float, default=None,
+                     help="NUTS target acceptance (default: 0.99 for the marginal model, else 0.9)")
     fit.add_argument("--max-rhat", type=float, default=1.01, help="R-hat threshold (default 1.01)")
     fit.add_argument("--min-ess", type=float, default=400, help="bulk/tail ESS threshold (default 400)")
     fit.add_argument("--keep-failed", action="store_true",

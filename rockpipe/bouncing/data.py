@@ -243,7 +243,7 @@ def marginal_data(imp: Impacts, priors: Priors | None = None, *, generate_A: boo
 def impacts_data(imp: Impacts, priors: Priors | None = None) -> dict:
     """Data of ``hierarchical_impacts.stan``."""
     return {"P": imp.n_points, "N": len(imp.x), "point": imp.point_index + 1, "x": imp.x, "y": imp.y,
-            **(priors or Priors()).to_data(imp)}
+            "compute_log_lik": 1, **(priors or Priors()).to_data(imp)}
 
 
 def classical_data(imp: Impacts, *, R_prior_sd: float = 2.0, tau_prior_sd: float = 1.0,

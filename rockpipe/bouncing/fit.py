@@ -49,6 +49,14 @@ from .backends import SamplerResult, program_code, run_nuts
 from .simulate import COEFFICIENTS
 
 AUTO_MIN_IMPACTS = 20
+#: NUTS target acceptance rate per model when the caller gives none. The
+#: marginal model's posterior has a thin tail towards tau_a -> 0 for the
+#: poorly identified (spin) coefficients of a small campaign; at 0.9 the
+#: demo's reduced fit (10 points x 27 impacts, 4 x (500 + 1000)) had 1-2
+#: divergences in 2 of 10 NUTS seeds (0.95: 1 of 10), at 0.99 none in 10,
+#: for about twice the sampling time (docs/bouncing.md, "Divergences").
+DEFAULT_ADAPT_DELTA = {"marginal": 0.99}
+ADAPT_DELTA = 0.9
 MODELS = ("hierarchical", "hierarchical_impacts", "classical", "marginal")
 PARAMETRIZATIONS = ("centred", "non_centred", "auto")
 ROWS = ("x", "y", "w")
@@ -88,11 +96,11 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
                        chains: int = 4, warmup: int = 500, draws: int = 500, seed: int = 1,
                        backend: str = "auto", *, config_id: str | None = None,
                        priors: _data.Priors | None = None, max_treedepth: int = 10,
-                       adapt_delta: float = 0.9, max_rhat: float = 1.01, min_ess: float = 400,
+                       adapt_delta: float | None = None, max_rhat: float = 1.01, min_ess: float = 400,
                        max_divergences: int = 0, max_treedepth_fraction: float = 0.01,
                        min_bfmi: float = 0.3, on_failure: str = "raise",
                        output: str | Path | None = None, marginal_A: str = "numpy",
-                       init: list | None = None):
+                       init: list | None = None, impact_log_lik: bool = True):
     """Fit a bouncing model to the ``status == "ok"`` impacts of ``table``.
 
     Parameters
@@ -113,7 +121,10 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         Hierarchical model only (see the module docstring for "auto").
         ``hierarchical_impacts`` is centred only; ``marginal`` takes only "auto".
     chains, warmup, draws, seed, max_treedepth, adapt_delta
-        NUTS settings (``draws`` per chain).
+        NUTS settings (``draws`` per chain). ``adapt_delta`` (target
+        acceptance rate, in (0, 1)): None takes the model's default,
+        :data:`DEFAULT_ADAPT_DELTA` (0.99 for ``marginal``), else
+        :data:`ADAPT_DELTA` (0.9); recorded in ``attrs["adapt_delta"]``.
     backend : {"auto", "pystan", "cmdstanpy"}
     max_rhat, min_ess, max_divergences, max_treedepth_fraction, min_bfmi
         Diagnostic thresholds: rank-normalised split R-hat, bulk and tail
@@ -135,6 +146,11 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         Initial values, one dict per chain (constrained values by parameter
         name, e.g. from an earlier fit); default: Stan's random inits.
         Recorded in ``attrs["init"]`` ("random" or "given").
+    impact_log_lik : bool
+        ``hierarchical_impacts`` only: write the per-impact log-likelihood
+        (the ``log_likelihood`` group, for LOO). ``False`` skips it (data
+        ``compute_log_lik = 0``): N values per draw cost PyStan more to
+        decode than the sampling (the benchmark uses that).
 
     Returns
     -------
@@ -147,6 +163,10 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
     for name, value, low in (("chains", chains, 1), ("warmup", warmup, 1), ("draws", draws, 1)):
         if int(value) != value or value < low:
             raise InputError(name, value, f"an integer >= {low}")
+    if adapt_delta is None:
+        adapt_delta = DEFAULT_ADAPT_DELTA.get(model, ADAPT_DELTA)
+    if isinstance(adapt_delta, bool) or not isinstance(adapt_delta, (int, float)) or not 0 < adapt_delta < 1:
+        raise InputError("adapt_delta", adapt_delta, "a number in (0, 1), or None for the model's default")
     imp = _data.select_impacts(table, config_id=config_id)
     priors = priors or _data.Priors()
     if model == "hierarchical":
@@ -157,7 +177,7 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         if parametrization == "non_centred":
             raise InputError("parametrization", parametrization, "'centred' or 'auto' for hierarchical_impacts")
         param, reason, program = "centred", "per-impact program is centred only", "hierarchical_impacts"
-        stan_data = _data.impacts_data(imp, priors)
+        stan_data = {**_data.impacts_data(imp, priors), "compute_log_lik": int(bool(impact_log_lik))}
     elif model == "marginal":
         if parametrization != "auto":
             raise InputError("parametrization", parametrization, "'auto' for the marginal model (A_p integrated out)")
@@ -250,7 +270,8 @@ def to_inference_data(result: SamplerResult, imp: _data.Impacts, model: str):
     """Draws -> InferenceData with named dims and the observed data."""
     import arviz as az
 
-    d = result.draws
+    # zero-size generated quantities (log_lik with compute_log_lik = 0, a with generate_A = 0)
+    d = {k: v for k, v in result.draws.items() if v.size}
     coords = {"point": list(imp.point_labels), "row": list(ROWS), "col": list(ROWS),
               "coefficient": list(COEFFICIENTS), "coefficient2": list(COEFFICIENTS),
               "component": list(COMPONENTS), "component2": list(COMPONENTS),

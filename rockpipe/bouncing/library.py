@@ -55,13 +55,13 @@ import numpy as np
 from ..errors import InputError, RockpipeError
 from ..rundir import write_json_atomic
 from . import data as _data
-from .fit import ConvergenceError, fit_bouncing_model, load
+from .fit import ADAPT_DELTA, DEFAULT_ADAPT_DELTA, ConvergenceError, fit_bouncing_model, load
 from .simulate import COEFFICIENTS
 
 INDEX_FILE = "index.json"
 INDEX_VERSION = 1
 #: Attributes of a fit compared to decide whether an entry is up to date.
-SETTINGS_KEYS = ("model", "chains", "warmup", "draws", "seed")
+SETTINGS_KEYS = ("model", "chains", "warmup", "draws", "seed", "adapt_delta")
 _CONFIG_RE = re.compile(r"^(?P<sample>.+)/Rb(?P<ratio>[0-9.eE+-]+)$")
 
 
@@ -167,8 +167,13 @@ def fit_library(campaign_dir: str | Path, out_dir: str | Path, *, model: str = "
         configs = [c for c in configs if c["config_id"] in wanted]
     out_dir.mkdir(parents=True, exist_ok=True)
     index = _read_index(out_dir) if (out_dir / INDEX_FILE).exists() else {}
+    # The resolved NUTS target acceptance is part of the settings: a library fitted at another
+    # adapt_delta (e.g. before the marginal model's default became 0.99) is refitted, not reused.
+    adapt_delta = fit_kwargs.get("adapt_delta")
+    if adapt_delta is None:
+        adapt_delta = DEFAULT_ADAPT_DELTA.get(model, ADAPT_DELTA)
     settings = {"model": model, "chains": int(chains), "warmup": int(warmup), "draws": int(draws),
-                "seed": int(seed)}
+                "seed": int(seed), "adapt_delta": float(adapt_delta)}
     fitted, skipped, errors = [], [], {}
     say = progress or (lambda msg: None)
     for cfg in configs:
