@@ -63,6 +63,8 @@ def test_with_mechanism_switches_the_dem_option():
     clumps = SMALL.with_mechanism("grain_shape", 3.0).sample_settings(5)
     assert clumps.grain_shape == "clump" and clumps.aspect_ratio_range == (1.0, 3.0)
     assert SMALL.with_mechanism("grain_shape", 1.0).soil.grain_shape == "disc"
+    # an elongation that rounds to 1 is a disc bed (fix rigid/small refuses single-disc bodies)
+    assert SMALL.with_mechanism("grain_shape", 1.2).sample_settings(5) == SMALL.sample_settings(5)
     loose = SMALL.with_mechanism("porosity", 0.24).sample_settings(5)
     assert loose.generation_rolling_friction > 0
     assert SMALL.with_mechanism("soil_depth", 0.9).soil.bedrock_depth == 0.9
@@ -182,6 +184,20 @@ def test_same_seed_same_numbers_when_rerun(oblique, cache):
     assert rerun.attrs["impact_sim"]["n_run"] > 0
     np.testing.assert_array_equal(rerun[["vt_out", "vn_out", "omega_out"]].to_numpy(),
                                   first.iloc[:6][["vt_out", "vn_out", "omega_out"]].to_numpy())
+
+
+def test_bed_seed_runs_on_another_seeds_bed_at_its_own_points(oblique, cache):
+    table, first = oblique
+    other = simulate_impacts(SMALL, table.iloc[:6], seed=5, bed_seed=0, cache_dir=cache, workers=1)
+    meta = other.attrs["impact_sim"]
+    assert meta["bed"] == first.attrs["impact_sim"]["bed"]  # the bed of seed 0 ...
+    assert meta["seed"] == 5 and meta["bed_call_seed"] == 0
+    points = impact_points(SMALL, 5, 6)
+    assert not np.array_equal(points, impact_points(SMALL, 0, 6))  # ... at the points of seed 5
+    from rockpipe.dem.sample import Sample
+    np.testing.assert_allclose(other["x_impact"], Sample.load(meta["bed"]).impact_points[points])
+    with pytest.raises(InputError, match="bed_seed"):
+        simulate_impacts(SMALL, table.iloc[:2], seed=0, bed_seed=-1, cache_dir=cache)
 
 
 def _paired_shift(base, other, column):

@@ -44,6 +44,19 @@ GENERATION_DAMPING = 0.5
 OVERFILL = 1.2
 #: Atom types: mobile soil grains, the boulder, frozen bedrock grains.
 SOIL_TYPE, BOULDER_TYPE, BEDROCK_TYPE = 1, 2, 3
+#: Clump beds stop settling when the largest disc speed, averaged over the
+#: last CLUMP_CHECK_EVERY steps, falls below this fraction of sqrt(g R_m) [-]
+#: (0.05: 0.086 m/s for R_m = 0.3 m, under 1 % of the impact speeds). The
+#: kinetic-energy rule of disc beds never fires for rigid clumps: the
+#: per-disc spins that erotate/sphere sums (set by fix rigid/small) burst to
+#: 10-100 J while the discs' in-plane kinetic energy is below 1 J, so every
+#: stage ran to max_settle_time (measured on a 20 R_m bed, docs/dem.md).
+CLUMP_SETTLE_SPEED_RATIO = 0.05
+#: Steps between two settling checks, and the averaging window of the clump rule.
+CLUMP_CHECK_EVERY = 500
+#: Clump stages run at least this many free-fall times sqrt(H/g) before the
+#: speed rule may stop them (the grains of a new layout start at rest).
+CLUMP_MIN_FALL_TIMES = 1.0
 
 
 def draw_grains(settings: SampleSettings, n: int, rng: np.random.Generator) -> list[tuple[float, np.ndarray]]:
@@ -297,11 +310,14 @@ def generate_sample(settings: SampleSettings, folder: str | Path, *, engine: str
     metadata = {
         **engine.describe(), "log_version": settle["report"].version, "rockpipe_version": __version__,
         "deck_sha256": deck_hash(settle["deck"]), "deposit_deck_sha256": deck_hash(deposit["deck"]),
-        "seed": settings.seed, "settled": bool(settle["final_ke"] < threshold),
+        "seed": settings.seed, "settled": settle["stopped"],
         "deposit_steps": deposit["steps"], "settle_steps": settle["steps"],
         "final_kinetic_energy": settle["final_ke"], "ke_threshold": threshold,
         "porosity_window": measured.pop("porosity_window"),
     }
+    if settings.grain_shape == "clump":
+        metadata.update(settle_rule="largest disc speed", speed_threshold=clump_settle_speed(settings),
+                        deposit_stopped=deposit["stopped"])
     if "n_frozen_grains" in measured:
         metadata["n_frozen_grains"] = measured.pop("n_frozen_grains")
     sample = Sample(folder=folder.path, settings=settings, timestep=dt, impact_points=points,
@@ -390,11 +406,6 @@ def _settle(engine: Engine, run: RunFolder, atoms: pd.DataFrame, box: tuple, set
     """Run one settling stage on ``atoms``; the settled bed goes to ``output``."""
     write_bed(run.file("input.data"), atoms, box)
     c = settings.contact
-    if settings.grain_shape == "disc":
-        integrator = "fix             integrate all nve/sphere disc"
-    else:  # the clumps' slab inertia, for their current positions
-        rigid = write_rigid_bodies(run.file("input.rigid"), atoms, c.density)
-        integrator = f"fix             integrate all rigid/small molecule infile {rigid}"
     values = {
         "input_data": run.file("input.data"), "bed_data": output,
         "skin": 0.3 * settings.radius_bounds[0], "timestep": dt,
@@ -402,13 +413,56 @@ def _settle(engine: Engine, run: RunFolder, atoms: pd.DataFrame, box: tuple, set
         "generation_damping": GENERATION_DAMPING,
         "generation_mu": math.tan(math.radians(settings.generation_friction_deg)),
         "generation_rolling": generation_rolling(settings),
-        "width": settings.width, "integrator": integrator, "ke_threshold": threshold,
-        "min_steps": int(0.05 / dt), "check_every": 500, "thermo_every": 5000,
+        "width": settings.width, "check_every": CLUMP_CHECK_EVERY, "thermo_every": 5000,
         "max_steps": int(settings.max_settle_time / dt),
     }
+    if settings.grain_shape == "disc":
+        # the kinetic-energy rule; this branch renders the deck discs always had
+        values.update(integrator="fix             integrate all nve/sphere disc", thermo_extra="",
+                      settle_measure="v_ke_total", settle_threshold=threshold, min_steps=int(0.05 / dt))
+    else:  # the clumps' slab inertia, for their current positions, and the speed rule
+        rigid = write_rigid_bodies(run.file("input.rigid"), atoms, c.density)
+        values.update(integrator=clump_integrator(rigid), thermo_extra=" c_disc_speed_max",
+                      settle_measure="f_disc_speed_avg", settle_threshold=clump_settle_speed(settings),
+                      min_steps=clump_min_steps(settings, dt))
     deck = render("settle.lmp", values)
     run.write_deck(deck)
     report = run_and_check(engine, run)
     keys = read_key_values(run.log)
-    return {"deck": deck, "report": report, "output": output, "steps": keys.get("steps"),
-            "final_ke": float(keys.get("final_ke", math.inf))}
+    steps = keys.get("steps")
+    final_ke = float(keys.get("final_ke", math.inf))
+    # a stage stopped by its rule halts before max_steps; one that ran out of time did not
+    stopped = steps is not None and int(steps) < values["max_steps"]
+    return {"deck": deck, "report": report, "output": output, "steps": steps, "final_ke": final_ke,
+            "stopped": bool(stopped if settings.grain_shape == "clump" else final_ke < threshold)}
+
+
+def clump_settle_speed(settings: SampleSettings) -> float:
+    """Largest disc speed [m/s] below which a clump bed counts as settled.
+
+    :data:`CLUMP_SETTLE_SPEED_RATIO` x sqrt(g R_m).
+    """
+    return CLUMP_SETTLE_SPEED_RATIO * math.sqrt(GRAVITY * settings.mean_radius)
+
+
+def clump_min_steps(settings: SampleSettings, dt: float) -> int:
+    """Steps [-] a clump stage runs before the speed rule may stop it: CLUMP_MIN_FALL_TIMES sqrt(H/g)."""
+    return int(CLUMP_MIN_FALL_TIMES * math.sqrt(settings.depth / GRAVITY) / dt)
+
+
+def clump_integrator(rigid: Path) -> str:
+    """Deck lines of a clump stage: fix rigid/small and the averaged largest disc speed.
+
+    The discs' velocities include each body's rotation, so their largest
+    in-plane speed, averaged over the last :data:`CLUMP_CHECK_EVERY` steps
+    (one value every 10 steps), measures the motion of the bed itself.
+    """
+    n_repeat = CLUMP_CHECK_EVERY // 10
+    return "\n".join([
+        f"fix             integrate all rigid/small molecule infile {rigid}",
+        "# clumps: settled when the largest disc speed, averaged over the last check",
+        "# interval, is small (the kinetic energy with per-disc spins never is)",
+        "variable        disc_speed atom sqrt(vx*vx+vy*vy)",
+        "compute         disc_speed_max all reduce max v_disc_speed",
+        f"fix             disc_speed_avg all ave/time 10 {n_repeat} {CLUMP_CHECK_EVERY} c_disc_speed_max",
+    ])

@@ -7,17 +7,27 @@ Observations (:func:`read_impact_observations`): one row per impact with
 :class:`rockpipe.diagnose.impact_sim.ImpactSetup` (``SETUP.toml``).
 
 The predictive sample of a model is the DEM's response to the *observed*
-incident conditions, each simulated ``replicates`` times on other impact
-points (:func:`rockpipe.diagnose.impact_sim.simulate_impacts`; a stand-in
+incident conditions, each simulated ``replicates`` times
+(:func:`rockpipe.diagnose.impact_sim.simulate_impacts`; a stand-in
 simulator with the same signature can be injected, e.g. in unit tests).
+With the DEM, replicate r runs on bed r of the set-up (bed seed
+``bed_seed + r``), the same beds for every simulation of the level (common
+random numbers: a mechanism that acts during impacts only is simulated on
+the baseline's very beds, and its signature is free of bed-to-bed noise),
+at impact points drawn from the simulation's seed (``seed + 100000 r``).
+Spreading the replicates over beds also puts the bed-to-bed scatter of a
+small bed into the predictive. A stand-in without a ``bed_seed`` argument
+gets all replicates in one call.
 
 Quantities: vt_out, vn_out, omega_out (when recorded) and the normal
 restitution ``e_n = vn_out / (v_in sin alpha_in)``; strata: all, and
-tertiles of alpha_in, v_in, omega_in and boulder_radius (those that vary).
+tertiles of alpha_in, v_in, omega_in and boulder_radius (those that vary;
+one stratum per value when a covariate takes at most 6 values).
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
 from pathlib import Path
 
@@ -36,6 +46,10 @@ OUTPUTS = ("vt_out", "vn_out", "omega_out", "e_n")
 COVARIATES = ("alpha_in", "v_in", "omega_in", "boulder_radius")
 #: Strata per covariate (quantile bins of the observed conditions).
 N_BINS = 3
+#: A covariate with at most this many distinct values gets one stratum per value.
+MAX_LEVELS = 6
+#: Seed offset between the replicates of one simulation (impact points).
+REPLICATE_SEED_STEP = 100_000
 
 
 def read_impact_observations(source) -> pd.DataFrame:
@@ -85,14 +99,17 @@ class ImpactLevel:
         Passed to the simulator.
     grid_points : int
         Values of each mechanism's parameter simulated for the fit.
+    bed_seed : int
+        First bed seed of the replicates (DEM only): replicate r runs on the
+        bed of seed ``bed_seed + r`` in every simulation.
     """
 
     name = "impact"
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
-                 cache_dir=None, grid_points: int = 5, progress: bool = False):
-        if simulator is None:
-            from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
+                 cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0):
+        from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
+        if simulator is None or simulator is simulate_impacts:  # the DEM, also when passed explicitly
             simulator = simulate_impacts
             if isinstance(setup, (str, Path)):
                 setup = ImpactSetup.from_toml(setup)
@@ -106,6 +123,9 @@ class ImpactLevel:
             names = list(mechanisms)
         if not isinstance(replicates, int) or replicates < 1:
             raise InputError("replicates", replicates, "an integer >= 1")
+        if not isinstance(bed_seed, int) or isinstance(bed_seed, bool) or bed_seed < 0:
+            raise InputError("bed_seed", bed_seed, "an integer >= 0")
+        self.bed_seed = bed_seed
         self.observed = read_impact_observations(observed)
         self.setup = setup
         self.simulator = simulator
@@ -116,19 +136,34 @@ class ImpactLevel:
         self.progress = progress
         cols = ["v_in", "alpha_in", "omega_in"] + (["boulder_radius"] if "boulder_radius" in self.observed else [])
         self.conditions = pd.concat([self.observed[cols]] * replicates, ignore_index=True)
+        self._conditions_once = self.observed[cols].reset_index(drop=True)  # fixed: the cache key ignores them
+        try:
+            self._per_bed = "bed_seed" in inspect.signature(simulator).parameters
+        except (TypeError, ValueError):  # pragma: no cover - a callable without a signature
+            self._per_bed = False
         self.has_omega = "omega_out" in self.observed
         self._bins = self._strata_edges()
         self._cache: dict = {}
 
     def _strata_edges(self) -> dict:
+        """Stratum edges per covariate: tertiles, or one stratum per value of a set covariate.
+
+        A covariate with at most :data:`MAX_LEVELS` distinct values (e.g. the incident angles of a
+        test rig) gets one stratum per value (edges half-way between them): quantile bins would merge
+        a grazing angle with a steeper one and dilute a signature that lives at one angle.
+        """
         edges = {}
         for c in COVARIATES:
             if c not in self.observed:
                 continue
             v = self.observed[c].to_numpy(float)
-            if np.unique(v).size < 2:
+            levels = np.unique(v)
+            if levels.size < 2:
                 continue
-            e = np.unique(np.quantile(v, np.linspace(0, 1, N_BINS + 1)))
+            if levels.size <= MAX_LEVELS:
+                e = np.concatenate([[levels[0]], 0.5 * (levels[1:] + levels[:-1]), [levels[-1]]])
+            else:
+                e = np.unique(np.quantile(v, np.linspace(0, 1, N_BINS + 1)))
             if len(e) >= 3:
                 edges[c] = e
         return edges
@@ -140,6 +175,8 @@ class ImpactLevel:
     def describe(self) -> dict:
         d = self.setup.to_dict() if hasattr(self.setup, "to_dict") else {"setup": repr(self.setup)}
         return {"setup": d, "n_observed": len(self.observed), "replicates": self.replicates,
+                "beds": ({"bed_seeds": [self.bed_seed + r for r in range(self.replicates)],
+                          "point_seeds": f"seed + {REPLICATE_SEED_STEP} r"} if self._per_bed else None),
                 "mechanisms": self.mechanism_names, "strata": {k: v.tolist() for k, v in self._bins.items()}}
 
     def candidates(self) -> list[Candidate]:
@@ -167,8 +204,15 @@ class ImpactLevel:
         if key in self._cache:
             return self._cache[key]
         setup = self.setup if candidate is None else self.setup.with_mechanism(candidate.mechanism, value)
-        out = self.simulator(setup, self.conditions, seed=int(seed), cache_dir=self.cache_dir,
-                             progress=self.progress)
+        if self._per_bed:
+            parts = [self.simulator(setup, self._conditions_once, seed=int(seed) + REPLICATE_SEED_STEP * r,
+                                    bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
+                     for r in range(self.replicates)]
+            out = pd.concat(parts, ignore_index=True)
+            out.attrs = {"impact_sim_parts": [p.attrs.get("impact_sim", {}) for p in parts]}
+        else:
+            out = self.simulator(setup, self.conditions, seed=int(seed), cache_dir=self.cache_dir,
+                                 progress=self.progress)
         if "status" in out:
             out = out[out["status"] == "ok"]
         out = out.reset_index(drop=True)

@@ -118,7 +118,7 @@ FRICTION_POROSITY = ((0.0, 0.165), (30.0, 0.201), (60.0, 0.201))
 
 #: Resolution of the porosity target and of the clumps' elongation at which
 #: beds are generated (and shared between nearby values).
-POROSITY_STEP, ELONGATION_STEP = 0.005, 0.25
+POROSITY_STEP, ELONGATION_STEP = 0.005, 1.0
 
 #: Rolling stiffness and damping of the rolling_resistance mechanism; its
 #: parameter is the rolling friction coefficient (LAMMPS ``rolling sds``).
@@ -466,10 +466,14 @@ class ImpactSetup:
         else:
             friction, rolling = s.generation_friction, 0.0
         elongation = round(s.elongation / ELONGATION_STEP) * ELONGATION_STEP
-        return SampleSettings(grain_shape=s.grain_shape, mean_radius=s.mean_radius, mass_ratio=s.mass_ratio,
+        # clumps of elongation 1 are single discs, which fix rigid/small refuses: a disc bed
+        shape = "disc" if s.grain_shape == "clump" and elongation <= 1.0 else s.grain_shape
+        # disc beds ignore the clumps' aspect range: one canonical value, so that they share a key
+        aspects = (1.0, max(1.0, elongation)) if shape == "clump" else SampleSettings.aspect_ratio_range
+        return SampleSettings(grain_shape=shape, mean_radius=s.mean_radius, mass_ratio=s.mass_ratio,
                               depth_ratio=s.depth_ratio, width_ratio=self.simulation.width_ratio,
                               generation_friction_deg=friction, generation_rolling_friction=rolling,
-                              aspect_ratio_range=(1.0, max(1.0, elongation)), seed=int(bed_seed),
+                              aspect_ratio_range=aspects, seed=int(bed_seed),
                               contact=self.contact_law(for_impact=False))
 
 
@@ -582,8 +586,14 @@ def run_impact_batch(folder: str, impacts: list[dict]) -> list[dict]:
             vx, vy, rw = r.v_re
             rows.append({"vt_out": vx, "vn_out": vy, "omega_out": -rw / r.radius, "x_impact": r.x,
                          "status": r.status, "seconds": time.perf_counter() - start})
-        except RockpipeError as exc:
-            log.warning("impact failed on %s: %s", folder, str(exc).splitlines()[0] if str(exc) else exc)
+        except Exception as exc:  # one impact's failure never stops the batch
+            log.warning("impact failed on %s: %s: %s", folder, type(exc).__name__,
+                        str(exc).splitlines()[0] if str(exc) else "")
+            if not isinstance(exc, RockpipeError):
+                # e.g. an empty boulder dump (IndexError in the analysis): the instance's state is
+                # unknown, so the next impact gets a fresh one
+                _WORKERS.pop(folder).close()
+                worker = _worker(folder)
             rows.append({"vt_out": math.nan, "vn_out": math.nan, "omega_out": math.nan, "x_impact": math.nan,
                          "status": "error", "seconds": time.perf_counter() - start})
     return rows
@@ -677,8 +687,33 @@ def impact_settings(setup: ImpactSetup, row, point: int) -> ImpactSettings:
                           contact=setup.contact_law(for_impact=True))
 
 
+def wall_clear_point(sample: Sample, settings: ImpactSettings) -> int:
+    """The impact point of ``settings``, moved downstream until the boulder starts clear of the wall.
+
+    The boulder starts 1 mm before its first contact on its straight path
+    (:func:`rockpipe.dem.impact.start_position`); at grazing incidence on a
+    narrow bed that contact can be a grain by the upstream wall, so the
+    boulder would start overlapping the wall (x < R_b) and the run blows up
+    (measured on 20 R_m beds: alpha_in = 25 deg at the first 4 of 30 points
+    started at x = 0.14-0.21 m for R_b = 0.3 m and left at 100-580 m/s). Such a
+    point is replaced by the next one downstream whose start is at least
+    R_b + 2 mm from the wall (the last point if none is) [-].
+    """
+    from ..dem.impact import start_position
+
+    bed = sample._read_bed()[0]
+    radius = settings.radius_ratio * sample.settings.mean_radius
+    point = int(settings.point)
+    while point < len(sample.impact_points) - 1:
+        x, _ = start_position(bed, float(sample.impact_points[point]), radius, settings.angle_deg, settings.gap)
+        if x >= radius + 2e-3:
+            break
+        point += 1
+    return point
+
+
 def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int = 0, cache_dir=None,
-                     workers: int | None = None, progress: bool = False) -> pd.DataFrame:
+                     workers: int | None = None, progress: bool = False, bed_seed: int | None = None) -> pd.DataFrame:
     """Simulate one DEM impact per row of ``conditions`` on a bed of ``setup``.
 
     Parameters
@@ -693,6 +728,11 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         With the set-up's seed, fixes the bed (:func:`bed_seed`) and the
         impact point of each row (:func:`impact_points`): same seed, same
         numbers.
+    bed_seed : int, optional
+        Use the bed of this seed instead of ``seed``'s (the impact points
+        still come from ``seed``): simulations of several mechanisms on the
+        same beds (common random numbers) differ by the mechanism and the
+        points only.
     cache_dir : path, optional
         Where beds and impacts are cached (``impact-sim/beds/<key>/``);
         default ``$ROCKPIPE_CACHE`` or ``~/.cache/rockpipe``. An impact
@@ -713,7 +753,8 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         The rows of ``conditions`` (same index) plus ``vt_out`` [m/s]
         (positive forward), ``vn_out`` [m/s] (positive away from the soil),
         ``omega_out`` [rad/s] (positive rolling forward), ``x_impact`` [m]
-        and ``status`` (``ok``, ``stuck`` or ``error``). ``attrs["impact_sim"]``
+        and ``status`` (``ok``, ``stuck``, ``error`` or ``energy_gain``, see
+        :func:`energy_gain`). ``attrs["impact_sim"]``
         records the seeds, the bed (folder, measured porosity), the set-up,
         the counts of cached and run impacts and the time per impact run.
     """
@@ -727,12 +768,16 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
     _check_conditions(conditions, setup)
     cache = Path(cache_dir) if cache_dir is not None else _default_cache_dir()
     started = time.perf_counter()
-    sample = bed_for(setup, int(seed), cache)
+    if bed_seed is not None and (not isinstance(bed_seed, (int, np.integer)) or isinstance(bed_seed, bool)
+                                 or bed_seed < 0):
+        raise InputError("bed_seed", bed_seed, "an integer >= 0 (None: the seed's bed)")
+    sample = bed_for(setup, int(seed if bed_seed is None else bed_seed), cache)
     bed_seconds = time.perf_counter() - started
-    points = impact_points(setup, int(seed), len(conditions))
+    drawn = impact_points(setup, int(seed), len(conditions))
+    requests = [impact_settings(setup, row, p) for (_, row), p in zip(conditions.iterrows(), drawn)]
+    requests = [dataclasses.replace(r, point=wall_clear_point(sample, r)).to_dict() for r in requests]
+    n_moved = int(sum(r["point"] != p for r, p in zip(requests, drawn)))
     decks = _template_hash(*_IMPACT_DECKS)
-    requests = [impact_settings(setup, row, p).to_dict()
-                for (_, row), p in zip(conditions.iterrows(), points)]
     keys = [_impact_key(r, decks) for r in requests]
     cached = _load_cache(sample.folder)
     first_request = {}
@@ -755,14 +800,22 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         out[column] = results[column].to_numpy()
     for column in ("vt_out", "vn_out", "omega_out", "x_impact"):
         out[column] = out[column].astype(float)
+    radii = (out["boulder_radius"].fillna(setup.boulder.radius) if "boulder_radius" in out
+             else pd.Series(setup.boulder.radius, index=out.index))
+    gained = (out["status"] == "ok") & energy_gain(out, radii.to_numpy(float))
+    if gained.any():
+        log.warning("%d impact(s) on %s left with more kinetic energy than they brought (DEM blow-up): "
+                    "status 'energy_gain', left out", int(gained.sum()), sample.folder)
+        out.loc[gained, "status"] = "energy_gain"
     out.attrs["impact_sim"] = {
         "seed": int(seed), "setup_seed": setup.simulation.seed, "bed_seed": sample.settings.seed,
+        "bed_call_seed": int(seed if bed_seed is None else bed_seed),
         "bed": str(sample.folder), "bed_porosity": sample.porosity, "bed_n_grains": sample.n_grains,
         "bed_seconds": bed_seconds, "setup": setup.to_dict(), "rockpipe_version": __version__,
         "n_cached": len(keys) - len(batch), "n_run": len(batch), "workers": n_workers,
         "run_seconds": run_seconds,
         "ms_per_impact": 1000.0 * run_seconds / len(batch) if batch else math.nan,
-        "n_not_ok": int((out["status"] != "ok").sum()),
+        "n_not_ok": int((out["status"] != "ok").sum()), "n_points_moved_off_the_wall": n_moved,
     }
     return out
 
@@ -814,6 +867,27 @@ def _run(folder: str, batch: list[dict], n_workers: int, progress: bool) -> list
             bar.close()
 
 
+#: Largest kinetic energy a reflected boulder may keep, as a multiple of what it brought (plus
+#: the work of gravity over one boulder radius); above it the DEM blew up.
+ENERGY_GAIN_TOLERANCE = 1.1
+
+
+def energy_gain(frame: pd.DataFrame, radius) -> np.ndarray:
+    """Whether each impact left with more kinetic energy than it brought (a DEM blow-up).
+
+    A disc boulder (I = m R^2 / 2) on a bed at rest cannot gain energy:
+    ``v_out^2 + (R omega_out)^2 / 2 <= ENERGY_GAIN_TOLERANCE (v_in^2 + (R omega_in)^2 / 2) + 2 g R``
+    (speeds [m/s], spins [rad/s], ``radius`` R [m], scalar or per row). Rows failing it
+    are numerical explosions (one gave vt_out = 405 m/s for v_in = 8.8 m/s on a 20 R_m bed).
+    """
+    r = np.asarray(radius, float)
+    e_in = frame["v_in"].to_numpy(float) ** 2 + 0.5 * (r * frame["omega_in"].to_numpy(float)) ** 2
+    e_out = (frame["vt_out"].to_numpy(float) ** 2 + frame["vn_out"].to_numpy(float) ** 2
+             + 0.5 * (r * frame["omega_out"].to_numpy(float)) ** 2)
+    with np.errstate(invalid="ignore"):
+        return e_out > ENERGY_GAIN_TOLERANCE * e_in + 2.0 * 9.81 * r
+
+
 # -- signatures ----------------------------------------------------------------------------
 def normal_restitution(frame: pd.DataFrame) -> pd.Series:
     """e_n = vn_out / (v_in sin alpha_in) [-], the normal coefficient of restitution."""
@@ -845,4 +919,5 @@ def signature(baseline: pd.DataFrame, candidate: pd.DataFrame, by=("alpha_in", "
 
 __all__ = ["IMPACT_MECHANISMS", "MechanismSpec", "ImpactSetup", "SoilSpec", "BoulderSpec", "SimulationSpec",
            "simulate_impacts", "bed_for", "bed_seed", "impact_points", "impact_settings", "deposition_protocol",
-           "normal_restitution", "signature", "run_impact_batch", "shutdown_workers"]
+           "normal_restitution", "signature", "run_impact_batch", "shutdown_workers", "energy_gain",
+           "wall_clear_point"]

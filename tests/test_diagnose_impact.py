@@ -1,0 +1,171 @@
+"""Impact level of the diagnosis (rockpipe.diagnose.impact) and the clump settling rule it relies on.
+
+Fast tests use a stand-in simulator; the clump test reuses the session's clump sample (conftest).
+"""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rockpipe.diagnose.impact import REPLICATE_SEED_STEP, ImpactLevel
+from rockpipe.diagnose.impact_sim import energy_gain
+from rockpipe.dem.sample import CLUMP_SETTLE_SPEED_RATIO, GRAVITY, clump_integrator, clump_settle_speed
+from rockpipe.dem.settings import SampleSettings
+from rockpipe.errors import InputError
+
+
+class _Setup:
+    """Minimal set-up: one mechanism whose value scales vn_out."""
+
+    def __init__(self, restitution=1.0):
+        self.restitution = restitution
+
+    def mechanism_spec(self, name):
+        from rockpipe.diagnose.impact_sim import IMPACT_MECHANISMS
+        return IMPACT_MECHANISMS["contact_damping"]
+
+    def with_mechanism(self, name, value):
+        return _Setup(value)
+
+    def to_dict(self):
+        return {"restitution": self.restitution}
+
+
+class BedSimulator:
+    """Stand-in DEM with beds: each bed has its own offset of vn_out; records its calls."""
+
+    mechanisms = ("contact_damping",)
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
+        self.calls.append({"seed": seed, "bed_seed": bed_seed, "n": len(conditions),
+                           "restitution": setup.restitution})
+        rng = np.random.default_rng(seed)
+        bed = np.random.default_rng(1000 + (seed if bed_seed is None else bed_seed)).normal(0, 0.2)
+        out = conditions.copy()
+        v, a = out["v_in"].to_numpy(), np.radians(out["alpha_in"].to_numpy())
+        out["vn_out"] = (0.4 * setup.restitution + bed) * v * np.sin(a) + 0.1 * rng.standard_normal(len(out))
+        out["vt_out"] = 0.7 * v * np.cos(a) + 0.1 * rng.standard_normal(len(out))
+        out["omega_out"] = out["vt_out"] / 0.3
+        out["status"] = "ok"
+        return out
+
+
+def _observed(n=40, seed=3):
+    rng = np.random.default_rng(seed)
+    table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n),
+                          "omega_in": np.zeros(n)})
+    return BedSimulator()(_Setup(), table, seed=seed, bed_seed=99).drop(columns="status")
+
+
+def test_replicates_run_on_common_beds_with_their_own_points():
+    sim = BedSimulator()
+    level = ImpactLevel(_observed(), _Setup(), simulator=sim, replicates=3, bed_seed=5)
+    cand = level.candidates()[0]
+    base = level.simulate(None, None, 0)
+    level.simulate(cand, 0.5, 1000)
+    assert len(base) == 3 * len(level.observed)
+    assert [c["bed_seed"] for c in sim.calls] == [5, 6, 7, 5, 6, 7]  # the same beds for every simulation
+    assert [c["seed"] for c in sim.calls[3:]] == [1000 + REPLICATE_SEED_STEP * r for r in range(3)]
+    assert level.describe()["beds"]["bed_seeds"] == [5, 6, 7]
+    # cached: no new call
+    level.simulate(None, None, 0)
+    assert len(sim.calls) == 6
+
+
+def test_stand_in_without_bed_seed_gets_one_call():
+    calls = []
+
+    def plain(setup, conditions, *, seed=0, cache_dir=None, progress=False):
+        calls.append(len(conditions))
+        return BedSimulator()(setup, conditions, seed=seed)
+
+    level = ImpactLevel(_observed(), _Setup(), simulator=plain, replicates=2)
+    level.simulate(None, None, 0)
+    assert calls == [2 * len(level.observed)]
+
+
+def test_bad_bed_seed_names_the_parameter():
+    with pytest.raises(InputError, match="bed_seed"):
+        ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), bed_seed=-1)
+
+
+def test_set_angles_get_one_stratum_each():
+    level = ImpactLevel(_observed(), _Setup(), simulator=BedSimulator())
+    edges = level.describe()["strata"]["alpha_in"]
+    assert edges == [25.0, 35.0, 55.0, 75.0, 85.0]  # 25, 45, 65 and 85 deg apart
+    assert len(level.describe()["strata"]["v_in"]) == 4  # a continuous covariate keeps its tertiles
+    where = {c.where for c in level.components(level.observed, None)}
+    assert "alpha_in in [25, 35)" in where and "alpha_in in [75, 85]" in where
+
+
+def test_energy_gain_flags_a_blow_up_only():
+    frame = pd.DataFrame({"v_in": [8.77, 10.0, 10.0, 5.0], "omega_in": [0.0, 0.0, 20.0, 0.0],
+                          "vt_out": [404.7, 6.0, 9.0, 2.0], "vn_out": [46.6, 3.0, 2.0, 5.2],
+                          "omega_out": [199.2, 20.0, 30.0, 0.0]})
+    # row 3: more speed than brought but within the work of gravity over one radius
+    assert energy_gain(frame, 0.3).tolist() == [True, False, False, False]
+    frame.loc[3, "vn_out"] = 6.0
+    assert energy_gain(frame, np.full(4, 0.3))[3]
+
+
+# -- the clump settling rule (rockpipe.dem.sample) -----------------------------------------------------
+def test_clump_rule_lines_and_threshold():
+    settings = SampleSettings(grain_shape="clump", width_ratio=20.0)
+    assert clump_settle_speed(settings) == pytest.approx(CLUMP_SETTLE_SPEED_RATIO * math.sqrt(GRAVITY * 0.3))
+    lines = clump_integrator("/x/input.rigid")
+    assert lines.splitlines()[0].split()[:4] == ["fix", "integrate", "all", "rigid/small"]
+    assert "fix             disc_speed_avg all ave/time 10 50 500 c_disc_speed_max" in lines
+
+
+def test_clump_bed_stops_on_the_speed_rule(clump_sample):
+    """Before the rule, the deposition of a clump bed always ran to max_settle_time (docs/dem.md)."""
+    meta = clump_sample.metadata
+    settings = clump_sample.settings
+    max_steps = int(settings.max_settle_time / clump_sample.timestep)
+    assert meta["settle_rule"] == "largest disc speed"
+    assert meta["deposit_stopped"] and meta["settled"]
+    assert meta["deposit_steps"] < max_steps and meta["settle_steps"] < max_steps
+    bed = clump_sample.bed()
+    # the rule averages over 500 steps, so a snapshot may exceed it a little
+    assert np.hypot(bed["vx"], bed["vy"]).max() < 2 * meta["speed_threshold"]
+
+
+# -- the porosity calibration through the diagnosis (slow: about 8 min on 2 busy cores) ---------------
+@pytest.mark.slow
+def test_porosity_calibration_names_porosity_on_a_looser_bed(engine, tmp_path):
+    """Recordings on beds deposited for porosity 0.26 against a set-up of porosity 0.165 (docs/diagnose.md).
+
+    Checks what the run in the docs showed: the mismatch is located, named ``porosity`` with an estimate
+    above 0.22 and the fit improves (deviance and PSIS-LOO). The 95 % interval it gave, [0.272, 0.273],
+    did not contain the hidden 0.26 (bed-to-bed scatter of the realised porosity, 0.25-0.35, is not in
+    it), so that is not asserted.
+    """
+    from rockpipe.diagnose import diagnose_impact
+    from rockpipe.diagnose.impact_sim import ImpactSetup, SimulationSpec, simulate_impacts
+
+    setup = ImpactSetup(simulation=SimulationSpec(width_ratio=20.0, points=30, seed=1))
+    rng = np.random.default_rng(4242)
+    n, beds = 200, 4
+    conds = pd.DataFrame({"v_in": rng.uniform(4.0, 12.0, n).round(2),
+                          "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n), "omega_in": np.zeros(n)})
+    truth = setup.with_mechanism("porosity", 0.26)
+    obs = pd.concat([simulate_impacts(truth, conds.iloc[k::beds], seed=5000 + k, bed_seed=5000 + k,
+                                      cache_dir=tmp_path / "cache", workers=1) for k in range(beds)]).sort_index()
+    obs = obs[obs["status"] == "ok"][["v_in", "alpha_in", "omega_in", "vt_out", "vn_out", "omega_out"]]
+    r = diagnose_impact(obs, setup, tmp_path / "out", seed=0, progress=False, mechanisms=["porosity"],
+                        replicates=4, cache_dir=tmp_path / "cache")
+    assert r.verdict == "missing_physics" and r.mechanism["name"] == "porosity"
+    assert r.parameters["estimate"] > 0.22
+    assert r.fit_after["improved"] and r.fit_after["chi2"] < r.fit_before["chi2"]
+
+
+def test_the_dem_passed_explicitly_keeps_the_catalogue():
+    """The benchmark passes simulate_impacts itself: its five mechanisms must remain candidates."""
+    from rockpipe.diagnose.impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
+    level = ImpactLevel(_observed(), ImpactSetup(), simulator=simulate_impacts)
+    assert [c.mechanism for c in level.candidates()] == list(IMPACT_MECHANISMS)
