@@ -372,3 +372,26 @@ def test_band_location_is_scored_by_overlap():
     assert not band_located("band 104-156 m", area, bands)
     assert band_located("band 52-104 m", (55.0, 100.0), bands)
     assert not band_located("zone 2", area, bands)
+
+
+def test_each_mechanism_gets_a_grid_fit_when_the_level_asks():
+    """The linear signature ranking can put the right mechanism below several locations of another
+    (seed 5113, dissipative zone 1): with ``model_each_mechanism`` its best location is modelled too."""
+    from rockpipe.diagnose.core import MIN_SHARE, Diagnosis
+
+    ranked = [{"mechanism": "terrain_roughness", "location": f"band {k}", "share_explained": 0.99 - 0.01 * k}
+              for k in range(3)]
+    ranked += [{"mechanism": "forest", "location": "band 1", "share_explained": 0.95},
+               {"mechanism": "zone_dissipation", "location": "zone 1", "share_explained": 0.93},
+               {"mechanism": "forest", "location": "band 2", "share_explained": 0.9},
+               {"mechanism": "air_drag", "location": "everywhere", "share_explained": MIN_SHARE - 0.01}]
+
+    class Lv:
+        model_each_mechanism = False
+
+    lv = Lv()
+    labels = lambda: [(e["mechanism"], e["location"]) for e in Diagnosis(lv)._to_model(ranked)]
+    assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)]
+    lv.model_each_mechanism = True
+    assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
+        ("forest", "band 1"), ("zone_dissipation", "zone 1")]       # not forest twice, not below MIN_SHARE

@@ -174,9 +174,7 @@ class Diagnosis:
         # -- model it: grid fit of the leading candidates -------------------------------------
         by_label = {c.label: c for c in cands}
         modelled = []
-        for entry in ranked[:self.top_candidates]:
-            if entry["share_explained"] < MIN_SHARE:
-                continue
+        for entry in self._to_model(ranked):
             cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
             grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
             est = fitmod.profile_estimate(grid, chi2, cand.allowed)
@@ -235,6 +233,27 @@ class Diagnosis:
             fit_after["closest_candidate"] = entry["mechanism"] + " @ " + entry["location"]
         samples["candidate"] = cand
         return self._result(verdict, mismatch, mechanism, params, ranked, fit_before, fit_after), samples
+
+    def _to_model(self, ranked: list) -> list:
+        """Ranked entries carried to the grid fit: the leading :attr:`top_candidates` with a share
+        explained of at least :data:`MIN_SHARE`, plus (when the level sets ``model_each_mechanism``)
+        the best-ranked location of every other mechanism that reaches that share.
+
+        The signature ranking extrapolates linearly from two probe magnitudes; a mechanism whose
+        effect is far from linear in its parameter (a dissipative zone near the release, whose
+        pass fractions saturate) can rank below several locations of another mechanism although,
+        simulated at its fitted value, it is the one that makes the recordings consistent (seed
+        5113, cases 5 and 6 of docs/diagnose.md). One grid fit per mechanism costs about 16
+        simulations and lets the deviance after the fit, not the linear ranking, decide.
+        """
+        out = [e for e in ranked[:self.top_candidates] if e["share_explained"] >= MIN_SHARE]
+        if getattr(self.level, "model_each_mechanism", False):
+            seen = {e["mechanism"] for e in out}
+            for e in ranked[self.top_candidates:]:
+                if e["mechanism"] not in seen and e["share_explained"] >= MIN_SHARE:
+                    out.append(e)
+                    seen.add(e["mechanism"])
+        return out
 
     def _grid_fit(self, cand, cands, obs_f, comps):
         """Deviance on the level's grid, then :data:`REFINE` bisection steps around the minimum.

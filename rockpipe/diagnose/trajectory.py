@@ -293,6 +293,9 @@ class TrajectoryLevel:
     """
 
     name = "trajectory"
+    #: Also grid-fit the best location of every mechanism, not only the leading candidates
+    #: (:meth:`rockpipe.diagnose.core.Diagnosis._to_model`; cheap here, about 16 simulations each).
+    model_each_mechanism = True
 
     def __init__(self, scenario, n_boulders: int | None = None, mechanisms=None, workers: int | None = 1):
         from rockpipe.trajectory.scenario import Scenario, load_scenario
