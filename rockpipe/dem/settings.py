@@ -20,10 +20,6 @@ GRAIN_SHAPES = ("disc", "clump")
 RB_RATIO_RANGE = (0.5, 5.0)
 
 
-#: The former private checker of this module, still imported by :mod:`rockpipe.diagnose.impact_sim`.
-_check_range = check_range
-
-
 @dataclass(frozen=True)
 class RollingResistance:
     """Rolling resistance of LAMMPS' ``rolling sds`` model (off by default).

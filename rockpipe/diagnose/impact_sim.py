@@ -59,7 +59,8 @@ import pandas as pd
 
 from .. import __version__
 from ..dem.sample import Sample, generate_sample, with_bedrock
-from ..dem.settings import ContactLaw, ImpactSettings, RollingResistance, SampleSettings, _check_range
+from ..checks import check_range
+from ..dem.settings import ContactLaw, ImpactSettings, RollingResistance, SampleSettings
 from ..errors import InputError, RockpipeError
 from ..templates import template_path
 
@@ -174,7 +175,7 @@ def deposition_protocol(porosity: float) -> tuple[float, float]:
     (0.0, 0.0)
     """
     low, high = _porosity_range()
-    _check_range("soil.porosity", porosity, low, high)
+    check_range("soil.porosity", porosity, low, high)
     p, f, r = (np.array(c, dtype=float) for c in zip(*POROSITY_PROTOCOL))
     return float(np.interp(porosity, p, f)), float(np.interp(porosity, p, r))
 
@@ -329,7 +330,7 @@ class ImpactSetup:
                     if "depth_ratio" in raw:
                         raise InputError("soil.depth", raw["depth"], "either soil.depth or soil.depth_ratio")
                     radius = float(raw.get("mean_radius", SoilSpec.mean_radius))
-                    _check_range("soil.depth", raw["depth"], 0.0, math.inf, low_open=True, high_open=True)
+                    check_range("soil.depth", raw["depth"], 0.0, math.inf, low_open=True, high_open=True)
                     raw["depth_ratio"] = float(raw.pop("depth")) / radius
                 if "porosity" in raw and "generation_friction" in raw:
                     raise InputError("soil.porosity", raw["porosity"],
@@ -340,7 +341,7 @@ class ImpactSetup:
                 if "radius" in raw:
                     raise InputError("boulder.rb_rm", raw["rb_rm"], "either boulder.radius or boulder.rb_rm")
                 mean_radius = float(data.get("soil", {}).get("mean_radius", SoilSpec.mean_radius))
-                _check_range("boulder.rb_rm", raw["rb_rm"], 0.5, 5.0)
+                check_range("boulder.rb_rm", raw["rb_rm"], 0.5, 5.0)
                 raw["radius"] = float(raw.pop("rb_rm")) * mean_radius
             names = {f.name for f in dataclasses.fields(kind)}
             for key in raw:
@@ -357,32 +358,32 @@ class ImpactSetup:
     # -- validation -------------------------------------------------------------
     def validate(self) -> None:
         s, b, m = self.soil, self.boulder, self.simulation
-        _check_range("soil.mean_radius", s.mean_radius, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("soil.mean_radius", s.mean_radius, 0.0, math.inf, low_open=True, high_open=True)
         if s.grain_shape not in ("disc", "clump"):
             raise InputError("soil.grain_shape", s.grain_shape, "'disc' or 'clump'")
-        _check_range("soil.elongation", s.elongation, *IMPACT_MECHANISMS["grain_shape"].allowed)
+        check_range("soil.elongation", s.elongation, *IMPACT_MECHANISMS["grain_shape"].allowed)
         if s.porosity is not None:
-            _check_range("soil.porosity", s.porosity, *_porosity_range())
-        _check_range("soil.generation_friction", s.generation_friction, 0.0, 90.0, high_open=True)
-        _check_range("soil.depth_ratio", s.depth_ratio, 2.0, 100.0)
-        _check_range("soil.mass_ratio", s.mass_ratio, 1.0, 100.0)
-        _check_range("soil.density", s.density, 0.0, math.inf, low_open=True, high_open=True)
-        _check_range("soil.young_modulus", s.young_modulus, 0.0, math.inf, low_open=True, high_open=True)
-        _check_range("soil.poisson", s.poisson, -1.0, 0.5, low_open=True, high_open=True)
-        _check_range("soil.friction", s.friction, 0.0, 90.0, high_open=True)
+            check_range("soil.porosity", s.porosity, *_porosity_range())
+        check_range("soil.generation_friction", s.generation_friction, 0.0, 90.0, high_open=True)
+        check_range("soil.depth_ratio", s.depth_ratio, 2.0, 100.0)
+        check_range("soil.mass_ratio", s.mass_ratio, 1.0, 100.0)
+        check_range("soil.density", s.density, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("soil.young_modulus", s.young_modulus, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("soil.poisson", s.poisson, -1.0, 0.5, low_open=True, high_open=True)
+        check_range("soil.friction", s.friction, 0.0, 90.0, high_open=True)
         if s.restitution is not None:
-            _check_range("soil.restitution", s.restitution, *IMPACT_MECHANISMS["contact_damping"].allowed)
-        _check_range("soil.rolling_friction", s.rolling_friction, *IMPACT_MECHANISMS["rolling_resistance"].allowed)
+            check_range("soil.restitution", s.restitution, *IMPACT_MECHANISMS["contact_damping"].allowed)
+        check_range("soil.rolling_friction", s.rolling_friction, *IMPACT_MECHANISMS["rolling_resistance"].allowed)
         if s.bedrock_depth is not None:
-            _check_range("soil.bedrock_depth", s.bedrock_depth, *self._depth_range())
-        _check_range("boulder.radius", b.radius, 0.5 * s.mean_radius, 5.0 * s.mean_radius)
-        _check_range("boulder.density", b.density, 0.0, math.inf, low_open=True, high_open=True)
-        _check_range("simulation.width_ratio", m.width_ratio, 10.0, 2000.0)
+            check_range("soil.bedrock_depth", s.bedrock_depth, *self._depth_range())
+        check_range("boulder.radius", b.radius, 0.5 * s.mean_radius, 5.0 * s.mean_radius)
+        check_range("boulder.density", b.density, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("simulation.width_ratio", m.width_ratio, 10.0, 2000.0)
         if not isinstance(m.seed, int) or isinstance(m.seed, bool) or m.seed < 0:
             raise InputError("simulation.seed", m.seed, "an integer >= 0")
         if not isinstance(m.points, int) or isinstance(m.points, bool) or m.points < 1:
             raise InputError("simulation.points", m.points, "an integer >= 1")
-        _check_range("simulation.max_time", m.max_time, 0.0, 100.0, low_open=True)
+        check_range("simulation.max_time", m.max_time, 0.0, 100.0, low_open=True)
 
     def _depth_range(self) -> tuple[float, float]:
         """Allowed layer thickness over bedrock [m]: one grain radius to H."""
@@ -417,7 +418,7 @@ class ImpactSetup:
         outside its allowed range (:meth:`mechanism_spec`).
         """
         spec = self.mechanism_spec(name)
-        _check_range(f"{name}.{spec.parameter}", value, *spec.allowed)
+        check_range(f"{name}.{spec.parameter}", value, *spec.allowed)
         value = float(value)
         soil = self.soil
         if name == "contact_damping":
@@ -674,7 +675,7 @@ def _check_conditions(conditions: pd.DataFrame, setup: ImpactSetup) -> None:
         if column == "boulder_radius":  # optional per row: a blank means the set-up's radius
             values = values[pd.notna(values)]
         for value in values:
-            _check_range(column, value, low, high, low_open=low_open, high_open=high_open)
+            check_range(column, value, low, high, low_open=low_open, high_open=high_open)
 
 
 def impact_settings(setup: ImpactSetup, row, point: int) -> ImpactSettings:
