@@ -395,3 +395,38 @@ def test_each_mechanism_gets_a_grid_fit_when_the_level_asks():
     lv.model_each_mechanism = True
     assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
         ("forest", "band 1"), ("zone_dissipation", "zone 1")]       # not forest twice, not below MIN_SHARE
+
+
+def test_level_resolution_stops_the_refinement_and_floors_the_interval():
+    """A level whose simulations change only in steps of its resolution (beds rebuilt for a rounded
+    value): the fit never evaluates two values closer than half a step, and the interval is at least
+    +- half a step around the estimate."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.impact import ImpactLevel
+
+    step = 0.1
+
+    def stepped(setup, conditions, *, seed=0, cache_dir=None, progress=False):
+        return toy_simulator(dataclasses.replace(setup, restitution=max(0.1, round(setup.restitution / step) * step)),
+                             conditions, seed=seed)
+
+    stepped.mechanisms = ("contact_damping",)
+    obs = _toy_observed(ToySetup().with_mechanism("contact_damping", 0.5), n=200)
+
+    class SteppedLevel(ImpactLevel):
+        def resolution(self, candidate):
+            return step
+
+    for cls, floored in ((ImpactLevel, False), (SteppedLevel, True)):
+        level = cls(obs, ToySetup(), simulator=stepped, replicates=4, grid_points=5)
+        result, _ = Diagnosis(level, seed=0, bootstrap=10).run(level.observed)
+        assert result.verdict == "missing_physics" and result.mechanism["name"] == "contact_damping"
+        entry = next(c for c in result.candidates if "grid" in c)
+        v = np.sort(entry["grid"]["values"])
+        if floored:
+            assert np.diff(v).min() >= 0.5 * step - 1e-9
+            p = result.parameters
+            assert p["high"] - p["low"] >= step - 1e-9
+            assert p["low"] <= p["estimate"] - 0.5 * step + 1e-9 or p["low"] == 0.1
+        else:
+            assert np.diff(v).min() < 0.5 * step          # without it the bisection crowds one bed's values

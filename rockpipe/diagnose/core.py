@@ -58,6 +58,8 @@ class Level(Protocol):
     def resample(self, observed, rng): ...
     def marginals(self, sample) -> dict: ...
     def describe(self) -> dict: ...
+    # optional: ``resolution(candidate) -> float | None``, the smallest parameter step the level
+    # simulates differently (a bed rebuilt for a value rounded to a step); see Diagnosis._resolution
 
 
 @dataclass
@@ -177,7 +179,7 @@ class Diagnosis:
         for entry in self._to_model(ranked):
             cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
             grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
-            est = fitmod.profile_estimate(grid, chi2, cand.allowed)
+            est = self._floor_interval(fitmod.profile_estimate(grid, chi2, cand.allowed), cand)
             est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
             fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
             fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
@@ -209,6 +211,7 @@ class Diagnosis:
         if entry is not None and self.bootstrap > 0:
             # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
             entry["estimate"].update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
+            self._floor_interval(entry["estimate"], cand)
 
         fit_after = dict(fit_before)
         if fitted is not None:
@@ -263,6 +266,7 @@ class Diagnosis:
         """
         lv = self.level
         seed = self._seed(cand, cands, 10)
+        res = self._resolution(cand)
         values, feats, rvs = [], [], []
 
         sims = []
@@ -285,7 +289,9 @@ class Diagnosis:
             left = x[i - 1] if i > 0 else max(lo_a, x[i] - (x[1] - x[0]))
             right = x[i + 1] if i < len(x) - 1 else min(hi_a, x[i] + (x[-1] - x[-2]))
             for v in (0.5 * (left + x[i]), 0.5 * (x[i] + right)):
-                if lo_a <= v <= hi_a and min(abs(v - u) for u in values) > 1e-6 * (hi_a - lo_a):
+                # below the level's resolution a new value only re-simulates the same beds
+                if lo_a <= v <= hi_a and min(abs(v - u) for u in values) > max(1e-6 * (hi_a - lo_a),
+                                                                              0.5 * res):
                     add(v)
         order = np.argsort(values)
         grid = np.asarray(values)[order]
@@ -327,6 +333,28 @@ class Diagnosis:
         return {"low": float(max(lo, allowed[0])), "high": float(min(hi, allowed[1])),
                 "interval": f"bootstrap percentile ({self.bootstrap} resamples over the {len(grid)} evaluated values "
                             f"nearest the minimum), at least +/- half the local grid step"}
+
+    def _resolution(self, cand) -> float:
+        """The level's parameter resolution for ``cand`` [units of the parameter] (0 when it has none).
+
+        A level that builds a soil bed for a parameter value rounded to a step (porosity 0.005,
+        clump elongation 1) simulates every value within that step identically: refining the fit
+        below it adds nothing, and an interval narrower than it would claim a precision the
+        simulations never had.
+        """
+        fn = getattr(self.level, "resolution", None)
+        r = fn(cand) if callable(fn) else None
+        return float(r) if r else 0.0
+
+    def _floor_interval(self, est: dict, cand) -> dict:
+        """Widen ``est``'s interval to at least +- half the level's resolution around the estimate."""
+        half = 0.5 * self._resolution(cand)
+        if half > 0:
+            lo_a, hi_a = cand.allowed
+            est["low"] = float(max(lo_a, min(est["low"], est["estimate"] - half)))
+            est["high"] = float(min(hi_a, max(est["high"], est["estimate"] + half)))
+            est["resolution"] = 2 * half
+        return est
 
     def _realisation_var(self, sample, comps) -> Realisations | None:
         """Per-realisation component means of an ensemble sample (else None).
