@@ -430,3 +430,37 @@ def test_level_resolution_stops_the_refinement_and_floors_the_interval():
             assert p["low"] <= p["estimate"] - 0.5 * step + 1e-9 or p["low"] == 0.1
         else:
             assert np.diff(v).min() < 0.5 * step          # without it the bisection crowds one bed's values
+
+
+def _rolling_heights(rng, n, p_bounce, h_sd, log_energy_mean):
+    """(passing height [m], log(1 + E / kJ)) at a line: most boulders roll (height within 0.1 mm of 0)."""
+    h = np.where(rng.random(n) < p_bounce, np.abs(rng.normal(0, h_sd, n)), 1e-4 * rng.random(n))
+    return np.column_stack([h, rng.normal(log_energy_mean, 0.5, n)])
+
+
+def test_recording_resolution_keeps_a_spike_of_rolling_heights_from_deciding_the_score():
+    """Without a recording resolution the model whose rolling boulders are the sharper spike wins
+    by hundreds of nats although its energies are wrong; with it the model right on energy wins."""
+    rng = np.random.default_rng(3)
+    obs = _rolling_heights(rng, 300, 0.15, 0.1, 3.0)
+    sharp_wrong = _rolling_heights(rng, 3000, 0.05, 0.05, 3.4)
+    right = _rolling_heights(rng, 3000, 0.2, 0.15, 3.0)
+    score = lambda sim, res: kde_log_likelihood(obs, sim, 5, resolution=res).mean(0).sum()
+    assert score(sharp_wrong, None) > score(right, None) + 100
+    assert score(right, (0.1, 0.05)) > score(sharp_wrong, (0.1, 0.05)) + 20
+
+
+def test_ensemble_loo_density_is_the_exact_leave_one_out_mixture():
+    from scipy.special import logsumexp
+
+    from rockpipe.diagnose.trajectory import ensemble_loo_density
+    rng = np.random.default_rng(0)
+    L = rng.normal(-2.0, 0.7, (5, 8))
+    got = ensemble_loo_density(L)
+    for i in range(L.shape[1]):
+        others = np.delete(L, i, axis=1).sum(1)
+        w = np.exp(others - logsumexp(others))
+        assert np.isclose(np.exp(got[i]), np.sum(w * np.exp(L[:, i])))
+    # one realisation far more likely than the rest: the predictive is that realisation's density
+    L[0] += 5.0
+    assert np.allclose(ensemble_loo_density(L), L[0], atol=1e-6)

@@ -197,17 +197,23 @@ class Diagnosis:
                                           [c.key for c in comps])
                 entry["realisation_check"] = check
                 entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
-            modelled.append((entry, cand, fitted, table1, chi2_1, grid, grid_s))
+            loo = fitmod.loo_compare(ll_base, lv.log_likelihood(observed, fitted, LOO_DRAWS))
+            entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
+            modelled.append((entry, cand, fitted, table1, chi2_1, grid, grid_s, loo))
 
         explaining = [m for m in modelled if m[0]["explains"]]
         if explaining:
+            # every explaining candidate leaves no significant component, so the deviance no longer
+            # separates them (a random-field ensemble reaches a low deviance by its realisation
+            # freedom alone); the PSIS-LOO predictive score charges that freedom
             verdict = "missing_physics"
-            entry, cand, fitted, table1, chi2_1, grid, grid_s = min(explaining, key=lambda m: m[4])
+            chosen = max(explaining, key=lambda m: m[7]["elpd_diff"])
         elif modelled:
             verdict = "unexplained"
-            entry, cand, fitted, table1, chi2_1, grid, grid_s = min(modelled, key=lambda m: m[4])
+            chosen = min(modelled, key=lambda m: m[4])
         else:
-            verdict, entry, cand, fitted, table1, chi2_1 = "unexplained", None, None, None, None, None
+            verdict, chosen = "unexplained", None
+        entry, cand, fitted, table1, chi2_1, grid, grid_s, loo_fit = chosen if chosen else (None,) * 8
         if entry is not None and self.bootstrap > 0:
             # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
             entry["estimate"].update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
@@ -215,8 +221,7 @@ class Diagnosis:
 
         fit_after = dict(fit_before)
         if fitted is not None:
-            ll_fit = lv.log_likelihood(observed, fitted, LOO_DRAWS)
-            loo = fitmod.loo_compare(ll_base, ll_fit)
+            loo = loo_fit
             fit_before["elpd_loo"] = loo["elpd_baseline"]
             fit_after = {"chi2": round(chi2_1, 3), "n_components": int(len(table1)),
                          "n_significant": int(table1["significant"].sum()),

@@ -78,7 +78,7 @@ def profile_estimate(values, chi2, allowed) -> dict:
 
 
 def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlier: float = 0.01,
-                       seed: int = 0, bootstrap: bool = True) -> np.ndarray:
+                       seed: int = 0, bootstrap: bool = True, resolution=None) -> np.ndarray:
     """Pointwise log predictive density of observations under bootstrap draws of a simulated sample.
 
     The predictive density is a Gaussian KDE of the whole simulated sample (Scott's bandwidth matrix
@@ -112,6 +112,11 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
         Seed of the bootstrap weights.
     bootstrap : bool
         False: every draw is the KDE of the whole sample (equal weights).
+    resolution : array_like (k,), optional
+        Recording resolution of each dimension [units of the quantities], a Gaussian recording error
+        of that standard deviation added to the kernel (a recording is known to its resolution only, so
+        a simulated quantity nearly constant at that scale, such as the passing height of rolling
+        boulders, does not become a spike whose sharpness decides the score).
 
     Returns
     -------
@@ -132,9 +137,11 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
     broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,)) + np.log(outlier)
     out = np.tile(broad, (draws, 1))
     m = len(sim)
-    if m <= k + 1 or np.any(sim.std(0) == 0):
+    if m <= k + 1 or (resolution is None and np.any(sim.std(0) == 0)):
         return out
     h = np.atleast_2d(np.cov(sim.T)) * m ** (-2.0 / (k + 4))
+    if resolution is not None:
+        h = h + np.diag(np.broadcast_to(np.asarray(resolution, float), (k,)) ** 2)
     try:
         chol = np.linalg.cholesky(h)
     except np.linalg.LinAlgError:

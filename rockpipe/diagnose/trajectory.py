@@ -60,6 +60,11 @@ ROUGHNESS_SEED = 12345
 ROUGHNESS_REALISATIONS = 16
 #: Seed of the bootstrap weights of the PSIS-LOO draws (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
 LOO_SEED = 0
+#: Recording resolution added to the predictive kernels of the PSIS-LOO scores (standard deviation of a
+#: Gaussian recording error): stop points (s, l) [m], and passing height [m] and log(1 + E / 1 kJ) [-]
+#: at a line (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
+STOP_RESOLUTION = (0.5, 0.5)
+LINE_RESOLUTION = (0.1, 0.05)
 #: Distances along the slope at which the pass-beyond fractions are tested, besides the quantiles
 #: (fractions of the baseline's 97 % runout).
 PASS_FRACTIONS = (0.15, 0.3, 0.45, 0.6, 0.75)
@@ -566,21 +571,25 @@ class TrajectoryLevel:
 
         Draws: bootstrap weightings of the simulated sample (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
 
-        An ensemble over random fields predicts one unknown realisation, whose effect is a random
-        effect shared by all the recordings, not i.i.d. scatter: the predictive of recording ``i``
-        given the others is approximated by the within-realisation distribution (each realisation
-        re-centred on the ensemble mean, then pooled) shifted by the realisation's location as the
-        other recordings of the block estimate it (their mean minus the ensemble mean). Scoring the
-        recordings against the pooled mixture instead would treat one realisation's recordings as
-        draws from all realisations at once (tried: elpd -162 and, with one KDE per realisation as
-        the draws, -1723 on a correctly fitted roughness case whose deviance fell 1680 -> 43).
+        Every kernel carries the recording resolution (:data:`STOP_RESOLUTION`,
+        :data:`LINE_RESOLUTION`): rolling boulders pass a line at heights within millimetres of
+        each other in a simulation, and without it the sharpness of that spike, not the fit,
+        decided the score (one roughness case: -425 nats against the baseline, +267 with it).
+
+        An ensemble over random fields predicts one unknown realisation, whose effect is shared by
+        all the recordings (stop points and line records of the same boulders), not i.i.d. scatter:
+        the predictive of recording ``i`` is the exact leave-one-out mixture over the realisations
+        (:func:`ensemble_loo_density`), repeated over the draws. Scoring the recordings against the
+        pooled mixture instead treats one realisation's recordings as draws from all realisations
+        at once, and importance-sampling the realisations as PSIS draws is dominated by the worst
+        of them (tried: -162 and -1723 nats on a correctly fitted roughness case).
         """
         ensemble = len(sample.parts) >= 2
         blocks = []
         if observed.has_stops:
             blocks.append((np.column_stack(self._sl(observed.stops[["x", "y"]].to_numpy())),
                            [np.column_stack(self._sl(p.stops[["x", "y"]].to_numpy()))
-                            for p in (sample.parts if ensemble else (sample,))]))
+                            for p in (sample.parts if ensemble else (sample,))], STOP_RESOLUTION))
         for name in self.line_names:
             ro = observed.lines[observed.lines["line"] == name]
             if not len(ro):
@@ -589,11 +598,15 @@ class TrajectoryLevel:
             def he(df):
                 rs = df[df["line"] == name]
                 return np.column_stack([rs["height"].to_numpy(float), np.log1p(rs["energy"].to_numpy(float))])
-            blocks.append((he(observed.lines), [he(p.lines) for p in (sample.parts if ensemble else (sample,))]))
-        out = []
-        for b, (obs, sims) in enumerate(blocks):
-            out.append(_block_log_likelihood(obs, sims, draws, LOO_SEED + b, ensemble))
-        return np.concatenate(out, axis=1) if out else np.zeros((draws, 0))
+            blocks.append((he(observed.lines), [he(p.lines) for p in (sample.parts if ensemble else (sample,))],
+                           LINE_RESOLUTION))
+        if not blocks:
+            return np.zeros((draws, 0))
+        if ensemble:
+            L = np.concatenate([realisation_log_densities(obs, sims, res) for obs, sims, res in blocks], axis=1)
+            return np.tile(ensemble_loo_density(L), (draws, 1))
+        return np.concatenate([_block_log_likelihood(obs, sims, draws, LOO_SEED + b, res)
+                               for b, (obs, sims, res) in enumerate(blocks)], axis=1)
 
     def resample(self, observed: TrajectorySample, rng) -> TrajectorySample:
         """Bootstrap resample: stop points and line records, each with replacement (an ensemble: per part)."""
@@ -613,19 +626,51 @@ class TrajectoryLevel:
         return self._sl(xy)
 
 
-def _block_log_likelihood(obs: np.ndarray, sims: list, draws: int, seed: int, ensemble: bool) -> np.ndarray:
-    """Pointwise log predictive density of one block of recordings (see ``TrajectoryLevel.log_likelihood``)."""
+def _block_log_likelihood(obs: np.ndarray, sims: list, draws: int, seed: int, resolution=None) -> np.ndarray:
+    """Pointwise log predictive density (draws, n_obs) of one block of recordings under one sample:
+    bootstrap draws of its KDE (:func:`rockpipe.diagnose.fit.kde_log_likelihood`)."""
     from .fit import kde_log_likelihood
     sims = [s for s in sims if len(s)]
-    if not ensemble or len(sims) < 2 or len(obs) < 2:
-        return kde_log_likelihood(obs, np.concatenate(sims) if sims else np.zeros((0, obs.shape[1])), draws,
-                                  seed=seed)
-    pooled = np.concatenate(sims)
-    centre = pooled.mean(0)
-    within = np.concatenate([s - s.mean(0) + centre for s in sims])
-    n = len(obs)
-    loo_mean = (obs.sum(0)[None, :] - obs) / (n - 1)             # mean of the other recordings
-    return kde_log_likelihood(obs - (loo_mean - centre), within, draws, seed=seed)
+    return kde_log_likelihood(obs, np.concatenate(sims) if sims else np.zeros((0, obs.shape[1])), draws,
+                              seed=seed, resolution=resolution)
+
+
+def realisation_log_densities(obs: np.ndarray, sims: list, resolution=None) -> np.ndarray:
+    """Log density (realisations, n_obs) of each recording under each realisation's KDE.
+
+    A realisation without any record in this block gets the broad component only
+    (:func:`rockpipe.diagnose.fit.kde_log_likelihood` with an empty sample).
+    """
+    from .fit import kde_log_likelihood
+    k = obs.shape[1]
+    return np.array([kde_log_likelihood(obs, s if len(s) else np.zeros((0, k)), 1, bootstrap=False,
+                                        resolution=resolution)[0] for s in sims])
+
+
+def ensemble_loo_density(L: np.ndarray) -> np.ndarray:
+    """Exact leave-one-out log predictive density [log 1/units] of every recording under an ensemble.
+
+    The recordings come from one unknown realisation ``r`` of the ensemble (uniform prior), so the
+    predictive of recording ``i`` given the others is ``p(y_i | y_-i) = sum_r w_r p_r(y_i)`` with
+    ``w_r ~ prod_{j != i} p_r(y_j)``. With finitely many realisations the sum is exact: no
+    importance sampling is needed.
+
+    Parameters
+    ----------
+    L : ndarray (realisations, n_obs)
+        ``log p_r(y_i)``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> L = np.log([[0.5, 0.5, 0.5], [0.1, 0.1, 0.1]])
+    >>> np.round(np.exp(ensemble_loo_density(L)), 3)     # the first realisation predicts the others
+    array([0.485, 0.485, 0.485])
+    """
+    from scipy.special import logsumexp
+    lw = L.sum(1)[:, None] - L
+    lw = lw - logsumexp(lw, axis=0)
+    return logsumexp(lw + L, axis=0)
 
 
 def _dispersion(a: np.ndarray) -> np.ndarray:
