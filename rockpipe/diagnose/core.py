@@ -179,27 +179,7 @@ class Diagnosis:
         for entry in self._to_model(ranked):
             cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
             grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
-            est = self._floor_interval(fitmod.profile_estimate(grid, chi2, cand.allowed), cand)
-            est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
-            fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
-            fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
-            table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
-            chi2_1 = chi2_discrepancy(obs_f, fit_f, comps, rv)
-            entry["grid"] = {"values": [float(v) for v in grid], "chi2": [round(float(c), 3) for c in chi2]}
-            entry["estimate"] = est
-            entry["chi2_fitted"] = round(chi2_1, 3)
-            entry["n_significant_after"] = int(table1["significant"].sum())
-            entry["explains"] = explains(table1, chi2_0, chi2_1)
-            if rv is not None and len(fitted.parts) >= 3:
-                # an ensemble: per-component checks with the realisation variance tolerate any pattern
-                # of shifts; the recordings must also look like one more realisation as a whole
-                check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts],
-                                          [c.key for c in comps])
-                entry["realisation_check"] = check
-                entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
-            loo = fitmod.loo_compare(ll_base, lv.log_likelihood(observed, fitted, LOO_DRAWS))
-            entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
-            modelled.append((entry, cand, fitted, table1, chi2_1, grid, grid_s, loo))
+            modelled.append(self._model(observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry))
 
         explaining = [m for m in modelled if m[0]["explains"]]
         if explaining:
@@ -262,6 +242,31 @@ class Diagnosis:
                     out.append(e)
                     seen.add(e["mechanism"])
         return out
+
+    def _model(self, observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry=None):
+        """Estimate, fitted simulation, checks and PSIS-LOO of one candidate from its grid fit."""
+        lv = self.level
+        entry = {} if entry is None else entry
+        est = self._floor_interval(fitmod.profile_estimate(grid, chi2, cand.allowed), cand)
+        est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
+        fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
+        fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
+        table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
+        chi2_1 = chi2_discrepancy(obs_f, fit_f, comps, rv)
+        entry["grid"] = {"values": [float(v) for v in grid], "chi2": [round(float(c), 3) for c in chi2]}
+        entry["estimate"] = est
+        entry["chi2_fitted"] = round(chi2_1, 3)
+        entry["n_significant_after"] = int(table1["significant"].sum())
+        entry["explains"] = explains(table1, chi2_0, chi2_1)
+        if rv is not None and len(fitted.parts) >= 3:
+            # an ensemble: per-component checks with the realisation variance tolerate any pattern
+            # of shifts; the recordings must also look like one more realisation as a whole
+            check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts], [c.key for c in comps])
+            entry["realisation_check"] = check
+            entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
+        loo = fitmod.loo_compare(ll_base, lv.log_likelihood(observed, fitted, LOO_DRAWS))
+        entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
+        return entry, cand, fitted, table1, chi2_1, grid, grid_s, loo
 
     def _grid_fit(self, cand, cands, obs_f, comps):
         """Deviance on the level's grid, then :data:`REFINE` bisection steps around the minimum.
