@@ -464,3 +464,19 @@ def test_ensemble_loo_density_is_the_exact_leave_one_out_mixture():
     # one realisation far more likely than the rest: the predictive is that realisation's density
     L[0] += 5.0
     assert np.allclose(ensemble_loo_density(L), L[0], atol=1e-6)
+
+
+def test_min_share_each_lets_a_weak_leading_mechanism_be_modelled():
+    from rockpipe.diagnose.core import MIN_SHARE, Diagnosis
+    ranked = [{"mechanism": "contact_damping", "location": "everywhere", "share_explained": 0.9},
+              {"mechanism": "rolling_resistance", "location": "everywhere", "share_explained": MIN_SHARE - 0.01},
+              {"mechanism": "porosity", "location": "everywhere", "share_explained": 0.05}]
+
+    class Lv:
+        model_each_mechanism = True
+
+    lv = Lv()
+    names = lambda: [e["mechanism"] for e in Diagnosis(lv)._to_model(ranked)]
+    assert names() == ["contact_damping"]
+    lv.min_share_each = 0.1
+    assert names() == ["contact_damping", "rolling_resistance"]

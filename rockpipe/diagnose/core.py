@@ -225,7 +225,9 @@ class Diagnosis:
     def _to_model(self, ranked: list) -> list:
         """Ranked entries carried to the grid fit: the leading :attr:`top_candidates` with a share
         explained of at least :data:`MIN_SHARE`, plus (when the level sets ``model_each_mechanism``)
-        the best-ranked location of every other mechanism that reaches that share.
+        the best-ranked location of every other mechanism that reaches that share (or the level's
+        ``min_share_each``: the impact level's rolling resistance, a weak linear signature, share
+        0.29 on one case, is named once modelled).
 
         The signature ranking extrapolates linearly from two probe magnitudes; a mechanism whose
         effect is far from linear in its parameter (a dissipative zone near the release, whose
@@ -236,9 +238,10 @@ class Diagnosis:
         """
         out = [e for e in ranked[:self.top_candidates] if e["share_explained"] >= MIN_SHARE]
         if getattr(self.level, "model_each_mechanism", False):
+            min_each = getattr(self.level, "min_share_each", MIN_SHARE)
             seen = {e["mechanism"] for e in out}
-            for e in ranked[self.top_candidates:]:
-                if e["mechanism"] not in seen and e["share_explained"] >= MIN_SHARE:
+            for e in ranked:        # a leading entry below MIN_SHARE can still be its mechanism's best
+                if e["mechanism"] not in seen and e["share_explained"] >= min_each:
                     out.append(e)
                     seen.add(e["mechanism"])
         return out
@@ -266,6 +269,10 @@ class Diagnosis:
             entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
         loo = fitmod.loo_compare(ll_base, lv.log_likelihood(observed, fitted, LOO_DRAWS))
         entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
+        # a mechanism that matches every stratified mean but predicts the recordings worse than the
+        # baseline (a denser boulder mimicked by contact damping) has not explained them
+        entry["loo_improves"] = bool(loo["elpd_diff"] > 0)
+        entry["explains"] = bool(entry["explains"] and entry["loo_improves"])
         return entry, cand, fitted, table1, chi2_1, grid, grid_s, loo
 
     def _grid_fit(self, cand, cands, obs_f, comps):
@@ -389,11 +396,13 @@ class Diagnosis:
 def explains(table_after, chi2_before: float, chi2_after: float) -> bool:
     """Whether a modelled mechanism explains the mismatch.
 
-    It must lower the deviance and either leave no significant component at all, or remove at least
-    :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no significant component with an
-    effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise recordings can still detect a small
-    residual offset: that is an estimate off by a little, not missing physics). An ensemble candidate
-    must also pass the realisation check (:data:`MIN_REALISATION_P`, applied in :meth:`Diagnosis.run`).
+    It must lower the deviance, predict the recordings better than the baseline (positive PSIS-LOO
+    difference, applied in :meth:`Diagnosis._model`) and either leave no significant component at
+    all, or remove at least :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no
+    significant component with an effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise
+    recordings can still detect a small residual offset: that is an estimate off by a little, not
+    missing physics). An ensemble candidate must also pass the realisation check
+    (:data:`MIN_REALISATION_P`, applied in :meth:`Diagnosis._model`).
     """
     if not chi2_after < chi2_before or chi2_before <= 0:
         return False
