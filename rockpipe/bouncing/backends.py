@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_range
 from ..errors import InputError, RockpipeError
 
 log = logging.getLogger(__name__)
@@ -186,8 +187,7 @@ def build_lock(folder: str | Path, key: str, timeout_s: float = BUILD_TIMEOUT_S)
     """
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", key or ""):
         raise InputError("key", key, "a non-empty name of letters, digits, '-', '_' or '.'")
-    if not timeout_s >= 0:
-        raise InputError("timeout_s", timeout_s, "a number of seconds >= 0")
+    check_range("timeout_s", timeout_s, 0.0, unit="s")
     try:
         import fcntl
     except ImportError:          # no flock on this platform: build unlocked, as before

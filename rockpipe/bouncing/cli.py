@@ -28,6 +28,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from ..checks import check_range
 from ..errors import InputError, RockpipeError
 
 
@@ -70,8 +71,7 @@ def add_parser(subparsers) -> tuple[argparse.ArgumentParser, argparse.ArgumentPa
 
 def _fit_kwargs(args) -> dict:
     for name in ("chains", "warmup", "draws"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name}", getattr(args, name), "an integer >= 1")
+        check_range(f"--{name}", getattr(args, name), 1, integer=True)
     return dict(model=args.model, parametrization=args.parametrization, chains=args.chains, warmup=args.warmup,
                 draws=args.draws, seed=args.seed, backend=args.backend, adapt_delta=args.adapt_delta,
                 max_rhat=args.max_rhat, min_ess=args.min_ess)

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..checks import check_range
 from ..errors import InputError, RockpipeError
 from . import data as _data
 from . import marginal as _marginal
@@ -160,13 +161,12 @@ def fit_bouncing_model(table: pd.DataFrame, model: str = "hierarchical", paramet
         raise InputError("model", model, " or ".join(repr(m) for m in MODELS))
     if on_failure not in ("raise", "warn", "ignore"):
         raise InputError("on_failure", on_failure, "'raise', 'warn' or 'ignore'")
-    for name, value, low in (("chains", chains, 1), ("warmup", warmup, 1), ("draws", draws, 1)):
-        if int(value) != value or value < low:
-            raise InputError(name, value, f"an integer >= {low}")
+    for name, value in (("chains", chains), ("warmup", warmup), ("draws", draws)):
+        check_range(name, value, 1, integer=True)
     if adapt_delta is None:
         adapt_delta = DEFAULT_ADAPT_DELTA.get(model, ADAPT_DELTA)
-    if isinstance(adapt_delta, bool) or not isinstance(adapt_delta, (int, float)) or not 0 < adapt_delta < 1:
-        raise InputError("adapt_delta", adapt_delta, "a number in (0, 1), or None for the model's default")
+    check_range("adapt_delta", adapt_delta, 0.0, 1.0, low_open=True, high_open=True,
+                note="or None for the model's default")
     imp = _data.select_impacts(table, config_id=config_id)
     priors = priors or _data.Priors()
     if model == "hierarchical":

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
+from ..checks import check_range
 from ..engine import Engine, find_engine, run_and_check
 from ..errors import InputError, SampleError
 from ..parsing import read_key_values
@@ -138,9 +139,11 @@ def choose_impact_points(width: float, n_points: int) -> np.ndarray:
     x0, x1 = WALL_MARGIN * width, (1 - WALL_MARGIN) * width
     points = np.linspace(x0, x1, n_points)
     if n_points > 1 and points[1] - points[0] < MIN_POINT_SPACING:
-        most = int((x1 - x0) / MIN_POINT_SPACING) + 1
-        raise InputError("n_points", n_points, f"at most {most} on a {width:g} m wide sample "
-                         f"(points at least {MIN_POINT_SPACING} m apart)")
+        # the spacing test decides (as always); min() keeps the bound below n_points when rounding puts
+        # the spacing a hair under MIN_POINT_SPACING at n_points == most, so that the check still fails
+        most = min(int((x1 - x0) / MIN_POINT_SPACING) + 1, n_points - 1)
+        check_range("n_points", n_points, 1, most, integer=True,
+                    note=f"on a {width:g} m wide sample, points at least {MIN_POINT_SPACING} m apart")
     return points
 
 
@@ -274,8 +277,7 @@ def generate_sample(settings: SampleSettings, folder: str | Path, *, engine: str
         Number of impact points to lay out on the surface.
     """
     settings.validate()
-    if not isinstance(n_points, int) or n_points < 1:
-        raise InputError("n_points", n_points, "an integer >= 1")
+    check_range("n_points", n_points, 1, integer=True)
     points = choose_impact_points(settings.width, n_points)
     engine = find_engine(engine)
     folder = RunFolder.create(folder)

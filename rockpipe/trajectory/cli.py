@@ -115,12 +115,10 @@ def _progress_bar(n):
 
 
 def cmd_trajectories(args) -> int:
-    from rockpipe.errors import InputError
+    from rockpipe.checks import check_range
     from .scenario import scenario_from_dict
-    if args.n < 1:
-        raise InputError("--n", args.n, "an integer >= 1")
-    if args.seed < 0:
-        raise InputError("--seed", args.seed, "an integer >= 0")
+    check_range("--n", args.n, 1, integer=True)
+    check_range("--seed", args.seed, 0, integer=True)
     doc = scenario_for_files(args.terrain, args.zones, args.release, args.library, n=args.n, seed=args.seed,
                              lines=args.lines, soils=args.soil, volume=args.volume, density=args.density,
                              fall_height=args.fall_height, crs=args.crs)
@@ -142,12 +140,12 @@ def run_scenario(scenario_path, out, *, boulders: int | None = None, seed: int |
     from .outputs import write_outputs
     from .scenario import load_scenario
 
-    from rockpipe.errors import InputError
+    from rockpipe.checks import check_range
 
-    if boulders is not None and boulders < 1:
-        raise InputError("--boulders", boulders, "an integer >= 1")
-    if seed is not None and seed < 0:
-        raise InputError("--seed", seed, "an integer >= 0")
+    if boulders is not None:
+        check_range("--boulders", boulders, 1, integer=True)
+    if seed is not None:
+        check_range("--seed", seed, 0, integer=True)
     sc = load_scenario(scenario_path, overrides={"n_boulders": boulders, "seed": seed})
     if workers is not None:
         sc.simulate_kwargs["workers"] = workers

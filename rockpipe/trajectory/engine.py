@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 
 from . import ballistic as bl
@@ -374,14 +375,12 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     -------
     SimulationResult
     """
-    if vn_min <= 0:
-        raise InputError("vn_min", vn_min, "> 0 m/s")
+    check_range("vn_min", vn_min, 0.0, low_open=True, unit="m/s")
     if rolling not in ("friction", "law"):
         raise InputError("rolling", rolling, "'friction' or 'law'")
     if engine not in ("auto", "numba", "numpy"):
         raise InputError("engine", engine, "'auto', 'numba' or 'numpy'")
-    if not (0 <= mu_roll <= 10):
-        raise InputError("mu_roll", mu_roll, "a rolling resistance in [0, 10]")
+    check_range("mu_roll", mu_roll, 0.0, 10.0)
     if not isinstance(energy_cap, (bool, np.bool_)):
         raise InputError("energy_cap", energy_cap, "true or false")
     energy_cap = bool(energy_cap)
@@ -403,9 +402,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
             raise InputError("engine", engine, "'numba' or 'auto' with extensions or a scheduler")
     compiled = engine == "numba" or (engine == "auto" and fast.available() and fast.supports(bounce_law))
     rng = np.random.default_rng(seed)
-    n = int(n_boulders)
-    if n < 1:
-        raise InputError("n_boulders", n_boulders, "an integer >= 1")
+    n = int(check_range("n_boulders", n_boulders, 1, integer=True))
     surf = terrain
     grid = surf.buckets
     ncell = grid.ncols * grid.nrows

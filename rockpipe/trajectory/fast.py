@@ -12,6 +12,7 @@ import threading
 
 import numpy as np
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 
 from .ballistic import FLOOR_MARGIN
@@ -82,11 +83,8 @@ def _zone_arrays(zones):
 def _ext_arrays(ext, surf, zones, mu_roll):
     """Per-zone rolling resistance and dissipation, drag constant and forest arrays of the kernel."""
     from .extensions import forest_index
-    zmu = np.array([float(s.extra.get("mu_roll", mu_roll)) for s in zones.soils], float)
-    bad = (zmu < 0) | (zmu > 10) | ~np.isfinite(zmu)
-    if bad.any():
-        zi = int(np.nonzero(bad)[0][0])
-        raise InputError(f"zones.soils.{zones.ids[zi]}.mu_roll", float(zmu[zi]), "a rolling resistance in [0, 10]")
+    zmu = np.array([float(check_range(f"zones.soils.{zid}.mu_roll", s.extra.get("mu_roll", mu_roll), 0.0, 10.0))
+                    for zid, s in zip(zones.ids, zones.soils)], float)
     zdiss = np.zeros(len(zones.ids))
     drag_c = 0.0
     fidx = np.full(1, -1, np.int64)
@@ -229,11 +227,9 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
 
     n = len(pos)
     if workers is not None:
-        if workers < 1:
-            raise InputError("workers", workers, "an integer >= 1")
+        check_range("workers", workers, 1, integer=True)
         numba.set_num_threads(min(int(workers), numba.config.NUMBA_NUM_THREADS))
-    if chunk_size < 1:
-        raise InputError("chunk_size", chunk_size, "an integer >= 1")
+    check_range("chunk_size", chunk_size, 1, integer=True)
     shared = pack(surf, zones, law, S0=S0, S1=S1, seg_line=seg_line, deviation=deviation,
                   deviation_classes=deviation_classes, clamp_deviation=clamp_deviation, vn_min=vn_min,
                   stop_energy=stop_energy, stop_speed=stop_speed, max_impacts=max_impacts, max_steps=max_steps,

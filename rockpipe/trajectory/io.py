@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 
 from .grid import GridSpec, Raster
@@ -258,11 +259,8 @@ SOIL_KEYS = ("R_m", "grain_shape")
 
 def soil_from_mapping(d: dict, where: str) -> SoilParams:
     """:class:`SoilParams` from ``{"R_m": .., "grain_shape": .., other...}`` (other keys go to ``extra``)."""
-    if "R_m" not in d:
-        raise InputError(f"{where}.R_m", None, "a mean grain radius R_m > 0 m")
-    rm = d["R_m"]
-    if isinstance(rm, bool) or not isinstance(rm, (int, float)) or not (0 < rm < 100):
-        raise InputError(f"{where}.R_m", rm, "a number in (0, 100) m")
+    # a missing R_m reads as None, which the range check reports with the allowed range
+    rm = check_range(f"{where}.R_m", d.get("R_m"), 0.0, 100.0, low_open=True, high_open=True, unit="m")
     shape = d.get("grain_shape", "disc")
     if not isinstance(shape, str) or not shape:
         raise InputError(f"{where}.grain_shape", shape, "a grain-shape name (e.g. 'disc', 'clump')")

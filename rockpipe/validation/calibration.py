@@ -29,6 +29,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from rockpipe.calibration import parabola_vertex
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -57,10 +59,8 @@ def split_indices(n: int, seed: int, fraction: float = 0.5, groups=None) -> tupl
     fit, held : ndarray of int
         Sorted indices of the fitting and the held-out recordings.
     """
-    if not isinstance(n, (int, np.integer)) or n < 2:
-        raise InputError("recordings to split", n, "an integer >= 2")
-    if not 0.0 < float(fraction) < 1.0:
-        raise InputError("fit fraction", fraction, "0 < fraction < 1")
+    check_range("recordings to split", n, 2, integer=True)
+    check_range("fit fraction", fraction, 0.0, 1.0, low_open=True, high_open=True)
     rng = np.random.default_rng(int(seed))
     if groups is None:
         perm = rng.permutation(int(n))
@@ -81,30 +81,11 @@ def split_indices(n: int, seed: int, fraction: float = 0.5, groups=None) -> tupl
     return np.sort(fit), np.sort(held)
 
 
-def parabola_vertex(x: Sequence[float], y: Sequence[float], low: float, high: float) -> float:
-    """Abscissa of the minimum of the parabola through the lowest point of ``(x, y)`` and its neighbours.
-
-    At the end of the grid (or with a non-convex triple) the lowest grid value itself; the result is
-    clipped to [``low``, ``high``].
-    """
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    order = np.argsort(x)
-    x, y = x[order], y[order]
-    i = int(np.argmin(y))
-    if 0 < i < len(x) - 1:
-        (x0, x1, x2), (y0, y1, y2) = x[i - 1:i + 2], y[i - 1:i + 2]
-        den = (x0 - x1) * (x0 - x2) * (x1 - x2)
-        a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den
-        b = (x2 ** 2 * (y0 - y1) + x1 ** 2 * (y2 - y0) + x0 ** 2 * (y1 - y2)) / den
-        if a > 0:
-            return float(np.clip(-b / (2 * a), max(low, x0), min(high, x2)))
-    return float(np.clip(x[i], low, high))
-
-
 def grid_fit(objective_of: Callable[[float], float], grid: Sequence[float], low: float, high: float,
              known: dict | None = None) -> tuple[float, float, list, int]:
-    """Minimise a 1D objective: its values on ``grid``, then the parabolic step of :func:`parabola_vertex`.
+    """Minimise a 1D objective: its values on ``grid``, then the parabolic step of
+    :func:`rockpipe.calibration.parabola_vertex` (around the lowest grid value, ties to the smaller value,
+    clipped to [``low``, ``high``]).
 
     Parameters
     ----------
