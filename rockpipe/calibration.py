@@ -97,8 +97,7 @@ def dkw_halfwidth(n: int, confidence: float = 0.95) -> float:
 
     P(sup abs(F_n - F) > eps) <= 2 exp(-2 n eps^2) = 1 - confidence.
     """
-    if n < 1:
-        raise InputError("n", n, "at least 1 value")
+    check_range("n", n, 1, integer=True)
     check_range("confidence", confidence, 0.0, 1.0, low_open=True, high_open=True)
     return math.sqrt(math.log(2.0 / (1.0 - confidence)) / (2.0 * n))
 
@@ -282,10 +281,9 @@ def _num(table: dict, key: str, dotted: str, default, low, high, *, required=Fal
 def friction_for_porosity(porosity: float) -> float:
     """Generation friction [deg] giving ``porosity`` on disc beds (:data:`FRICTION_POROSITY`)."""
     frictions, porosities = zip(*FRICTION_POROSITY)
-    if not porosities[0] <= porosity <= porosities[-1]:
-        raise InputError("candidates.porosity", porosity,
-                         f"a porosity in [{porosities[0]}, {porosities[-1]}] (the range the generation "
-                         "friction reaches on disc beds; give candidates.generation_friction_deg otherwise)")
+    check_range("candidates.porosity", porosity, porosities[0], porosities[-1],
+                note="the range the generation friction reaches on disc beds; give "
+                     "candidates.generation_friction_deg otherwise")
     return float(np.interp(porosity, porosities, frictions))
 
 
@@ -582,28 +580,77 @@ def score_candidate(recordings: pd.DataFrame, simulated: pd.DataFrame, weights=N
         folder=folder)
 
 
+def parabola_vertex(x, y, low: float = -math.inf, high: float = math.inf, *, best: int | None = None) -> float:
+    """Abscissa of the minimum of the parabola through the best point of ``(x, y)`` and its two neighbours in x.
+
+    The parabolic step of a grid search (Brent's successive parabolic interpolation, one step): the
+    exact parabola through the best point and its neighbours on either side in ``x``, its vertex when
+    it is convex, clipped to the neighbours' span and to [``low``, ``high``]. When the best point is
+    at an end of the range, when the three abscissae are not finite and distinct, or when the
+    parabola is not convex (``a <= 0``), the best point's abscissa itself (clipped to [``low``, ``high``]).
+
+    Serves both the porosity calibration (:func:`choose`: the best candidate is named by ``best``, no
+    bounds) and the zone-dissipation step of :mod:`rockpipe.validation.calibration` (best = lowest
+    ``y``, bounds of the factor).
+
+    Parameters
+    ----------
+    x : sequence of float
+        Abscissae [unit of the parameter], in any order.
+    y : sequence of float
+        Objective at ``x`` (lower is better) [unit of the objective].
+    low, high : float
+        Bounds of the result [unit of ``x``]; infinite for none.
+    best : int, optional
+        Index (into ``x`` as given) of the point to interpolate around. Default: the lowest ``y``,
+        ties broken by the smaller ``x`` (the first in ``x`` order).
+
+    Returns
+    -------
+    float
+        The interpolated abscissa [unit of ``x``].
+
+    Examples
+    --------
+    >>> parabola_vertex([0.0, 1.0, 2.0], [1.0, 0.0, 1.0])
+    1.0
+    >>> parabola_vertex([0.0, 1.0, 2.0, 3.0], [9.0, 4.0, 1.0, 0.0])    # best at the end: its abscissa
+    3.0
+    """
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.ndim != 1 or x.shape != y.shape or not len(x):
+        raise ValueError(f"x and y must be 1D of the same non-zero length, got shapes {x.shape} and {y.shape}")
+    # a stable sort keeps equal abscissae in the caller's order, so ``best`` and the default tie-break are
+    # well defined; NaN abscissae sort last
+    order = np.argsort(x, kind="stable")
+    i = int(np.argmin(y[order])) if best is None else int(np.flatnonzero(order == best)[0])
+    x, y = x[order], y[order]
+    if 0 < i < len(x) - 1:
+        (x0, x1, x2), (y0, y1, y2) = x[i - 1:i + 2], y[i - 1:i + 2]
+        if np.isfinite([x0, x1, x2]).all() and x0 < x1 < x2:
+            den = (x0 - x1) * (x0 - x2) * (x1 - x2)
+            a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den
+            b = (x2 ** 2 * (y0 - y1) + x1 ** 2 * (y2 - y0) + x0 ** 2 * (y1 - y2)) / den
+            if a > 0:
+                return float(np.clip(-b / (2 * a), max(low, x0), min(high, x2)))
+    return float(np.clip(x[i], low, high))
+
+
 def choose(scores: list[CandidateScore]) -> tuple[CandidateScore, float]:
     """The best candidate (smallest max(D_x, D_y)) and an interpolated porosity.
 
-    The interpolation fits a parabola through the score of the best
-    candidate and of its two neighbours in porosity; when the best is at an
-    end of the range, or the parabola is not convex, the best candidate's
-    porosity is returned.
+    The best candidate is the one with the smallest score, ties broken by the smaller generation
+    friction. The interpolation (:func:`parabola_vertex` around that candidate) fits a parabola
+    through the score of the best candidate and of its two neighbours in porosity; when the best is
+    at an end of the range, its neighbours' porosities are not finite and distinct, or the parabola
+    is not convex, the best candidate's porosity is returned.
     """
     if not scores:
         raise ValueError("no candidates to choose from")
     best = min(scores, key=lambda s: (s.score, s.friction_deg))
-    ordered = sorted(scores, key=lambda s: s.porosity)
-    i = ordered.index(best)
-    if 0 < i < len(ordered) - 1 and all(math.isfinite(s.porosity) for s in ordered[i - 1:i + 2]):
-        x = np.array([s.porosity for s in ordered[i - 1:i + 2]])
-        y = np.array([s.score for s in ordered[i - 1:i + 2]])
-        if len(set(x)) == 3:
-            a, b, _ = np.polyfit(x, y, 2)
-            if a > 0:
-                vertex = -b / (2 * a)
-                return best, float(np.clip(vertex, x[0], x[2]))
-    return best, best.porosity
+    return best, parabola_vertex([s.porosity for s in scores], [s.score for s in scores],
+                                 best=scores.index(best))
 
 
 @dataclass

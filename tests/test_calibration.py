@@ -127,6 +127,48 @@ def test_choose_at_the_end_of_the_range_returns_the_candidate():
     assert best.friction_deg == 0 and interp == 0.16
 
 
+def test_parabola_vertex_is_the_minimum_of_the_exact_parabola_in_any_order():
+    x = np.array([3.0, 0.0, 2.0, 1.0])
+    assert cal.parabola_vertex(x, 2.0 * (x - 1.3) ** 2 + 1.0) == pytest.approx(1.3, abs=1e-12)
+    x = np.arange(4.0)
+    y = (x - 1.8) ** 2                                     # best grid point 2, vertex of (1, 2, 3) at 1.8
+    assert cal.parabola_vertex(x, y) == pytest.approx(1.8, abs=1e-12)
+    assert cal.parabola_vertex(x, y, 0.0, 1.5) == 1.5      # clipped to the bounds
+    assert cal.parabola_vertex(x, y, 1.9, 3.0) == 1.9
+    assert cal.parabola_vertex([0, 1, 2], [10.0, 0.0, 0.1]) <= 2.0      # never past the neighbours
+
+
+def test_parabola_vertex_at_the_edge_on_ties_and_on_degenerate_triples():
+    import warnings
+    assert cal.parabola_vertex([0, 1, 2, 3], [9, 4, 1, 0]) == 3.0      # best at the end: its abscissa
+    assert cal.parabola_vertex([0, 1, 2, 3], [9, 4, 1, 0], 0, 2.5) == 2.5
+    assert cal.parabola_vertex([0.3], [1.0]) == 0.3
+    assert cal.parabola_vertex([0, 1, 2], [1.0, 1.0, 1.0]) == 0.0      # flat: the first of the tied points
+    assert cal.parabola_vertex([0, 1, 2], [1.0, 1.0, 1.0], best=2) == 2.0
+    # two tied minima: the default interpolates around the smaller x, ``best`` around the one named
+    # (vertex of the parabola through (0, 5), (1, 1), (2, 3): 1 + 1/6; its mirror image: 3 - 1/6)
+    x, y = [0, 1, 2, 3, 4], [5.0, 1.0, 3.0, 1.0, 5.0]
+    assert cal.parabola_vertex(x, y) == pytest.approx(7 / 6, abs=1e-12)
+    assert cal.parabola_vertex(x, y, best=3) == pytest.approx(17 / 6, abs=1e-12)
+    assert cal.parabola_vertex([0, 1, 2], [0.0, 1.0, 0.0], best=1) == 1.0   # a concave triple: no step
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                     # no division by zero on a repeated abscissa
+        assert cal.parabola_vertex([0, 1, 1, 2], [2.0, 0.5, 0.7, 2.0]) == 1.0
+        assert cal.parabola_vertex([0, 1, math.nan], [2.0, 0.1, 1.0]) == 1.0          # NaN sorts last: a neighbour
+    with pytest.raises(ValueError, match="same non-zero length"):
+        cal.parabola_vertex([0, 1], [1.0])
+
+
+def test_choose_breaks_ties_on_the_smaller_friction_and_interpolates_around_it():
+    mk = lambda f, p, d: cal.CandidateScore(f, p, {1: p}, 10, 0, d, d, True, True, 1.0, 1.0, 0.0, 0.0)
+    # porosity 1 and 3 tie; friction 70 (porosity 3) wins, so the step is around porosity 3
+    scores = [mk(100 - 10 * k, float(k), s) for k, s in enumerate([5.0, 1.0, 3.0, 1.0, 5.0])]
+    best, interp = cal.choose(scores[::-1])
+    assert best.friction_deg == 70 and interp == pytest.approx(17 / 6, abs=1e-12)
+    best, interp = cal.choose([mk(0, 0.16, 0.2), mk(30, 0.19, 0.2), mk(60, 0.21, 0.2)])   # flat
+    assert best.friction_deg == 0 and interp == 0.16
+
+
 def test_plot_writes_a_png(tmp_path):
     rec = cal.validate_recordings(_recordings(60))
     conds = cal.conditions(rec)
