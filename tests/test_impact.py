@@ -100,6 +100,31 @@ def test_analysis_reports_a_boulder_that_never_leaves():
     assert result["status"] == "stuck" and result["v_re"][1] == -0.4
 
 
+def test_an_empty_boulder_dump_is_an_engine_error_naming_the_file(tmp_path):
+    """Frames without the boulder (no atom rows) used to end in an IndexError; no engine needed."""
+    from rockpipe.dem.impact import DUMP_FILE, RESULT_FILE
+    from rockpipe.errors import EngineError
+    from rockpipe.parsing import read_dump
+
+    frame = ("ITEM: TIMESTEP\n{}\nITEM: NUMBER OF ATOMS\n0\nITEM: BOX BOUNDS pp pp pp\n0 1\n0 1\n0 1\n"
+             "ITEM: ATOMS id x y vx vy omegaz c_n_contacts\n")
+    dump = tmp_path / DUMP_FILE
+    dump.write_text(frame.format(0) + frame.format(100))
+    track = read_dump(dump)
+    assert track.empty
+    with pytest.raises(EngineError, match=r"has no rows: expected one row of the boulder") as info:
+        analyse_trajectory(track, 0.3, 1e-3, halted=True, dump=dump)
+    assert f"boulder dump {dump} has no rows" in str(info.value) and info.value.folder == tmp_path
+    with pytest.raises(EngineError, match="^the boulder dump has no rows"):
+        analyse_trajectory(track, 0.3, 1e-3, halted=True)
+    # the same through load_impact, which re-parses a run folder
+    (tmp_path / "log.lammps").write_text("ROCKPIPE halted 1\nROCKPIPE final_step 100\n")
+    (tmp_path / RESULT_FILE).write_text(json.dumps({"metadata": {"settings": ImpactSettings().to_dict()},
+                                                    "radius": 0.3, "x": 1.0, "timestep": 1e-5}))
+    with pytest.raises(EngineError, match=f"boulder dump {dump} has no rows"):
+        load_impact(tmp_path)
+
+
 # -- command line -----------------------------------------------------------
 
 def test_cli_impact_json(disc_sample, capsys, tmp_path):

@@ -17,8 +17,9 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
+from ..checks import check_range
 from ..engine import Engine, find_engine, run_and_check
-from ..errors import InputError
+from ..errors import EngineError, InputError
 from ..parsing import read_dump, read_key_values
 from ..rundir import RunFolder
 from ..templates import deck_hash, render
@@ -117,7 +118,8 @@ def start_position(bed: pd.DataFrame, x_target: float, radius: float, angle_deg:
     return origin[0] + direction[0] * t, origin[1] + direction[1] * t
 
 
-def analyse_trajectory(track: pd.DataFrame, radius: float, timestep: float, halted: bool) -> dict:
+def analyse_trajectory(track: pd.DataFrame, radius: float, timestep: float, halted: bool, *,
+                       dump: str | Path | None = None) -> dict:
     """Reflected velocity and contact measures from the boulder's dump.
 
     Parameters
@@ -131,6 +133,14 @@ def analyse_trajectory(track: pd.DataFrame, radius: float, timestep: float, halt
         Time step [s].
     halted : bool
         Whether the deck stopped on its free-flight condition.
+    dump : path, optional
+        The dump file ``track`` was read from, named in the error when it is empty
+        (its folder is given as the run folder).
+
+    Raises
+    ------
+    EngineError
+        ``track`` has no row: the engine dumped no step of the boulder.
 
     Examples
     --------
@@ -142,6 +152,12 @@ def analyse_trajectory(track: pd.DataFrame, radius: float, timestep: float, halt
     >>> r["v_re"], r["n_contact_phases"], r["status"]
     ((0.7, 0.6, 1.0), 1, 'ok')
     """
+    if track.empty:
+        # frames with no atom parse to an empty table; without a row there is no velocity to report
+        where = "the boulder dump" if dump is None else f"boulder dump {dump}"
+        raise EngineError(f"{where} has no rows: expected one row of the boulder (columns timestep, x, y, vx, "
+                          "vy, omegaz, c_n_contacts) per dumped step",
+                          folder=None if dump is None else Path(dump).parent)
     contact = track["c_n_contacts"].to_numpy() > 0
     steps = track["timestep"].to_numpy()
     if not contact.any():
@@ -172,13 +188,12 @@ def impact_values(sample: Sample, settings: ImpactSettings, run: RunFolder,
     settings.validate()
     bed = sample.bed() if bed is None else bed
     if settings.x is not None:
-        x = float(settings.x)
-        lo, hi = 0.0, sample.settings.width
-        if not lo < x < hi:
-            raise InputError("x", x, f"inside the sample, {lo} < x < {hi:g} m")
+        x = float(check_range("x", float(settings.x), 0.0, sample.settings.width, low_open=True, high_open=True,
+                              unit="m", note="inside the sample"))
     else:
-        if settings.point >= len(sample.impact_points):
-            raise InputError("point", settings.point, f"0 <= point < {len(sample.impact_points)}")
+        n_points = len(sample.impact_points)
+        check_range("point", settings.point, 0, n_points - 1, integer=True,
+                    note=f"the index of one of the sample's {n_points} impact points")
         x = float(sample.impact_points[settings.point])
     radius = settings.radius_ratio * sample.settings.mean_radius
     bx, by = start_position(bed, x, radius, settings.angle_deg, settings.gap)
@@ -229,7 +244,8 @@ def _result_from_run(run: RunFolder, radius: float, settings: ImpactSettings, x:
                      metadata: dict) -> ImpactResult:
     keys = read_key_values(run.log)
     track = read_dump(run.file(DUMP_FILE))
-    analysis = analyse_trajectory(track, radius, timestep, halted=float(keys.get("halted", 0)) > 0.5)
+    analysis = analyse_trajectory(track, radius, timestep, halted=float(keys.get("halted", 0)) > 0.5,
+                                  dump=run.file(DUMP_FILE))
     vx, vy = settings.incident_velocity
     return ImpactResult(x=x, radius=radius, speed=settings.speed, angle_deg=settings.angle_deg,
                         spin=settings.spin, v_in=(vx, vy, radius * settings.spin),
