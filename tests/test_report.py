@@ -65,6 +65,31 @@ def test_html_is_self_contained_and_escaped(tmp_path):
     assert 'class="note bad"' in text and 'href="#s1"' in text
 
 
+def test_records_tables_png_bytes_lists_and_footer(tmp_path):
+    """The blocks the validation and diagnosis reports are written with."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rockpipe.report.html import BulletList, figure_png
+
+    t = Table.from_records([{"a": 1, "b": 0.5}, {"c": "x<y", "a": 2}], digits=4)
+    assert t.columns == ["a", "b", "c"] and t.rows == [[1, 0.5, None], [2, None, "x<y"]]
+    assert Table.from_records([{"a": 1, "b": 2}], ["b"]).rows == [[2]]
+    assert fmt({"x": 0.123456, "y": 2}) == "x 0.123, y 2"
+    fig, ax = plt.subplots(figsize=(1, 1))
+    png = figure_png(fig)
+    assert png.startswith(b"\x89PNG") and not plt.get_fignums()          # rendered, then closed
+    with pytest.raises(InputError, match="figure"):
+        Figure.from_png(b"not a png").html()
+    report = HtmlReport("T", sections=[Section("S", [t, BulletList(["<a>", "b"]), Figure.from_png(png, alt="map")])],
+                        footer=[Paragraph("seed 3")])
+    text = report.render()
+    assert "<td>x&lt;y</td>" in text and "<td>-</td>" in text and "<li>&lt;a&gt;</li>" in text
+    assert base64.b64encode(png).decode("ascii") in text and 'alt="map"' in text
+    assert text.index('<footer class="footer"><p>seed 3</p></footer>') > text.index("<h2>S</h2>")
+
+
 def test_table_row_length_is_checked():
     with pytest.raises(InputError, match=r"rows\[1\]"):
         Table(["a", "b"], [[1, 2], [3]])

@@ -149,6 +149,31 @@ def test_log_and_energy_scores_prefer_the_centre():
 
 
 # ----------------------------------------------------------------------------- validations
+def test_report_page_has_the_sections_in_order_and_metrics_without_nan(tmp_path):
+    import re
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rockpipe import __version__
+    from rockpipe.validation.report import Report, read_metrics, write_report
+    rep = Report("V <1>", ["Source & co, doi 10.1/x"])
+    rep.text("Set-up", "one", "two")
+    rep.table("Scores", [{"law": "model", "mae": 1.23456}, {"law": "classical", "n": 3}])
+    rep.table("Empty", [])
+    fig, ax = plt.subplots(figsize=(1, 1))
+    rep.figure("Map", fig)
+    page, mpath = write_report(tmp_path, rep, {"a": float("nan"), "b": np.int64(2)})
+    text = page.read_text()
+    assert re.findall(r"<h2>(.*?)</h2>", text) == ["Data sources", "Set-up", "Scores", "Empty", "Map"]
+    assert "<h1>V &lt;1&gt;</h1>" in text and f"rockpipe {__version__}" in text
+    assert "<li>Source &amp; co, doi 10.1/x</li>" in text and "<p>one</p><p>two</p>" in text
+    assert "<td>1.235</td>" in text and text.count("<td>-</td>") == 2          # 4 digits; missing cells
+    assert text.count("data:image/png;base64,") == 1 and "<script" not in text
+    assert read_metrics(tmp_path) == {"a": None, "b": 2}
+
+
 def _html_ok(folder: Path, cite: str) -> dict:
     page = (folder / "report.html").read_text()
     assert page.count("data:image/png;base64,") >= 2 and cite in page and "<script" not in page

@@ -10,14 +10,12 @@ trajectory level a map of the stop points.
 
 from __future__ import annotations
 
-import base64
-import html
-import io
 import logging
 from pathlib import Path
 
 import numpy as np
 
+from ..report.html import Figure, HtmlReport, Note, Paragraph, Section, Table, figure_png
 from .core import DiagnosisResult, write_json
 
 log = logging.getLogger(__name__)
@@ -38,24 +36,16 @@ def summary_text(r: DiagnosisResult) -> str:
     if r.verdict == "missing_physics":
         p = r.parameters
         loo = r.fit_after.get("loo", {})
-        return (lead + f" The mismatch is explained by <b>{r.mechanism['name']}</b> at {r.mechanism['location']}: "
+        return (lead + f" The mismatch is explained by {r.mechanism['name']} at {r.mechanism['location']}: "
                 f"{p['name']} = {p['estimate']:.3g} {p['units']} (95 % interval {p['low']:.3g} to {p['high']:.3g}; "
                 f"absent = {p['baseline']:.3g}). With it, {r.fit_after.get('n_significant', 0)} checks disagree, "
                 f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f}; the PSIS-LOO "
                 f"elpd difference (fitted - baseline) is {loo.get('elpd_diff', float('nan')):+.1f} "
                 f"(SE {loo.get('dse', float('nan')):.1f}).")
     closest = r.fit_after.get("closest_candidate")
-    return (lead + " <b>No catalogued mechanism explains it</b>" +
+    return (lead + " No catalogued mechanism explains it" +
             (f" (the closest, {closest}, still leaves {r.fit_after.get('n_significant', '?')} checks in "
              f"disagreement)" if closest else "") + ": the missing physics is unexplained.")
-
-
-def _png(fig) -> str:
-    import matplotlib.pyplot as plt
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 def _cdf_figure(level, samples):
@@ -83,7 +73,7 @@ def _cdf_figure(level, samples):
         ax.axis("off")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Cumulative distributions: recordings, baseline and fitted model")
-    return _png(fig)
+    return figure_png(fig, dpi=90)
 
 
 def _residual_figure(samples, covariate_label):
@@ -109,7 +99,7 @@ def _residual_figure(samples, covariate_label):
     ax.set_ylabel("z = (observed - simulated) / SE")
     ax.legend(fontsize=7, ncol=2)
     ax.set_title("Standardized residuals of the stratified checks against the locating covariate")
-    return _png(fig)
+    return figure_png(fig, dpi=90)
 
 
 def _map_figure(level, samples, result):
@@ -149,25 +139,7 @@ def _map_figure(level, samples, result):
     ax.set_ylabel("y [m]")
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title("Stop points: recordings, baseline and fitted model (zones shaded)")
-    return _png(fig)
-
-
-def _table(rows, columns) -> str:
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
-    body = ""
-    for r in rows:
-        body += "<tr>" + "".join(f"<td>{html.escape(_fmt(r.get(c)))}</td>" for c in columns) + "</tr>"
-    return f"<table><tr>{head}</tr>{body}</table>"
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, dict):
-        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
-    return str(v)
+    return figure_png(fig, dpi=90)
 
 
 def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> DiagnosisResult:
@@ -203,29 +175,29 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
                          "elpd_loo": f.get("elpd_loo"), "energy distances": f.get("energy_distance")})
     loo = result.fit_after.get("loo")
     p = result.parameters
-    param_html = (f"<p><b>{html.escape(p['name'])}</b> = {p['estimate']:.4g} {html.escape(p['units'])} "
-                  f"(95 % interval {p['low']:.4g} to {p['high']:.4g}; absent = {p['baseline']:.4g}"
-                  f"{'; the estimate is at the edge of the grid' if p.get('at_edge') else ''})</p>") if p else ""
-    mech_html = (f"<p>{html.escape(result.mechanism['name'])} at {html.escape(result.mechanism['location'])}: "
-                 f"{html.escape(result.mechanism['doc'])}</p>") if result.mechanism else "<p>none named</p>"
-    css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;"
-           "font-size:0.85em;margin:0.5em 0}td,th{border:1px solid #ccc;padding:3px 6px}th{background:#eee}"
-           ".verdict{font-size:1.2em;padding:0.6em;background:#f4f4f4;border-left:5px solid #c33}"
-           "img{max-width:100%}")
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>rockpipe diagnose {result.level}</title>"
-             f"<style>{css}</style></head><body>",
-             f"<h1>Mismatch diagnosis ({html.escape(result.level)} level)</h1>",
-             f"<p class='verdict'>Verdict: <b>{html.escape(result.verdict)}</b>. {summary_text(result)}</p>",
-             f"<h2>Located mismatch</h2>{_table(mism, ['quantity', 'where', 'effect size', 'observed', 'simulated', 'q']) if mism else '<p>none</p>'}",
-             f"<h2>Mechanism</h2>{mech_html}{param_html}",
-             f"<h2>Candidates</h2>{_table(cands, list(cands[0]) if cands else [])}",
-             f"<h2>Fit before and after</h2>{_table(fit_rows, list(fit_rows[0]))}",
-             (f"<p>PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE {loo['dse']:.2f}; "
-              f"max Pareto k {loo['pareto_k_max_baseline']:.2f} / {loo['pareto_k_max_fitted']:.2f}.</p>"
-              if loo else "")]
-    for title, img in figs:
-        parts.append(f"<h2>{html.escape(title)}</h2><img src='data:image/png;base64,{img}' alt='{html.escape(title)}'>")
-    parts.append(f"<p style='font-size:0.8em;color:#666'>seed {result.seed}; set-up: "
-                 f"{html.escape(str(result.setup))}</p></body></html>")
-    result.report_html.write_text("\n".join(parts))
+    mechanism = [Paragraph(f"{result.mechanism['name']} at {result.mechanism['location']}: "
+                           f"{result.mechanism['doc']}") if result.mechanism else Paragraph("none named")]
+    if p:
+        mechanism.append(Paragraph(
+            f"{p['name']} = {p['estimate']:.4g} {p['units']} (95 % interval {p['low']:.4g} to {p['high']:.4g}; "
+            f"absent = {p['baseline']:.4g}{'; the estimate is at the edge of the grid' if p.get('at_edge') else ''})"))
+    fit = [Table.from_records(fit_rows, digits=4)]
+    if loo:
+        fit.append(Paragraph(f"PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE "
+                             f"{loo['dse']:.2f}; max Pareto k {loo['pareto_k_max_baseline']:.2f} / "
+                             f"{loo['pareto_k_max_fitted']:.2f}."))
+    sections = [
+        Section("Located mismatch", [Table.from_records(mism, ["quantity", "where", "effect size", "observed",
+                                                               "simulated", "q"], digits=4)]
+                if mism else [Paragraph("none")]),
+        Section("Mechanism", mechanism),
+        Section("Candidates", [Table.from_records(cands, list(cands[0]) if cands else [], digits=4)]),
+        Section("Fit before and after", fit),
+    ]
+    sections += [Section(title, [Figure.from_png(img, alt=title)]) for title, img in figs]
+    report = HtmlReport(f"Mismatch diagnosis ({result.level} level)",
+                        summary=[Note(f"Verdict: {result.verdict}. {summary_text(result)}",
+                                      bad=result.verdict != "consistent")],
+                        sections=sections, footer=[Paragraph(f"seed {result.seed}; set-up: {result.setup}")])
+    report.write(result.report_html)
     return result

@@ -1,10 +1,18 @@
 """A self-contained HTML report: inline CSS, PNG figures as base64 data URIs, no JavaScript.
 
 Build a :class:`HtmlReport` from blocks (:class:`Paragraph`, :class:`KeyValues`,
-:class:`Table`, :class:`Figure`, :class:`Note`, :class:`Link`) grouped in
-:class:`Section` s and write it with :meth:`HtmlReport.write`. The file opens
+:class:`Table`, :class:`Figure`, :class:`Note`, :class:`Link`, :class:`BulletList`)
+grouped in :class:`Section` s and write it with :meth:`HtmlReport.write`. The file opens
 in any browser without network access or other files (links to other local
 reports excepted). Every text is HTML-escaped; numbers go through :func:`fmt`.
+
+The one writer of rockpipe's HTML pages: the main job's report
+(:mod:`rockpipe.report.main_job`), the validation reports
+(:mod:`rockpipe.validation.report`) and the diagnosis report
+(:mod:`rockpipe.diagnose.report`). Figures come from PNG files
+(:class:`Figure`), PNG bytes (:meth:`Figure.from_png`) or matplotlib figures
+(:func:`figure_png`); tables from rows of values or from a list of dicts
+(:meth:`Table.from_records`).
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { color: #444; font-size: 90%; }
 caption { caption-side: top; text-align: left; color: #444; font-size: 95%; padding-bottom: .3em; }
 code { background: #f4f4f4; padding: 0 .2em; }
+.footer { color: #666; font-size: 80%; margin-top: 2em; }
 """
 
 
@@ -55,6 +64,8 @@ def fmt(value, digits: int = 3, unit: str = "") -> str:
         text = f"{value:.{digits}g}"
         if "e" in text and 1e-3 <= abs(value) < 1e7:   # keep plain notation for moderate numbers
             text = f"{value:.{max(digits - 1 - int(math.floor(math.log10(abs(value)))), 0)}f}"
+    elif isinstance(value, dict):               # e.g. one number per component: "x 0.12, y 0.3"
+        return ", ".join(f"{k} {fmt(v, digits)}" for k, v in value.items())
     else:
         return str(value)
     return f"{text} {unit}".rstrip() if unit else text
@@ -65,10 +76,34 @@ def png_data_uri(path: str | Path) -> str:
     path = Path(path)
     if not path.is_file():
         raise InputError("figure", str(path), "an existing PNG file")
-    data = path.read_bytes()
-    if not data.startswith(PNG_SIGNATURE):
-        raise InputError("figure", str(path), "a PNG file (the file does not start with the PNG signature)")
+    return png_bytes_data_uri(path.read_bytes(), str(path))
+
+
+def png_bytes_data_uri(data: bytes, source: str = "PNG bytes") -> str:
+    """``data:image/png;base64,...`` of PNG bytes (InputError naming ``source`` if they are not a PNG)."""
+    if not bytes(data).startswith(PNG_SIGNATURE):
+        raise InputError("figure", source, "a PNG file (the file does not start with the PNG signature)")
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+
+
+def figure_png(fig, dpi: int = 90) -> bytes:
+    """A matplotlib figure rendered to PNG bytes (tight bounding box), then closed.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure; closed afterwards so that a long run does not keep figures open.
+    dpi : int
+        Resolution [dots per inch].
+    """
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def _e(text) -> str:
@@ -108,6 +143,16 @@ class Link:
 
 
 @dataclass
+class BulletList:
+    """An unordered list of plain texts (escaped)."""
+
+    items: list
+
+    def html(self) -> str:
+        return "<ul>" + "".join(f"<li>{_e(t)}</li>" for t in self.items) + "</ul>"
+
+
+@dataclass
 class KeyValues:
     """A two-column table of labelled values (values formatted with :func:`fmt`)."""
 
@@ -144,6 +189,18 @@ class Table:
         rows = [([idx] if index else []) + list(vals) for idx, vals in zip(frame.index, frame.itertuples(index=False))]
         return cls(cols, [[_py(v) for v in r] for r in rows], caption, digits)
 
+    @classmethod
+    def from_records(cls, records: list, columns: list | None = None, caption: str = "",
+                     digits: int = 3) -> "Table":
+        """From a list of dicts, one per row; a key a row lacks is an empty (``-``) cell.
+
+        ``columns`` default: every key of the rows, in the order they first appear.
+        """
+        if columns is None:
+            columns = list(dict.fromkeys(k for row in records for k in row))
+        return cls([str(c) for c in columns], [[_py(row.get(c)) for c in columns] for row in records],
+                   caption, digits)
+
     def html(self) -> str:
         head = "".join(f"<th>{_e(c)}</th>" for c in self.columns)
         body = "".join("<tr>" + "".join(f"<td>{_e(fmt(v, self.digits))}</td>" for v in row) + "</tr>"
@@ -159,14 +216,35 @@ def _py(v):
 
 @dataclass
 class Figure:
-    """A PNG figure, embedded as base64 (read when the report is rendered)."""
+    """A PNG figure, embedded as base64: a file (read when the report is rendered) or PNG bytes.
 
-    path: Path
+    Attributes
+    ----------
+    path : path or None
+        The PNG file; None with ``png``.
+    caption : str
+        Shown under the figure (none when empty).
+    png : bytes, optional
+        The PNG itself (:meth:`from_png`), used instead of ``path``.
+    alt : str
+        Alternative text; default the caption, else the file name.
+    """
+
+    path: Path | None
     caption: str = ""
+    png: bytes | None = None
+    alt: str = ""
+
+    @classmethod
+    def from_png(cls, data: bytes, caption: str = "", alt: str = "") -> "Figure":
+        """A figure from PNG bytes (e.g. :func:`figure_png` of a matplotlib figure)."""
+        return cls(None, caption, png=bytes(data), alt=alt)
 
     def html(self) -> str:
         cap = f"<figcaption>{_e(self.caption)}</figcaption>" if self.caption else ""
-        return f'<figure><img alt="{_e(self.caption or Path(self.path).name)}" src="{png_data_uri(self.path)}">{cap}</figure>'
+        src = png_bytes_data_uri(self.png) if self.png is not None else png_data_uri(self.path)
+        alt = self.alt or self.caption or (Path(self.path).name if self.path is not None else "figure")
+        return f'<figure><img alt="{_e(alt)}" src="{src}">{cap}</figure>'
 
 
 @dataclass
@@ -197,6 +275,7 @@ class HtmlReport:
     subtitle: str = ""
     summary: list = field(default_factory=list)
     sections: list = field(default_factory=list)
+    footer: list = field(default_factory=list)        # blocks after the sections (seed, set-up)
 
     def render(self) -> str:
         """The HTML document (str)."""
@@ -209,6 +288,8 @@ class HtmlReport:
                 f'<li><a href="#{_e(s.anchor)}">{_e(s.title)}</a></li>' if s.anchor else f"<li>{_e(s.title)}</li>"
                 for s in self.sections) + "</ol></nav>"
         body = "".join(s.html() for s in self.sections)
+        if self.footer:
+            body += '<footer class="footer">' + "".join(b.html() for b in self.footer) + "</footer>"
         return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
                 f'<meta name="viewport" content="width=device-width, initial-scale=1">'
                 f"<title>{_e(self.title)}</title><style>{CSS}</style></head><body>"

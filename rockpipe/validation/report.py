@@ -1,10 +1,12 @@
-"""Self-contained HTML report (inline PNG figures) and ``metrics.json`` of a validation."""
+"""Self-contained HTML report (inline PNG figures) and ``metrics.json`` of a validation.
+
+The page is written by rockpipe's one HTML writer (:mod:`rockpipe.report.html`): the title, the
+rockpipe version, the data sources, then one section per :meth:`Report.text`, :meth:`Report.table`
+and :meth:`Report.figure` call, in order.
+"""
 
 from __future__ import annotations
 
-import base64
-import html
-import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -13,7 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from rockpipe import __version__
+from rockpipe.report.html import BulletList, Figure, HtmlReport, Paragraph, Section, Table, figure_png
 from rockpipe.rundir import write_json_atomic
+
+#: Significant digits of the numbers in the tables.
+TABLE_DIGITS = 4
 
 
 @dataclass
@@ -42,46 +48,30 @@ class Report:
 
     def figure(self, heading: str, fig) -> None:
         """Add a matplotlib figure (rendered to PNG now, then closed)."""
-        import matplotlib.pyplot as plt
-
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-        plt.close(fig)
-        self.sections.append(("figure", heading, buf.getvalue()))
+        self.sections.append(("figure", heading, figure_png(fig, dpi=90)))
 
 
-def _cell(v) -> str:
-    if isinstance(v, float):
-        return "nan" if not math.isfinite(v) else f"{v:.4g}"
-    return html.escape(str(v))
+def _blocks(kind: str, heading: str, body) -> list:
+    """The blocks of one section of :attr:`Report.sections`."""
+    if kind == "text":
+        return [Paragraph(p) for p in body]
+    if kind == "table":
+        return [Table.from_records(body, digits=TABLE_DIGITS)] if body else []
+    if kind == "figure":
+        return [Figure.from_png(body, alt=heading)]
+    raise ValueError(f"unknown report section kind {kind!r}")
+
+
+def html_report(report: Report) -> HtmlReport:
+    """The :class:`~rockpipe.report.html.HtmlReport` of a validation report."""
+    sections = [Section("Data sources", [BulletList(list(report.citations))])]
+    sections += [Section(heading, _blocks(kind, heading, body)) for kind, heading, body in report.sections]
+    return HtmlReport(report.title, subtitle=f"rockpipe {__version__}", sections=sections)
 
 
 def render_html(report: Report) -> str:
     """The report as one HTML page (figures as base64 data URIs, no external file)."""
-    out = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
-           f"<title>{html.escape(report.title)}</title>",
-           "<style>body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}"
-           "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;padding:2px 6px;"
-           "font-size:90%}th{background:#eee}.cite{font-size:90%;color:#333}</style></head><body>",
-           f"<h1>{html.escape(report.title)}</h1>",
-           f"<p class='cite'>rockpipe {html.escape(__version__)}</p><h2>Data sources</h2><ul class='cite'>"]
-    out += [f"<li>{html.escape(c)}</li>" for c in report.citations]
-    out.append("</ul>")
-    for kind, heading, body in report.sections:
-        out.append(f"<h2>{html.escape(heading)}</h2>")
-        if kind == "text":
-            out += [f"<p>{html.escape(p)}</p>" for p in body]
-        elif kind == "table":
-            if body:
-                cols = list(dict.fromkeys(k for row in body for k in row))
-                out.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "</tr>")
-                out += ["<tr>" + "".join(f"<td>{_cell(row.get(c, ''))}</td>" for c in cols) + "</tr>" for row in body]
-                out.append("</table>")
-        elif kind == "figure":
-            b64 = base64.b64encode(body).decode("ascii")
-            out.append(f"<img alt='{html.escape(heading)}' src='data:image/png;base64,{b64}'>")
-    out.append("</body></html>")
-    return "\n".join(out)
+    return html_report(report).render()
 
 
 def _jsonable(o):
@@ -104,8 +94,7 @@ def write_report(out_dir: str | Path, report: Report, metrics: dict) -> tuple[Pa
     """Write ``report.html`` and ``metrics.json`` (NaN -> null) into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    page = out / "report.html"
-    page.write_text(render_html(report), encoding="utf-8")
+    page = html_report(report).write(out / "report.html")
     mpath = out / "metrics.json"
     write_json_atomic(mpath, _jsonable(metrics))
     return page, mpath
