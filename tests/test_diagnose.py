@@ -395,6 +395,9 @@ def test_each_mechanism_gets_a_grid_fit_when_the_level_asks():
     lv.model_each_mechanism = True
     assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
         ("forest", "band 1"), ("zone_dissipation", "zone 1")]       # not forest twice, not below MIN_SHARE
+    lv.locations_per_mechanism = 2
+    assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
+        ("forest", "band 1"), ("zone_dissipation", "zone 1"), ("forest", "band 2")]
 
 
 def test_level_resolution_stops_the_refinement_and_floors_the_interval():
@@ -480,3 +483,11 @@ def test_min_share_each_lets_a_weak_leading_mechanism_be_modelled():
     assert names() == ["contact_damping"]
     lv.min_share_each = 0.1
     assert names() == ["contact_damping", "rolling_resistance"]
+
+
+def test_a_moved_band_is_scored_by_its_overlap():
+    from rockpipe.diagnose.benchmark import band_located
+    bands = [(0.0, 52.0), (26.0, 78.0), (52.0, 104.0)]
+    assert band_located("band 39.5-91.5 m", (48.0, 97.0), bands)      # 43.5 m of the 49 m area
+    assert not band_located("band 13-39 m", (48.0, 97.0), bands)
+    assert not band_located("band 78-130.5 m", (48.0, 97.0), bands)   # 19 m of a 49 m area

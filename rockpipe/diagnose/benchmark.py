@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from pathlib import Path
 
@@ -132,15 +133,20 @@ def _trajectory_correct(case: dict, result, bands) -> bool:
 def band_located(named: str, area: tuple, bands) -> bool:
     """Whether the named band locates the hidden ``area`` (s0, s1) [m].
 
-    Right when it is the candidate band overlapping the area most, or when it overlaps the area by
-    at least half the shorter of the two (the candidate bands overlap each other, so two of them
-    can locate an area about equally well).
+    Right when the named band overlaps the area by at least half the shorter of the two, or when it
+    is the candidate band overlapping the area most (the candidate bands overlap each other, so two
+    of them can locate an area about equally well). The named band is a candidate band or one the
+    diagnosis's location search moved (``band 65-130 m``).
     """
-    for b in bands:
-        if named == f"band {b[0]:.0f}-{b[1]:.0f} m":
-            best = max(overlap(c, area) for c in bands)
-            ov = overlap(b, area)
-            return ov >= best - 1e-9 or ov >= 0.5 * min(b[1] - b[0], area[1] - area[0])
+    m = re.fullmatch(r"band ([0-9.]+)-([0-9.]+) m", named)
+    if m is None:
+        return False
+    b = (float(m.group(1)), float(m.group(2)))
+    ov = overlap(b, area)
+    if ov >= 0.5 * min(b[1] - b[0], area[1] - area[0]):
+        return True
+    if named in {f"band {c[0]:.0f}-{c[1]:.0f} m" for c in bands}:
+        return ov >= max(overlap(c, area) for c in bands) - 1e-9
     return False
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -41,6 +42,10 @@ REFINE = 5
 MIN_REALISATION_P = 0.2
 #: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate.
 BOOTSTRAP_VALUES = 7
+#: Location search when nothing explains (levels with ``neighbours``): modelled candidates searched
+#: (lowest deviance first) and moves per step size.
+LOCATION_SEARCHED = 2
+LOCATION_MOVES = 2
 
 
 class Level(Protocol):
@@ -60,6 +65,8 @@ class Level(Protocol):
     def describe(self) -> dict: ...
     # optional: ``resolution(candidate) -> float | None``, the smallest parameter step the level
     # simulates differently (a bed rebuilt for a value rounded to a step); see Diagnosis._resolution
+    # optional: ``location_steps(candidate) -> sequence of float`` and ``neighbours(candidate, step) ->
+    # list[Candidate]``: the same mechanism at nearby locations; see Diagnosis._search_location
 
 
 @dataclass
@@ -182,6 +189,9 @@ class Diagnosis:
             modelled.append(self._model(observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry))
 
         explaining = [m for m in modelled if m[0]["explains"]]
+        if not explaining and modelled:
+            explaining = self._search_location(observed, modelled, cands, obs_f, comps, chi2_0, ll_base)
+            ranked += [m[0] for m in modelled if m[0].get("rank") is None]     # the moved locations
         if explaining:
             # every explaining candidate leaves no significant component, so the deviance no longer
             # separates them (a random-field ensemble reaches a low deviance by its realisation
@@ -234,16 +244,20 @@ class Diagnosis:
         pass fractions saturate) can rank below several locations of another mechanism although,
         simulated at its fitted value, it is the one that makes the recordings consistent (seed
         5113, cases 5 and 6 of docs/diagnose.md). One grid fit per mechanism costs about 16
-        simulations and lets the deviance after the fit, not the linear ranking, decide.
+        simulations and lets the fit, not the linear ranking, decide. A level's
+        ``locations_per_mechanism`` (default 1) models that many of each mechanism's best-ranked
+        locations: a forest stand offset from every candidate band ranks the band it overlaps most
+        below a neighbouring one (seed 4099, cases 7 and 11).
         """
         out = [e for e in ranked[:self.top_candidates] if e["share_explained"] >= MIN_SHARE]
         if getattr(self.level, "model_each_mechanism", False):
             min_each = getattr(self.level, "min_share_each", MIN_SHARE)
-            seen = {e["mechanism"] for e in out}
+            per = int(getattr(self.level, "locations_per_mechanism", 1))
+            count = Counter(e["mechanism"] for e in out)
             for e in ranked:        # a leading entry below MIN_SHARE can still be its mechanism's best
-                if e["mechanism"] not in seen and e["share_explained"] >= min_each:
+                if e not in out and count[e["mechanism"]] < per and e["share_explained"] >= min_each:
                     out.append(e)
-                    seen.add(e["mechanism"])
+                    count[e["mechanism"]] += 1
         return out
 
     def _model(self, observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry=None):
@@ -270,19 +284,81 @@ class Diagnosis:
         loo = fitmod.loo_compare(ll_base, lv.log_likelihood(observed, fitted, LOO_DRAWS))
         entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
         # a mechanism that matches every stratified mean but predicts the recordings worse than the
-        # baseline (a denser boulder mimicked by contact damping) has not explained them
-        entry["loo_improves"] = bool(loo["elpd_diff"] > 0)
+        # baseline (a denser boulder mimicked by contact damping), or better by less than the standard
+        # error of the difference (a zone 2 factor of 0.013 for an offset forest: +5.2, SE 7.1), has
+        # not explained them
+        entry["loo_improves"] = bool(loo["elpd_diff"] > max(loo["dse"], 0.0))
         entry["explains"] = bool(entry["explains"] and entry["loo_improves"])
         return entry, cand, fitted, table1, chi2_1, grid, grid_s, loo
 
-    def _grid_fit(self, cand, cands, obs_f, comps):
+    def _search_location(self, observed, modelled, cands, obs_f, comps, chi2_0, ll_base) -> list:
+        """When no modelled candidate explains the mismatch, move the locations of the closest ones.
+
+        The candidate locations are a fixed, coarse set (bands of a third of the runout, a sixth
+        apart). A forest stand offset from every band can be explained by none of them: its edges
+        sit on the other side of an evaluation line, or it is longer than a band (seed 4099, cases 7
+        and 11: one or six significant components left). For the :data:`LOCATION_SEARCHED`
+        modelled candidates with the lowest deviance that the level can move (``location_steps``),
+        the best of the ``neighbours`` (same mechanism, band moved or resized by the step) replaces
+        the candidate while its fitted deviance falls, up to :data:`LOCATION_MOVES` times per step;
+        trial locations are fitted with the seed of the candidate they start from (common random
+        numbers: locations compared on the same boulders). The search runs only when nothing
+        explains, because on a case that is already explained the deviance over band edges is too
+        flat to move them reliably (tried: a forest at 39-91 m named at 26-78 m was moved to
+        26-65 m, away from it).
+
+        Returns the modelled tuples of the moved candidates that explain (appended to ``modelled``,
+        their entries marked ``location_search``).
+        """
+        nb, steps = getattr(self.level, "neighbours", None), getattr(self.level, "location_steps", None)
+        if not callable(nb) or not callable(steps):
+            return []
+        movable = [m for m in sorted(modelled, key=lambda m: m[4]) if steps(m[1])][:LOCATION_SEARCHED]
+        found = []
+        for m in movable:
+            start = m[1]
+            best_c, best_d, seen, path, best = start, min(m[0]["grid"]["chi2"]), {start.label}, [], None
+            for step in steps(start):
+                for _ in range(LOCATION_MOVES):
+                    trial = [c for c in nb(best_c, step) if c.label not in seen]
+                    if not trial:
+                        break
+                    fits = []
+                    for c in trial:
+                        seen.add(c.label)
+                        g, ch, gs = self._grid_fit(c, cands, obs_f, comps, seed_of=start)
+                        fits.append((float(np.min(ch)), c, g, ch, gs))
+                    top = min(fits, key=lambda f: f[0])
+                    if not top[0] < best_d:
+                        break
+                    best_d, best_c, best = top[0], top[1], top
+                    path.append({"location": top[1].location, "chi2_min": round(top[0], 3)})
+            search = {"from": start.location, "tried": len(seen) - 1, "path": path}
+            m[0]["location_search"] = search
+            if best is None:
+                continue
+            _, c, g, ch, gs = best
+            # the signature scores (share explained, AIC) are the starting location's
+            model_keys = ("grid", "estimate", "chi2_fitted", "n_significant_after", "explains", "loo",
+                          "loo_improves", "realisation_check", "location_search")
+            entry = {**{k: v for k, v in m[0].items() if k not in model_keys}, "location": c.location,
+                     "rank": None, "location_search": {**search, "moved_from": start.location}}
+            moved = self._model(observed, c, g, ch, gs, obs_f, comps, chi2_0, ll_base, entry)
+            modelled.append(moved)
+            search["to"], search["explains"] = c.location, moved[0]["explains"]
+            if moved[0]["explains"]:
+                found.append(moved)
+        return found
+
+    def _grid_fit(self, cand, cands, obs_f, comps, seed_of=None):
         """Deviance on the level's grid, then :data:`REFINE` bisection steps around the minimum.
 
         Every simulation of one candidate uses the same seed (common random numbers), so the deviance
         is a smooth function of the parameter and its minimum is not moved by Monte Carlo noise.
+        ``seed_of``: use that candidate's seed (a moved location, :meth:`_search_location`).
         """
         lv = self.level
-        seed = self._seed(cand, cands, 10)
+        seed = self._seed(cand if seed_of is None else seed_of, cands, 10)
         res = self._resolution(cand)
         values, feats, rvs = [], [], []
 
@@ -396,8 +472,8 @@ class Diagnosis:
 def explains(table_after, chi2_before: float, chi2_after: float) -> bool:
     """Whether a modelled mechanism explains the mismatch.
 
-    It must lower the deviance, predict the recordings better than the baseline (positive PSIS-LOO
-    difference, applied in :meth:`Diagnosis._model`) and either leave no significant component at
+    It must lower the deviance, predict the recordings better than the baseline (PSIS-LOO difference
+    above its standard error, applied in :meth:`Diagnosis._model`) and either leave no significant component at
     all, or remove at least :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no
     significant component with an effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise
     recordings can still detect a small residual offset: that is an estimate off by a little, not

@@ -163,10 +163,12 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
     mism = [{"quantity": m["quantity"], "where": m["where"], "effect size": m["effect_size"],
              "observed": m["mean_observed"], "simulated": m["mean_simulated"], "q": m["evidence"]["q"]}
             for m in result.mismatch]
-    cands = [{"rank": c["rank"], "mechanism": c["mechanism"], "location": c["location"],
+    cands = [{"rank": c["rank"] if c["rank"] is not None else "moved from " + c["location_search"]["moved_from"],
+              "mechanism": c["mechanism"], "location": c["location"],
               "share explained": c["share_explained"], "AIC - baseline": c["delta_aic_baseline"],
               "estimate": (c.get("estimate") or {}).get("estimate"), "deviance fitted": c.get("chi2_fitted"),
               "checks failing after": c.get("n_significant_after"),
+              "elpd_diff (PSIS-LOO)": (c.get("loo") or {}).get("elpd_diff"),
               "realisation check p": (c.get("realisation_check") or {}).get("p"), "explains": c.get("explains")}
              for c in result.candidates]
     fit_rows = []

@@ -301,6 +301,9 @@ class TrajectoryLevel:
     #: Also grid-fit the best location of every mechanism, not only the leading candidates
     #: (:meth:`rockpipe.diagnose.core.Diagnosis._to_model`; cheap here, about 16 simulations each).
     model_each_mechanism = True
+    #: ... and its two best-ranked locations (a band offset from the hidden area ranks above the one
+    #: overlapping it most often enough to matter; docs/diagnose.md).
+    locations_per_mechanism = 2
 
     def __init__(self, scenario, n_boulders: int | None = None, mechanisms=None, workers: int | None = 1):
         from rockpipe.trajectory.scenario import Scenario, load_scenario
@@ -370,6 +373,34 @@ class TrajectoryLevel:
 
     def grid(self, candidate: Candidate) -> np.ndarray:
         return np.asarray(TRAJECTORY_MECHANISMS[candidate.mechanism].grid, float)
+
+    def location_steps(self, candidate: Candidate) -> tuple:
+        """Step sizes [m] of the band search (:meth:`neighbours`, used by the diagnosis only when no
+        candidate explains the mismatch): a half and a quarter of the step between candidate bands.
+        Forest bands only: a roughness ensemble's realisations already absorb an offset band (and
+        each of its trial fits costs 16 random fields)."""
+        if candidate.mechanism != "forest" or "band" not in candidate.spec:
+            return ()
+        step = BAND_STEP * self._s_end
+        return (0.5 * step, 0.25 * step)
+
+    def neighbours(self, candidate: Candidate, step: float) -> list[Candidate]:
+        """The candidate's mechanism on bands moved or resized by ``step`` [m] (start, end or both).
+
+        Bands stay within [0, the last candidate band's end] and at least half a candidate band long.
+        """
+        if "band" not in candidate.spec:
+            return []
+        a, b = candidate.spec["band"]
+        hi, shortest = self.bands[-1][1], 0.5 * BAND_LENGTH * self._s_end
+        out = []
+        for da, db in ((-step, 0.0), (step, 0.0), (0.0, -step), (0.0, step), (-step, -step), (step, step)):
+            a2, b2 = round(max(0.0, a + da), 1), round(min(hi, b + db), 1)
+            if b2 - a2 < shortest or (a2, b2) == (a, b):
+                continue
+            out.append(replace(candidate, location=f"band {a2:g}-{b2:g} m",
+                               spec={"band": (a2, b2), "polygon": band_polygon(self._origin, self._axis, a2, b2)}))
+        return out
 
     def describe(self) -> dict:
         return {"scenario": str(self.scenario.source_path) if self.scenario.source_path else None,
@@ -475,6 +506,7 @@ class TrajectoryLevel:
         d = [float(np.round(f * s_end, 1)) for f in PASS_FRACTIONS]
         d += [float(np.round(np.percentile(s, q), 1)) for q in PASS_QUANTILES] if len(s) else []
         self.pass_distances = sorted(set(d))
+        self._s_end = s_end
         length, step = BAND_LENGTH * s_end, BAND_STEP * s_end
         starts = np.arange(0.0, s_end - length + 1e-6 * s_end, step)
         self.bands = [(float(round(a)), float(round(a + length))) for a in starts]
