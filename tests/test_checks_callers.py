@@ -95,6 +95,12 @@ def _split(n, fraction=0.5):
     return split_indices(n, 0, fraction=fraction)
 
 
+def _point_releases(n_each):
+    from rockpipe.validation.sim import run_point_releases
+    # terrain, zones, law and releases are never reached: the count is checked first
+    return run_point_releases(None, None, None, [], n_each, 0)
+
+
 def _impact_values(tmp_path, **kw):
     from types import SimpleNamespace
 
@@ -169,6 +175,11 @@ CASES = [
     ("split n", lambda tmp: _split(1), "recordings to split = 1 is not allowed: expected an integer >= 2"),
     ("split fraction", lambda tmp: _split(10, 1.0),
      "fit fraction = 1.0 is not allowed: expected a number in (0.0, 1.0)"),
+    # rockpipe/validation/sim.py
+    ("point releases n_each", lambda tmp: _point_releases(0),
+     "boulders per release = 0 is not allowed: expected an integer >= 1"),
+    ("point releases n_each float", lambda tmp: _point_releases(2.5),
+     "boulders per release = 2.5 is not allowed: expected an integer >= 1"),
     # rockpipe/dem/impact.py
     ("impact x", lambda tmp: _impact_values(tmp, x=3.0),
      "x = 3.0 is not allowed: expected a number in (0.0, 3.0) [m] (inside the sample)"),

@@ -38,14 +38,15 @@ import pytest
 
 from rockpipe.dem.datafile import read_bed, write_bed
 from rockpipe.dem.impact import run_impact
+from rockpipe.dem.impact import DUMP_FILE
 from rockpipe.dem.liggghts_impact import (LIGGGHTS_BED_FILE, LIGGGHTS_RIGID_FILE, NO_DAMPING_RESTITUTION,
-                                          RIGID_COLUMNS, lammps_stop_step, liggghts_contact_values,
-                                          liggghts_density,
+                                          RIGID_COLUMNS, analyse_liggghts_dump, lammps_stop_step,
+                                          liggghts_contact_values, liggghts_density,
                                           read_rigid_bodies, render_liggghts_impact, run_liggghts_impact)
-from rockpipe.dem.sample import Sample
+from rockpipe.dem.sample import GRAVITY, Sample
 from rockpipe.dem.settings import ContactLaw, ImpactSettings, RollingResistance, SampleSettings
 from rockpipe.engine.liggghts import LIGGGHTS_ENV_VAR, LiggghtsEngine, find_liggghts, parse_version
-from rockpipe.errors import EngineNotFoundError, InputError
+from rockpipe.errors import EngineError, EngineNotFoundError, InputError
 from rockpipe.rundir import RunFolder
 
 PAIRED_TOLERANCE = 0.05   # |difference| / V_in for one impact to "agree"
@@ -388,6 +389,41 @@ def test_lammps_stop_rule_cuts_a_late_second_contact():
     assert lammps_stop_step(track, 5, 0.05) == 35  # 0.30 - 0.05 > 0.24 at step 35
     assert lammps_stop_step(track, 5, 0.5) is None  # never that far below the maximum
     assert lammps_stop_step(track.assign(c_n_contacts=1), 5, 0.05) is None  # always in contact
+
+
+def _write_boulder_dump(path, rows):
+    """A LIGGGHTS-like boulder dump: one frame per (step, row or None), None for a frame without atoms."""
+    text = ""
+    for step, row in rows:
+        text += (f"ITEM: TIMESTEP\n{step}\nITEM: NUMBER OF ATOMS\n{0 if row is None else 1}\n"
+                 "ITEM: BOX BOUNDS pp pp pp\n0 1\n0 1\n0 1\nITEM: ATOMS id x y vx vy omegaz c_n_contacts\n")
+        if row is not None:
+            text += " ".join(str(v) for v in (15, *row)) + "\n"
+    path.write_text(text)
+
+
+def test_an_empty_liggghts_dump_is_an_engine_error_naming_the_file(tmp_path):
+    """No engine needed: a run folder whose boulder dump has frames but no boulder row."""
+    run = RunFolder.create(tmp_path / "run")
+    _write_boulder_dump(run.file(DUMP_FILE), [(0, None), (100, None)])
+    with pytest.raises(EngineError, match="has no rows: expected one row of the boulder") as info:
+        analyse_liggghts_dump(run, ImpactSettings(), 0.6, 1e-5, halted=True)
+    assert f"boulder dump {run.file(DUMP_FILE)} has no rows" in str(info.value)
+    assert info.value.folder == run.path
+
+
+def test_liggghts_dump_is_cut_at_the_lammps_stop_step(tmp_path):
+    """The same analysis path on a dump with rows: cut where LAMMPS would stop, before a late contact."""
+    run = RunFolder.create(tmp_path / "run")
+    vy = [-1.0, -0.5, 0.1, 0.3, 0.30, 0.28, 0.26, 0.24, 0.22, 0.9, 1.0, 0.98]
+    contacts = [0, 1, 1, 1, 0, 0, 0, 0, 0, 1, 0, 0]
+    _write_boulder_dump(run.file(DUMP_FILE), [(5 * i, (1.0, 1.0, 0.5, v, 2.0, c))
+                                              for i, (v, c) in enumerate(zip(vy, contacts))])
+    settings = ImpactSettings(output_every=5, free_flight=0.05 / GRAVITY)  # g t_free = 0.05 m/s
+    analysis, track, stop = analyse_liggghts_dump(run, settings, 0.6, 1e-5, halted=False)
+    assert stop == 35 and track["timestep"].max() == 35
+    assert analysis["status"] == "ok"  # cut by the LAMMPS rule: halted
+    assert analysis["v_re"] == pytest.approx((0.5, 0.3, 1.2)) and analysis["n_contact_phases"] == 1
 
 
 def test_campaign_on_liggghts_records_the_engine(disc_sample, tmp_path):

@@ -308,6 +308,49 @@ def lammps_stop_step(track: pd.DataFrame, output_every: int, vy_drop: float) -> 
     return int(steps[np.argmax(done)]) if done.any() else None
 
 
+def analyse_liggghts_dump(run: RunFolder, settings: ImpactSettings, radius: float, timestep: float,
+                          halted: bool) -> tuple[dict, pd.DataFrame, int | None]:
+    """Analyse the boulder dump of a LIGGGHTS run folder, cut where LAMMPS would have stopped.
+
+    Parameters
+    ----------
+    run : RunFolder
+        The run's folder; its boulder dump (``boulder.dump``) is read.
+    settings : ImpactSettings
+        The impact's settings (``output_every`` and ``free_flight`` [s] give
+        the LAMMPS stop rule of :func:`lammps_stop_step`).
+    radius : float
+        Boulder radius R_b [m].
+    timestep : float
+        Time step [s].
+    halted : bool
+        Whether the deck's own chunk loop stopped on free flight.
+
+    Returns
+    -------
+    analysis : dict
+        :func:`~rockpipe.dem.impact.analyse_trajectory` of the track cut at
+        the LAMMPS stop step.
+    track : DataFrame
+        That cut track.
+    stop : int or None
+        The step LAMMPS' ``fix halt`` would have stopped at, or None.
+
+    Raises
+    ------
+    EngineError
+        The dump has no row of the boulder; the message names the dump file
+        and the error's folder is the run's, as with LAMMPS.
+    """
+    dump = run.file(DUMP_FILE)
+    track = read_track(dump)
+    stop = lammps_stop_step(track, settings.output_every, GRAVITY * settings.free_flight)
+    if stop is not None:  # what LAMMPS would have seen (see lammps_stop_step)
+        track = track[track["timestep"] <= stop].reset_index(drop=True)
+    analysis = analyse_trajectory(track, radius, timestep, halted=stop is not None or halted, dump=dump)
+    return analysis, track, stop
+
+
 def run_liggghts_impact(sample: Sample | str | Path, settings: ImpactSettings, folder: str | Path, *,
                         engine: str | LiggghtsEngine | None = None) -> ImpactResult:
     """Run one impact with LIGGGHTS in its own folder and return its result.
@@ -323,13 +366,9 @@ def run_liggghts_impact(sample: Sample | str | Path, settings: ImpactSettings, f
     run.write_deck(deck)
     report = run_and_check(engine, run)
     keys = read_key_values(run.log)
-    track = read_track(run.file(DUMP_FILE))
-    stop = lammps_stop_step(track, settings.output_every, GRAVITY * settings.free_flight)
-    if stop is not None:  # what LAMMPS would have seen (see lammps_stop_step)
-        track = track[track["timestep"] <= stop].reset_index(drop=True)
     radius = sample.settings.mean_radius * settings.radius_ratio
-    analysis = analyse_trajectory(track, radius, values["timestep"],
-                                  halted=stop is not None or float(keys.get("halted", 0)) > 0.5)
+    analysis, track, stop = analyse_liggghts_dump(run, settings, radius, values["timestep"],
+                                                  halted=float(keys.get("halted", 0)) > 0.5)
     vx, vy = settings.incident_velocity
     metadata = {**engine.describe(), "log_version": report.version, "rockpipe_version": __version__,
                 "deck_sha256": deck_hash(deck), "deck_template": TEMPLATE, "sample": str(sample.folder),

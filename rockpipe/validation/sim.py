@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 from rockpipe.trajectory import Raster, Release, simulate
 
@@ -104,8 +105,7 @@ def run_point_releases(terrain, zones, law, releases: list, n_each: int, seed: i
     **kwargs
         Passed to :func:`rockpipe.trajectory.simulate`.
     """
-    if n_each < 1:
-        raise InputError("boulders per release", n_each, ">= 1")
+    check_range("boulders per release", n_each, 1, integer=True)
     if not releases:
         raise InputError("releases", releases, "at least one Release")
     stops, reason, rel, group, rad, mass, seeds = [], [], [], [], [], [], []
