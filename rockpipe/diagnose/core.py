@@ -48,6 +48,20 @@ LOCATION_SEARCHED = 2
 LOCATION_MOVES = 2
 
 
+@dataclass
+class Modelled:
+    """One candidate simulated on its grid and at its estimate (:meth:`Diagnosis._model`)."""
+
+    entry: dict              # its candidate entry of the report (estimate, checks, loo, ...)
+    candidate: Candidate
+    fitted: object           # the level's sample simulated at the estimate
+    table: object            # component checks of the recordings against ``fitted``
+    chi2: float              # deviance of the recordings against ``fitted`` [-]
+    grid: np.ndarray         # evaluated parameter values, increasing
+    grid_samples: list       # the level's samples at ``grid``
+    loo: dict                # PSIS-LOO comparison with the baseline (fit.loo_compare)
+
+
 class Level(Protocol):
     """What a level provides to :class:`Diagnosis` (see :mod:`rockpipe.diagnose.trajectory`,
     :mod:`rockpipe.diagnose.impact`)."""
@@ -188,22 +202,24 @@ class Diagnosis:
             grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
             modelled.append(self._model(observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry))
 
-        explaining = [m for m in modelled if m[0]["explains"]]
+        explaining = [m for m in modelled if m.entry["explains"]]
         if not explaining and modelled:
             explaining = self._search_location(observed, modelled, cands, obs_f, comps, chi2_0, ll_base)
-            ranked += [m[0] for m in modelled if m[0].get("rank") is None]     # the moved locations
+            ranked += [m.entry for m in modelled if m.entry.get("rank") is None]     # the moved locations
         if explaining:
-            # every explaining candidate leaves no significant component, so the deviance no longer
-            # separates them (a random-field ensemble reaches a low deviance by its realisation
-            # freedom alone); the PSIS-LOO predictive score charges that freedom
+            # the explaining candidates leave at most small residual effects, so their deviances differ
+            # by noise (and a random-field ensemble reaches a low deviance by its realisation freedom
+            # alone); the PSIS-LOO predictive score charges that freedom
             verdict = "missing_physics"
-            chosen = max(explaining, key=lambda m: m[7]["elpd_diff"])
+            chosen = max(explaining, key=lambda m: m.loo["elpd_diff"])
         elif modelled:
             verdict = "unexplained"
-            chosen = min(modelled, key=lambda m: m[4])
+            chosen = min(modelled, key=lambda m: m.chi2)
         else:
             verdict, chosen = "unexplained", None
-        entry, cand, fitted, table1, chi2_1, grid, grid_s, loo_fit = chosen if chosen else (None,) * 8
+        entry, cand, fitted, table1, chi2_1, grid, grid_s, loo_fit = (
+            (chosen.entry, chosen.candidate, chosen.fitted, chosen.table, chosen.chi2, chosen.grid,
+             chosen.grid_samples, chosen.loo) if chosen else (None,) * 8)
         if entry is not None and self.bootstrap > 0:
             # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
             entry["estimate"].update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
@@ -289,7 +305,7 @@ class Diagnosis:
         # not explained them
         entry["loo_improves"] = bool(loo["elpd_diff"] > max(loo["dse"], 0.0))
         entry["explains"] = bool(entry["explains"] and entry["loo_improves"])
-        return entry, cand, fitted, table1, chi2_1, grid, grid_s, loo
+        return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo)
 
     def _search_location(self, observed, modelled, cands, obs_f, comps, chi2_0, ll_base) -> list:
         """When no modelled candidate explains the mismatch, move the locations of the closest ones.
@@ -307,17 +323,17 @@ class Diagnosis:
         flat to move them reliably (tried: a forest at 39-91 m named at 26-78 m was moved to
         26-65 m, away from it).
 
-        Returns the modelled tuples of the moved candidates that explain (appended to ``modelled``,
+        Returns the :class:`Modelled` moved candidates that explain (appended to ``modelled``,
         their entries marked ``location_search``).
         """
         nb, steps = getattr(self.level, "neighbours", None), getattr(self.level, "location_steps", None)
         if not callable(nb) or not callable(steps):
             return []
-        movable = [m for m in sorted(modelled, key=lambda m: m[4]) if steps(m[1])][:LOCATION_SEARCHED]
+        movable = [m for m in sorted(modelled, key=lambda m: m.chi2) if steps(m.candidate)][:LOCATION_SEARCHED]
         found = []
         for m in movable:
-            start = m[1]
-            best_c, best_d, seen, path, best = start, min(m[0]["grid"]["chi2"]), {start.label}, [], None
+            start = m.candidate
+            best_c, best_d, seen, path, best = start, min(m.entry["grid"]["chi2"]), {start.label}, [], None
             for step in steps(start):
                 for _ in range(LOCATION_MOVES):
                     trial = [c for c in nb(best_c, step) if c.label not in seen]
@@ -334,19 +350,19 @@ class Diagnosis:
                     best_d, best_c, best = top[0], top[1], top
                     path.append({"location": top[1].location, "chi2_min": round(top[0], 3)})
             search = {"from": start.location, "tried": len(seen) - 1, "path": path}
-            m[0]["location_search"] = search
+            m.entry["location_search"] = search
             if best is None:
                 continue
             _, c, g, ch, gs = best
             # the signature scores (share explained, AIC) are the starting location's
             model_keys = ("grid", "estimate", "chi2_fitted", "n_significant_after", "explains", "loo",
                           "loo_improves", "realisation_check", "location_search")
-            entry = {**{k: v for k, v in m[0].items() if k not in model_keys}, "location": c.location,
+            entry = {**{k: v for k, v in m.entry.items() if k not in model_keys}, "location": c.location,
                      "rank": None, "location_search": {**search, "moved_from": start.location}}
             moved = self._model(observed, c, g, ch, gs, obs_f, comps, chi2_0, ll_base, entry)
             modelled.append(moved)
-            search["to"], search["explains"] = c.location, moved[0]["explains"]
-            if moved[0]["explains"]:
+            search["to"], search["explains"] = c.location, moved.entry["explains"]
+            if moved.entry["explains"]:
                 found.append(moved)
         return found
 
