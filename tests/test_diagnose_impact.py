@@ -169,3 +169,57 @@ def test_the_dem_passed_explicitly_keeps_the_catalogue():
     from rockpipe.diagnose.impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
     level = ImpactLevel(_observed(), ImpactSetup(), simulator=simulate_impacts)
     assert [c.mechanism for c in level.candidates()] == list(IMPACT_MECHANISMS)
+
+
+def test_resolution_is_the_bed_rounding_step_of_bed_mechanisms():
+    from rockpipe.diagnose.impact_sim import ELONGATION_STEP, POROSITY_STEP, ImpactSetup
+    from rockpipe.diagnose.name import Candidate
+    level = ImpactLevel(_observed(), ImpactSetup(), simulator=BedSimulator())
+
+    def cand(m):
+        return Candidate(m, "everywhere", "p", "-", 0.0, (0.0, 1.0), (0.5,), "", {})
+
+    assert level.resolution(cand("porosity")) == POROSITY_STEP
+    assert level.resolution(cand("grain_shape")) == ELONGATION_STEP
+    assert level.resolution(cand("contact_damping")) is None and level.resolution(cand("soil_depth")) is None
+
+
+def _rolling(n, seed, coupled):
+    """Impacts at one angle whose spin follows vt_out (rolling) or is drawn independently with the same marginal."""
+    rng = np.random.default_rng(seed)
+    vt = rng.normal(3.0, 1.0, n)
+    omega = vt / 0.3 + rng.normal(0, 0.3, n) if coupled else rng.permutation(vt / 0.3) + rng.normal(0, 0.3, n)
+    return pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": np.full(n, 25.0), "omega_in": np.zeros(n),
+                         "vt_out": vt, "vn_out": rng.normal(1.5, 0.4, n), "omega_out": omega, "status": "ok"})
+
+
+def test_loo_predictive_scores_the_outputs_jointly():
+    # same marginals, but only one model has the recordings' rolling (omega_out R = vt_out): scored as
+    # independent normals both would get the same score
+    from rockpipe.diagnose.fit import loo_compare
+    obs = _rolling(120, 1, True).drop(columns="status")
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator())
+    rolling, independent = _rolling(600, 2, True), _rolling(600, 3, False)
+    ll_r, ll_i = level.log_likelihood(obs, rolling, 20), level.log_likelihood(obs, independent, 20)
+    assert ll_r.shape == (20, len(obs)) and np.isfinite(ll_r).all()
+    cmp = loo_compare(ll_i, ll_r)
+    assert cmp["elpd_diff"] > 5 * cmp["dse"] > 0
+    # an outlying recording costs a bounded amount (the broad part of the mixture)
+    far = obs.copy()
+    far.loc[0, "vt_out"] = 40.0
+    assert np.isfinite(level.log_likelihood(far, rolling, 5)).all()
+
+
+def test_derived_outputs_are_components_only_when_asked():
+    from rockpipe.diagnose.impact import outgoing_angle, take_off_slip
+    from rockpipe.diagnose.impact_sim import ImpactSetup
+    obs = _observed()
+    df = pd.DataFrame({"vt_out": [3.0, 0.0], "vn_out": [0.0, 2.0], "omega_out": [10.0, 0.0]})
+    assert np.allclose(take_off_slip(df, 0.3), [0.0, 0.0]) and np.allclose(outgoing_angle(df), [0.0, 90.0])
+    level = ImpactLevel(obs, ImpactSetup(), simulator=BedSimulator())
+    assert not {c.quantity for c in level.components(obs, obs)} & {"slip", "a_out"}
+    level.derived = ("slip", "a_out")
+    f = level.features(obs)
+    assert {c.quantity for c in level.components(obs, obs)} >= {"slip", "a_out"}
+    # the stand-in rolls exactly (omega_out = vt_out / 0.3, the set-up's boulder radius)
+    assert np.allclose(f[("slip", "all")], 0.0) and len(f[("a_out", "all")]) == len(obs)

@@ -50,6 +50,19 @@ N_BINS = 3
 MAX_LEVELS = 6
 #: Seed offset between the replicates of one simulation (impact points).
 REPLICATE_SEED_STEP = 100_000
+#: Recording resolution of the reflected velocities [m/s] and spin [rad/s] (standard deviation of a
+#: Gaussian recording error) added to the predictive covariance of the PSIS-LOO scores.
+RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
+#: Weight of the broad component of the PSIS-LOO predictive (robust to an outlying recording).
+OUTLIER = 0.01
+
+
+def multivariate_normal_logpdf(x: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Log density of the rows of ``x`` (n, k) under N(mean, cov) [nats], one value per row."""
+    chol = np.linalg.cholesky(cov)
+    w = np.linalg.solve(chol, (np.atleast_2d(x) - mean).T)
+    k = chol.shape[0]
+    return -0.5 * (w ** 2).sum(0) - 0.5 * k * np.log(2 * np.pi) - np.log(np.diag(chol)).sum()
 
 
 def read_impact_observations(source) -> pd.DataFrame:
@@ -71,6 +84,19 @@ def read_impact_observations(source) -> pd.DataFrame:
     if len(df) < 10:
         raise InputError("observed rows", len(df), "at least 10 recorded impacts")
     return df.reset_index(drop=True)
+
+
+def take_off_slip(df: pd.DataFrame, radius) -> np.ndarray:
+    """Slip of the boulder's contact point at take-off, ``vt_out - R_b omega_out`` [m/s] (0: rolling).
+
+    ``radius`` R_b [m], scalar or per row (``boulder_radius``).
+    """
+    return df["vt_out"].to_numpy(float) - np.asarray(radius, float) * df["omega_out"].to_numpy(float)
+
+
+def outgoing_angle(df: pd.DataFrame) -> np.ndarray:
+    """Reflection angle from the surface, ``atan2(vn_out, vt_out)`` [deg] (90: straight up)."""
+    return np.degrees(np.arctan2(df["vn_out"].to_numpy(float), df["vt_out"].to_numpy(float)))
 
 
 def normal_restitution(df: pd.DataFrame) -> np.ndarray:
@@ -105,6 +131,20 @@ class ImpactLevel:
     """
 
     name = "impact"
+    #: Derived outputs tested besides OUTPUTS: ``"slip"`` (:func:`take_off_slip`, needs omega_out and the
+    #: boulder radius) and ``"a_out"`` (:func:`outgoing_angle`). Off by default: on the benchmark's 6 m beds
+    #: the slip is so sharp that it exposes the bed-to-bed scatter of regenerated beds (seed 17, case 0,
+    #: grain shape 2.78: with it the deviance was 82.6 on the elongation-2 beds, 181.5 on the 3 beds and
+    #: 125.8 on the 4 beds, and the case became unexplained).
+    derived: tuple = ()
+    #: Grid-fit the leading candidate of every mechanism, not only the top 3 of the signature ranking
+    #: (:meth:`rockpipe.diagnose.core.Diagnosis._to_model`): the impact mechanisms are few and far from
+    #: linear in their parameter (seed 17, case 6: rolling friction 0.53 reached a share explained of 0.29
+    #: from its two probes, was never modelled, and explained the recordings once grid-fitted).
+    model_each_mechanism = True
+    #: Smallest share explained of those extra mechanisms (read by ``core`` when it supports it); a
+    #: share of 0 means the signature points away from the mismatch, which no grid fit changes.
+    min_share_each = 0.1
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
                  cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0):
@@ -142,6 +182,7 @@ class ImpactLevel:
         except (TypeError, ValueError):  # pragma: no cover - a callable without a signature
             self._per_bed = False
         self.has_omega = "omega_out" in self.observed
+        self._radius = float(getattr(getattr(setup, "boulder", None), "radius", np.nan))
         self._bins = self._strata_edges()
         self._cache: dict = {}
 
@@ -193,6 +234,17 @@ class ImpactLevel:
                                  tuple(float(p) for p in probes), spec.doc, {}))
         return out
 
+    def resolution(self, candidate: Candidate) -> float | None:
+        """Parameter step below which the DEM simulates the same beds [units of the parameter].
+
+        Beds are generated for the porosity target rounded to
+        :data:`~rockpipe.diagnose.impact_sim.POROSITY_STEP` and for the clumps' elongation rounded to
+        :data:`~rockpipe.diagnose.impact_sim.ELONGATION_STEP`; the other mechanisms act on the contact
+        law or freeze grains at any depth (``None``: no resolution).
+        """
+        from .impact_sim import ELONGATION_STEP, POROSITY_STEP
+        return {"porosity": POROSITY_STEP, "grain_shape": ELONGATION_STEP}.get(candidate.mechanism)
+
     def grid(self, candidate: Candidate) -> np.ndarray:
         lo, hi = candidate.allowed
         pad = 0.02 * (hi - lo)
@@ -220,7 +272,7 @@ class ImpactLevel:
         return out
 
     def components(self, observed, baseline) -> list[Component]:
-        qs = [q for q in OUTPUTS if q != "omega_out" or self.has_omega]
+        qs = [q for q in OUTPUTS if q != "omega_out" or self.has_omega] + list(self._derived_names())
         comps = [Component(q, "all", position=float("nan")) for q in qs]
         for c, e in self._bins.items():
             for k in range(len(e) - 1):
@@ -234,6 +286,13 @@ class ImpactLevel:
         if self.has_omega and "omega_out" in df:
             vals["omega_out"] = df["omega_out"].to_numpy(float)
         vals["e_n"] = normal_restitution(df)
+        names = self._derived_names()
+        if "slip" in names and "omega_out" in df:
+            radius = (df["boulder_radius"].fillna(self._radius).to_numpy(float) if "boulder_radius" in df
+                      else self._radius)
+            vals["slip"] = take_off_slip(df, radius)
+        if "a_out" in names:
+            vals["a_out"] = outgoing_angle(df)
         f = {(q, "all"): v for q, v in vals.items()}
         for c, e in self._bins.items():
             x = df[c].to_numpy(float)
@@ -244,6 +303,15 @@ class ImpactLevel:
                     f[(q, self._stratum(c, e, k))] = v[m]
         return f
 
+    def _derived_names(self) -> tuple:
+        out = []
+        for q in self.derived:
+            if q == "slip" and not (self.has_omega and (np.isfinite(self._radius)
+                                                       or "boulder_radius" in self.observed)):
+                continue
+            out.append(q)
+        return tuple(out)
+
     def marginals(self, sample: pd.DataFrame) -> dict:
         out = {"vt_out [m/s]": sample["vt_out"].to_numpy(float), "vn_out [m/s]": sample["vn_out"].to_numpy(float),
                "e_n [-]": normal_restitution(sample)}
@@ -252,12 +320,25 @@ class ImpactLevel:
         return out
 
     def log_likelihood(self, observed: pd.DataFrame, sample: pd.DataFrame, draws: int) -> np.ndarray:
-        """Gaussian predictive per observation: mean and sd of the simulated impacts of its (alpha, v) cell.
+        """Joint Gaussian predictive of (vt_out, vn_out[, omega_out]) per observation [nats].
 
-        Draws are bootstrap resamples of the cell's simulated impacts (fixed seed 0).
+        The predictive of an observation is the bivariate (trivariate with spin) normal of the
+        simulated impacts of its (alpha, v) cell, with their full covariance plus the recording
+        resolution :data:`RESOLUTION` (a recording is known to that precision only), mixed with weight
+        :data:`OUTLIER` with a broad normal (the pooled mean and 4 times the pooled covariance), as
+        the trajectory level's KDE. Draws are bootstrap resamples of the cell's impacts (seed 0).
+
+        The outputs are scored jointly because they are strongly dependent: a boulder leaving rolling
+        has ``omega_out R ~ vt_out``. Scored as independent normals, the tangential motion counted twice
+        and the slip ``vt_out - omega_out R`` not at all, so a fitted bed that corrects how the boulder
+        leaves scored worse than the baseline while lowering the deviance a lot (seed 17: grain shape
+        -26.6, SE 25.6, and porosity -5.7, SE 11.6; jointly +244, SE 29, and +35, SE 18, docs/diagnose.md).
         """
-        from scipy import stats
         comps = ["vt_out", "vn_out"] + (["omega_out"] if self.has_omega and "omega_out" in sample else [])
+        res2 = np.diag([RESOLUTION[c] ** 2 for c in comps])
+        xs_all = sample[comps].to_numpy(float)
+        xo_all = observed[comps].to_numpy(float)
+        broad = multivariate_normal_logpdf(xo_all, xs_all.mean(0), 4.0 * np.atleast_2d(np.cov(xs_all.T)) + res2)
         keys_o = self._cells(observed)
         keys_s = self._cells(sample)
         rng = np.random.default_rng(0)
@@ -265,17 +346,13 @@ class ImpactLevel:
         for cell in np.unique(keys_o):
             io = np.nonzero(keys_o == cell)[0]
             is_ = np.nonzero(keys_s == cell)[0]
-            if len(is_) < 3:
+            if len(is_) < len(comps) + 2:   # a cell the model hardly reaches: the whole sample
                 is_ = np.arange(len(sample))
-            for c in comps:
-                xs = sample[c].to_numpy(float)[is_]
-                xo = observed[c].to_numpy(float)[io]
-                # a cell of a few near-identical impacts must not give a spike: floor at 10 % of the overall sd
-                floor = 0.1 * float(np.nanstd(sample[c].to_numpy(float))) + 1e-6
-                for d in range(draws):
-                    b = xs[rng.integers(0, len(xs), len(xs))]
-                    sd = max(b.std(ddof=1), floor)
-                    ll[d, io] += stats.norm.logpdf(xo, b.mean(), sd)
+            xs, xo = xs_all[is_], xo_all[io]
+            for d in range(draws):
+                b = xs[rng.integers(0, len(xs), len(xs))]
+                dens = multivariate_normal_logpdf(xo, b.mean(0), np.atleast_2d(np.cov(b.T)) + res2)
+                ll[d, io] = np.logaddexp(np.log1p(-OUTLIER) + dens, np.log(OUTLIER) + broad[io])
         return ll
 
     def resample(self, observed: pd.DataFrame, rng) -> pd.DataFrame:
