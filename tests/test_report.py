@@ -79,7 +79,8 @@ def test_records_tables_png_bytes_lists_and_footer(tmp_path):
     assert fmt({"x": 0.123456, "y": 2}) == "x 0.123, y 2"
     fig, ax = plt.subplots(figsize=(1, 1))
     png = figure_png(fig)
-    assert png.startswith(b"\x89PNG") and not plt.get_fignums()          # rendered, then closed
+    # rendered, then closed (other tests may leave figures of their own open)
+    assert png.startswith(b"\x89PNG") and fig.number not in plt.get_fignums()
     with pytest.raises(InputError, match="figure"):
         Figure.from_png(b"not a png").html()
     report = HtmlReport("T", sections=[Section("S", [t, BulletList(["<a>", "b"]), Figure.from_png(png, alt="map")])],
