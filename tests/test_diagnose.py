@@ -398,6 +398,12 @@ def test_each_mechanism_gets_a_grid_fit_when_the_level_asks():
     lv.locations_per_mechanism = 2
     assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
         ("forest", "band 1"), ("zone_dissipation", "zone 1"), ("forest", "band 2")]
+    ranked.insert(-1, {"mechanism": "zone_dissipation", "location": "zone 2", "share_explained": 0.5})
+    ranked.insert(-1, {"mechanism": "zone_dissipation", "location": "zone 3", "share_explained": 0.4})
+    lv.locations_per_mechanism = {"zone_dissipation": 3, "*": 1}
+    assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
+        ("forest", "band 1"), ("zone_dissipation", "zone 1"), ("zone_dissipation", "zone 2"),
+        ("zone_dissipation", "zone 3")]
 
 
 def test_level_resolution_stops_the_refinement_and_floors_the_interval():

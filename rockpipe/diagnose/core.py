@@ -261,17 +261,19 @@ class Diagnosis:
         simulated at its fitted value, it is the one that makes the recordings consistent (seed
         5113, cases 5 and 6 of docs/diagnose.md). One grid fit per mechanism costs about 16
         simulations and lets the fit, not the linear ranking, decide. A level's
-        ``locations_per_mechanism`` (default 1) models that many of each mechanism's best-ranked
-        locations: a forest stand offset from every candidate band ranks the band it overlaps most
-        below a neighbouring one (seed 4099, cases 7 and 11).
+        ``locations_per_mechanism`` (an int, or ``{mechanism: n, "*": default}``; default 1) models
+        that many of each mechanism's best-ranked locations: a forest stand offset from every
+        candidate band ranks the band it overlaps most below a neighbouring one (seed 4099, cases 7
+        and 11), and a dissipative zone 2 ranked below zones 3 and 1 (seed 8123, case 20).
         """
         out = [e for e in ranked[:self.top_candidates] if e["share_explained"] >= MIN_SHARE]
         if getattr(self.level, "model_each_mechanism", False):
             min_each = getattr(self.level, "min_share_each", MIN_SHARE)
-            per = int(getattr(self.level, "locations_per_mechanism", 1))
+            per = getattr(self.level, "locations_per_mechanism", 1)
+            cap = (lambda m: int(per.get(m, per.get("*", 1)))) if isinstance(per, dict) else (lambda m: int(per))
             count = Counter(e["mechanism"] for e in out)
             for e in ranked:        # a leading entry below MIN_SHARE can still be its mechanism's best
-                if e not in out and count[e["mechanism"]] < per and e["share_explained"] >= min_each:
+                if e not in out and count[e["mechanism"]] < cap(e["mechanism"]) and e["share_explained"] >= min_each:
                     out.append(e)
                     count[e["mechanism"]] += 1
         return out

@@ -301,9 +301,10 @@ class TrajectoryLevel:
     #: Also grid-fit the best location of every mechanism, not only the leading candidates
     #: (:meth:`rockpipe.diagnose.core.Diagnosis._to_model`; cheap here, about 16 simulations each).
     model_each_mechanism = True
-    #: ... and its two best-ranked locations (a band offset from the hidden area ranks above the one
-    #: overlapping it most often enough to matter; docs/diagnose.md).
-    locations_per_mechanism = 2
+    #: ... its two best-ranked bands (a band offset from the hidden area ranks above the one overlapping
+    #: it most often enough to matter) and every zone (few, and a zone's pass fractions saturate, so
+    #: the linear ranking can put the right one last; docs/diagnose.md).
+    locations_per_mechanism = {"zone_dissipation": 1000, "*": 2}
 
     def __init__(self, scenario, n_boulders: int | None = None, mechanisms=None, workers: int | None = 1):
         from rockpipe.trajectory.scenario import Scenario, load_scenario
