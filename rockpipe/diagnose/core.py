@@ -270,10 +270,13 @@ class Diagnosis:
         if getattr(self.level, "model_each_mechanism", False):
             min_each = getattr(self.level, "min_share_each", MIN_SHARE)
             per = getattr(self.level, "locations_per_mechanism", 1)
-            cap = (lambda m: int(per.get(m, per.get("*", 1)))) if isinstance(per, dict) else (lambda m: int(per))
+            def cap(mechanism):
+                return int(per.get(mechanism, per.get("*", 1)) if isinstance(per, dict) else per)
+
             count = Counter(e["mechanism"] for e in out)
             for e in ranked:        # a leading entry below MIN_SHARE can still be its mechanism's best
-                if e not in out and count[e["mechanism"]] < cap(e["mechanism"]) and e["share_explained"] >= min_each:
+                if (e not in out and count[e["mechanism"]] < cap(e["mechanism"])
+                        and e["share_explained"] >= min_each):
                     out.append(e)
                     count[e["mechanism"]] += 1
         return out
@@ -491,8 +494,8 @@ def explains(table_after, chi2_before: float, chi2_after: float) -> bool:
     """Whether a modelled mechanism explains the mismatch.
 
     It must lower the deviance, predict the recordings better than the baseline (PSIS-LOO difference
-    above its standard error, applied in :meth:`Diagnosis._model`) and either leave no significant component at
-    all, or remove at least :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no
+    above its standard error, applied in :meth:`Diagnosis._model`) and either leave no significant
+    component at all, or remove at least :data:`MIN_DEVIANCE_REMOVED` of the baseline's deviance and leave no
     significant component with an effect size of :data:`MAX_RESIDUAL_EFFECT` or more (precise
     recordings can still detect a small residual offset: that is an estimate off by a little, not
     missing physics). An ensemble candidate must also pass the realisation check
