@@ -607,7 +607,8 @@ class TrajectoryLevel:
         Every kernel carries the recording resolution (:data:`STOP_RESOLUTION`,
         :data:`LINE_RESOLUTION`): rolling boulders pass a line at heights within millimetres of
         each other in a simulation, and without it the sharpness of that spike, not the fit,
-        decided the score (one roughness case: -425 nats against the baseline, +267 with it).
+        decided the score (one roughness case, line L60: the baseline scored 198 nats above the
+        fitted model without it, 219 below it with it).
 
         An ensemble over random fields predicts one unknown realisation, whose effect is shared by
         all the recordings (stop points and line records of the same boulders), not i.i.d. scatter:
