@@ -57,14 +57,6 @@ RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
 OUTLIER = 0.01
 
 
-def multivariate_normal_logpdf(x: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Log density of the rows of ``x`` (n, k) under N(mean, cov) [nats], one value per row."""
-    chol = np.linalg.cholesky(cov)
-    w = np.linalg.solve(chol, (np.atleast_2d(x) - mean).T)
-    k = chol.shape[0]
-    return -0.5 * (w ** 2).sum(0) - 0.5 * k * np.log(2 * np.pi) - np.log(np.diag(chol)).sum()
-
-
 def read_impact_observations(source) -> pd.DataFrame:
     """Recorded impacts from a CSV path or a DataFrame, validated (schema in docs/diagnose.md)."""
     df = read_observed_table(source)
@@ -338,7 +330,7 @@ class ImpactLevel:
         res2 = np.diag([RESOLUTION[c] ** 2 for c in comps])
         xs_all = sample[comps].to_numpy(float)
         xo_all = observed[comps].to_numpy(float)
-        broad = multivariate_normal_logpdf(xo_all, xs_all.mean(0), 4.0 * np.atleast_2d(np.cov(xs_all.T)) + res2)
+        broad = _mvn_logpdf(xo_all, xs_all.mean(0), 4.0 * np.atleast_2d(np.cov(xs_all.T)) + res2)
         keys_o = self._cells(observed)
         keys_s = self._cells(sample)
         rng = np.random.default_rng(0)
@@ -351,7 +343,7 @@ class ImpactLevel:
             xs, xo = xs_all[is_], xo_all[io]
             for d in range(draws):
                 b = xs[rng.integers(0, len(xs), len(xs))]
-                dens = multivariate_normal_logpdf(xo, b.mean(0), np.atleast_2d(np.cov(b.T)) + res2)
+                dens = _mvn_logpdf(xo, b.mean(0), np.atleast_2d(np.cov(b.T)) + res2)
                 ll[d, io] = np.logaddexp(np.log1p(-OUTLIER) + dens, np.log(OUTLIER) + broad[io])
         return ll
 
@@ -367,3 +359,9 @@ class ImpactLevel:
                 idx = np.clip(np.searchsorted(e, df[c].to_numpy(float), side="right") - 1, 0, len(e) - 2)
                 key = key * 10 + idx
         return key
+
+
+def _mvn_logpdf(x: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``scipy.stats.multivariate_normal`` log density of the rows of ``x``, always one value per row."""
+    from scipy import stats
+    return np.atleast_1d(stats.multivariate_normal(mean, cov).logpdf(np.atleast_2d(x)))
