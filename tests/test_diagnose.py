@@ -404,6 +404,8 @@ def test_each_mechanism_gets_a_grid_fit_when_the_level_asks():
     assert labels() == [("terrain_roughness", f"band {k}") for k in range(3)] + [
         ("forest", "band 1"), ("zone_dissipation", "zone 1"), ("zone_dissipation", "zone 2"),
         ("zone_dissipation", "zone 3")]
+    lv.locations_per_mechanism = {"zone_dissipation": None, "*": 1}     # None: every zone
+    assert labels()[-3:] == [("zone_dissipation", f"zone {k}") for k in (1, 2, 3)]
 
 
 def test_level_resolution_stops_the_refinement_and_floors_the_interval():

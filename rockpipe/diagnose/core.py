@@ -261,7 +261,8 @@ class Diagnosis:
         simulated at its fitted value, it is the one that makes the recordings consistent (seed
         5113, cases 5 and 6 of docs/diagnose.md). One grid fit per mechanism costs about 16
         simulations and lets the fit, not the linear ranking, decide. A level's
-        ``locations_per_mechanism`` (an int, or ``{mechanism: n, "*": default}``; default 1) models
+        ``locations_per_mechanism`` (an int or None for all, or ``{mechanism: n, "*": default}``;
+        default 1) models
         that many of each mechanism's best-ranked locations: a forest stand offset from every
         candidate band ranks the band it overlaps most below a neighbouring one (seed 4099, cases 7
         and 11), and a dissipative zone 2 ranked below zones 3 and 1 (seed 8123, case 20).
@@ -270,8 +271,10 @@ class Diagnosis:
         if getattr(self.level, "model_each_mechanism", False):
             min_each = getattr(self.level, "min_share_each", MIN_SHARE)
             per = getattr(self.level, "locations_per_mechanism", 1)
-            def cap(mechanism):
-                return int(per.get(mechanism, per.get("*", 1)) if isinstance(per, dict) else per)
+
+            def cap(mechanism):           # None: every location of the mechanism
+                n = per.get(mechanism, per.get("*", 1)) if isinstance(per, dict) else per
+                return float("inf") if n is None else int(n)
 
             count = Counter(e["mechanism"] for e in out)
             for e in ranked:        # a leading entry below MIN_SHARE can still be its mechanism's best

@@ -304,7 +304,7 @@ class TrajectoryLevel:
     #: ... its two best-ranked bands (a band offset from the hidden area ranks above the one overlapping
     #: it most often enough to matter) and every zone (few, and a zone's pass fractions saturate, so
     #: the linear ranking can put the right one last; docs/diagnose.md).
-    locations_per_mechanism = {"zone_dissipation": 1000, "*": 2}
+    locations_per_mechanism = {"zone_dissipation": None, "*": 2}
 
     def __init__(self, scenario, n_boulders: int | None = None, mechanisms=None, workers: int | None = 1):
         from rockpipe.trajectory.scenario import Scenario, load_scenario
