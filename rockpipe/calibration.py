@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .checks import check_range
+from .checks import check_each, check_range
 from .dem.sample import MIN_POINT_SPACING, WALL_MARGIN
 from .dem.settings import GRAIN_SHAPES, RB_RATIO_RANGE
 from .errors import InputError
@@ -63,6 +63,8 @@ MIN_RECORDINGS = 5
 #: Measured porosity of 60 R_m disc beds against generation friction [deg]
 #: (used only to map a requested porosity to a generation friction).
 FRICTION_POROSITY = ((0.0, 0.166), (30.0, 0.200), (60.0, 0.207))
+POROSITY_RANGE_NOTE = ("the range the generation friction reaches on disc beds; give "
+                       "candidates.generation_friction_deg otherwise")
 
 REPORT_FILE = "report.json"
 FIGURE_FILE = "figure6.png"
@@ -281,9 +283,7 @@ def _num(table: dict, key: str, dotted: str, default, low, high, *, required=Fal
 def friction_for_porosity(porosity: float) -> float:
     """Generation friction [deg] giving ``porosity`` on disc beds (:data:`FRICTION_POROSITY`)."""
     frictions, porosities = zip(*FRICTION_POROSITY)
-    check_range("candidates.porosity", porosity, porosities[0], porosities[-1],
-                note="the range the generation friction reaches on disc beds; give "
-                     "candidates.generation_friction_deg otherwise")
+    check_range("candidates.porosity", porosity, porosities[0], porosities[-1], note=POROSITY_RANGE_NOTE)
     return float(np.interp(porosity, porosities, frictions))
 
 
@@ -309,11 +309,9 @@ def setup_from_dict(data: dict) -> CalibrationSetup:
     shape = soil.get("grain_shape", "disc")
     if shape not in GRAIN_SHAPES:
         raise InputError("soil.grain_shape", shape, f"one of {GRAIN_SHAPES}")
-    aspect = soil.get("aspect_ratio_range", [1.0, 4.0])
-    if (not isinstance(aspect, list) or len(aspect) != 2
-            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in aspect)
-            or not 1.0 <= aspect[0] <= aspect[1] <= 10.0):
-        raise InputError("soil.aspect_ratio_range", aspect, "[low, high] with 1 <= low <= high <= 10 (L/w)")
+    aspect = check_each("soil.aspect_ratio_range", soil.get("aspect_ratio_range", [1.0, 4.0]), 1.0, 10.0,
+                        length=2, note="L/w")
+    check_range("soil.aspect_ratio_range[1]", aspect[1], aspect[0], 10.0, note="at least soil.aspect_ratio_range[0]")
     if "width" in soil and "width_ratio" in soil:
         raise InputError("soil", sorted(soil), "only one of 'width' [m] and 'width_ratio' [R_m]")
     if "width" in soil:
@@ -328,23 +326,19 @@ def setup_from_dict(data: dict) -> CalibrationSetup:
         raise InputError("candidates", sorted(cands), "exactly one of 'generation_friction_deg' or 'porosity'")
     key = "generation_friction_deg" if "generation_friction_deg" in cands else "porosity"
     values = cands[key]
-    if not isinstance(values, list) or len(values) < 2:
-        raise InputError(f"candidates.{key}", values, "a list of at least 2 candidates")
-    frictions = []
-    for i, v in enumerate(values):
-        if key == "generation_friction_deg":
-            frictions.append(float(check_range(f"candidates.{key}[{i}]", v, 0.0, 90.0, high_open=True, unit="deg")))
-        else:
-            if not isinstance(v, (int, float)) or isinstance(v, bool):
-                raise InputError(f"candidates.{key}[{i}]", v, "a number")
-            frictions.append(round(friction_for_porosity(float(v)), 6))
+    if key == "generation_friction_deg":
+        frictions = [float(v) for v in check_each(f"candidates.{key}", values, 0.0, 90.0, high_open=True,
+                                                  unit="deg", min_length=2)]
+    else:
+        _, porosities = zip(*FRICTION_POROSITY)
+        frictions = [round(friction_for_porosity(float(v)), 6)
+                     for v in check_each(f"candidates.{key}", values, porosities[0], porosities[-1], min_length=2,
+                                         note=POROSITY_RANGE_NOTE)]
     if len(set(frictions)) != len(frictions):
         raise InputError(f"candidates.{key}", values, "distinct candidates")
 
-    seeds = sim.get("seeds", [1, 2])
-    if (not isinstance(seeds, list) or not seeds
-            or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds)
-            or len(set(seeds)) != len(seeds)):
+    seeds = check_each("simulation.seeds", sim.get("seeds", [1, 2]), 0, integer=True)
+    if len(set(seeds)) != len(seeds):
         raise InputError("simulation.seeds", seeds, "a non-empty list of distinct integers >= 0")
     points = sim.get("impact_points", 30)
     usable = (1 - 2 * WALL_MARGIN) * width

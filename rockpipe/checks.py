@@ -17,12 +17,21 @@ Examples
 Traceback (most recent call last):
 ...
 rockpipe.errors.InputError: seed = -1 is not allowed: expected an integer >= 0
+
+:func:`check_each` does the same for every item of a list and names the
+first bad one by its index:
+
+>>> check_each("release.velocity", [1.0, 250.0, 0.0], -200.0, 200.0, length=3, unit="m/s")
+Traceback (most recent call last):
+...
+rockpipe.errors.InputError: release.velocity[1] = 250.0 is not allowed: expected a number in [-200.0, 200.0] [m/s]
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Sequence
 
 from .errors import InputError
 
@@ -45,6 +54,15 @@ def describe_range(low: float = -math.inf, high: float = math.inf, *, low_open: 
     if low == -math.inf:
         return f"{kind} {'<' if high_open else '<='} {high}"
     return f"{kind} in {interval(low, high, low_open=low_open, high_open=high_open)}"
+
+
+def _allowed(low, high, low_open, high_open, integer, unit, note) -> str:
+    allowed = describe_range(low, high, low_open=low_open, high_open=high_open, integer=integer)
+    if unit:
+        allowed += f" [{unit}]"
+    if note:
+        allowed += f" ({note})"
+    return allowed
 
 
 def _is_number(value, integer: bool) -> bool:
@@ -86,11 +104,7 @@ def check_range(name: str, value, low: float = -math.inf, high: float = math.inf
     InputError
         ``value`` is not a number (a bool or a string counts as none), is NaN, or lies outside the range.
     """
-    allowed = describe_range(low, high, low_open=low_open, high_open=high_open, integer=integer)
-    if unit:
-        allowed += f" [{unit}]"
-    if note:
-        allowed += f" ({note})"
+    allowed = _allowed(low, high, low_open, high_open, integer, unit, note)
     if not _is_number(value, integer):
         raise InputError(name, value, allowed)
     number = int(value) if integer else float(value)   # int stays exact beyond 2**53
@@ -100,3 +114,51 @@ def check_range(name: str, value, low: float = -math.inf, high: float = math.inf
     if bad:
         raise InputError(name, value, allowed)
     return value
+
+
+def check_each(name: str, values, low: float = -math.inf, high: float = math.inf, *, length: int | None = None,
+               min_length: int = 1, low_open: bool = False, high_open: bool = False, integer: bool = False,
+               unit: str = "", note: str = "") -> list:
+    """The items of ``values`` as a list if each is a number in the range, else :class:`~rockpipe.errors.InputError`.
+
+    Parameters
+    ----------
+    name : str
+        The list as the user spells it (``"release.velocity"``); item ``i`` is named ``name[i]``.
+    values : sequence
+        A list, tuple or 1-D array (a string or a mapping is not a list).
+    low, high, low_open, high_open, integer, unit, note
+        The range of every item, as in :func:`check_range`.
+    length : int, optional
+        The exact number of items; otherwise at least ``min_length``.
+    min_length : int
+        The smallest number of items when ``length`` is not given.
+
+    Returns
+    -------
+    list
+        The items (those of an array or a Series as Python numbers).
+
+    Raises
+    ------
+    InputError
+        ``values`` is not a list of the right length (names ``name``), or an item is not a number in the
+        range (names the first such item ``name[i]`` and its value).
+    """
+    each = _allowed(low, high, low_open, high_open, integer, unit, note)
+    if length is not None:
+        count, enough = f"a list of {length} values", (lambda k: k == length)
+    elif min_length <= 1:
+        count, enough = "a non-empty list", (lambda k: k >= 1)
+    else:
+        count, enough = f"a list of at least {min_length} values", (lambda k: k >= min_length)
+    # a string is a Sequence but never a list of numbers; numpy arrays and pandas Series count when 1-D
+    is_list = (isinstance(values, Sequence) and not isinstance(values, (str, bytes))) or getattr(values, "ndim", 0) == 1
+    if not is_list or not enough(len(values)):
+        raise InputError(name, values, f"{count}, each {each}")
+    # numpy and pandas items become Python numbers, so that an error shows 0.0 and not np.float64(0.0)
+    items = values.tolist() if hasattr(values, "tolist") else list(values)
+    for i, v in enumerate(items):
+        check_range(f"{name}[{i}]", v, low, high, low_open=low_open, high_open=high_open, integer=integer,
+                    unit=unit, note=note)
+    return items

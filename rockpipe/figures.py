@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .checks import check_range
 from .errors import InputError
 
 log = logging.getLogger(__name__)
@@ -60,8 +61,7 @@ def equivalent_radii(atoms: pd.DataFrame, density: float) -> pd.Series:
     Series
         R_eq [m] per grain, indexed by ``mol``.
     """
-    if not density > 0:
-        raise InputError("density", density, "a density > 0 [kg/m^3]")
+    check_range("density", density, 0.0, math.inf, low_open=True, high_open=True, unit="kg/m^3")
     area = atoms.groupby("mol")["mass"].sum() / density
     return np.sqrt(area / math.pi)
 

@@ -229,7 +229,7 @@ def test_setup_parses_and_maps_to_the_samples():
     ("generation_friction_deg = [0, 60]", "generation_friction_deg = [0, 95]",
      "candidates.generation_friction_deg[1]"),
     ("generation_friction_deg = [0, 60]", "generation_friction_deg = [0]", "candidates.generation_friction_deg"),
-    ("generation_friction_deg = [0, 60]", "porosity = [0.17, 0.4]", "candidates.porosity"),
+    ("generation_friction_deg = [0, 60]", "porosity = [0.17, 0.4]", "candidates.porosity[1]"),
     ("seeds = [1, 2]", "seeds = [1, 1]", "simulation.seeds"),
     ("impact_points = 30", "impact_points = 500", "simulation.impact_points"),
     ("impact_points = 30", "colour = 3", "simulation.colour"),

@@ -306,3 +306,45 @@ def test_cli_campaign_runs_and_resumes(disc_sample, tmp_path, capsys):
     config.write_text(f'[grid]\nangle_deg = [0.0, 95.0]\n[samples]\nfolders = ["{disc_sample.folder}"]\n')
     assert main(["dem", "campaign", str(config), "--out", str(tmp_path / "bad")]) == 2
     assert "grid.angle_deg[1]" in capsys.readouterr().err
+
+
+def test_persistent_worker_names_an_empty_boulder_dump(tmp_path, monkeypatch):
+    """An impact whose dump has frames but no boulder row raises an EngineError naming the dump (no engine:
+    a stand-in instance writes the dump of an empty group, as LAMMPS does when the boulder is lost)."""
+    import shutil
+    from types import SimpleNamespace
+
+    from rockpipe.campaign import worker as worker_module
+    from rockpipe.dem.settings import ImpactSettings
+    from rockpipe.rundir import RunFolder
+
+    empty = Path(__file__).parent / "data" / "dump_empty_group.lammpstrj"
+    scratch = RunFolder.create(tmp_path / "scratch")
+    dump = scratch.file(worker_module.DUMP_FILE)
+
+    class Instance:                          # the calls run() makes on a live LAMMPS instance
+        def command(self, line):
+            pass
+
+        def commands_string(self, deck):     # the impact deck: it writes the boulder's dump
+            shutil.copy(empty, dump)
+
+        def extract_global(self, name):
+            return 100
+
+        def extract_variable(self, name):
+            return 1.0
+
+    worker = worker_module.ImpactWorker.__new__(worker_module.ImpactWorker)
+    worker.sample = SimpleNamespace(settings=SimpleNamespace(mean_radius=0.3), folder=tmp_path, porosity=0.2)
+    worker.scratch, worker.persistent, worker._bed_table = scratch, True, None
+    worker.n_impacts = worker.n_restarts = 0
+    monkeypatch.setattr(worker_module, "impact_values", lambda sample, settings, run, bed: (
+        {"timestep": 1e-5, "skin": 0.03, "bed_data": "bed.data", "soil_integrator": "nve/sphere"}, 1.5))
+    monkeypatch.setattr(worker_module, "render", lambda template, values: f"# {template}")
+    monkeypatch.setattr(worker, "_ensure_instance", lambda values: Instance(), raising=False)
+    monkeypatch.setattr(worker, "_restore_bed", lambda lmp: None, raising=False)
+    with pytest.raises(EngineError) as info:
+        worker.run(ImpactSettings())
+    assert f"boulder dump {dump} has no rows" in str(info.value)
+    assert info.value.folder == dump.parent

@@ -69,3 +69,33 @@ def test_large_integers_are_compared_exactly():
     assert check_range("seed", 2**63 - 1, 0, 2**63 - 1, integer=True) == 2**63 - 1
     with pytest.raises(InputError):
         check_range("seed", 2**63, 0, 2**63 - 1, integer=True)
+
+
+def test_check_each_returns_the_items_of_a_list_tuple_or_array():
+    from rockpipe.checks import check_each
+    assert check_each("x", [0.0, 0.5, 1.0], 0.0, 1.0) == [0.0, 0.5, 1.0]
+    assert check_each("x", (1, 2), 0, integer=True, length=2) == [1, 2]
+    out = check_each("x", np.array([0.25, 0.75]), 0.0, 1.0)
+    assert out == [0.25, 0.75] and all(type(v) is float for v in out)     # Python numbers, not np.float64
+
+
+@pytest.mark.parametrize("values, kwargs, parameter, allowed", [
+    ([0.5, 1.5], {}, "soil.x[1]", "a number in [0.0, 1.0]"),
+    ([0.5, math.nan], {}, "soil.x[1]", "a number in [0.0, 1.0]"),
+    ([0.5, "0.7"], {}, "soil.x[1]", "a number in [0.0, 1.0]"),
+    (np.array([0.5, -1.0]), {"unit": "m"}, "soil.x[1]", "a number in [0.0, 1.0] [m]"),
+    ([1, 2.5], {"integer": True, "high": 10}, "soil.x[1]", "an integer in [0.0, 10]"),
+    ([], {}, "soil.x", "a non-empty list, each a number in [0.0, 1.0]"),
+    (0.5, {}, "soil.x", "a non-empty list, each a number in [0.0, 1.0]"),
+    ("0.5", {}, "soil.x", "a non-empty list, each a number in [0.0, 1.0]"),
+    ({"a": 0.5}, {}, "soil.x", "a non-empty list, each a number in [0.0, 1.0]"),
+    ([0.5], {"length": 2, "note": "low, high"}, "soil.x", "a list of 2 values, each a number in [0.0, 1.0] (low, high)"),
+    ([0.5, 0.6, 0.7], {"length": 2}, "soil.x", "a list of 2 values, each a number in [0.0, 1.0]"),
+    ([0.5], {"min_length": 3}, "soil.x", "a list of at least 3 values, each a number in [0.0, 1.0]"),
+])
+def test_check_each_names_the_first_bad_item_or_the_list(values, kwargs, parameter, allowed):
+    from rockpipe.checks import check_each
+    kw = {"low": 0.0, "high": 1.0, **kwargs}
+    with pytest.raises(InputError) as err:
+        check_each("soil.x", values, **kw)
+    assert err.value.parameter == parameter and err.value.allowed == allowed

@@ -91,6 +91,28 @@ def test_records_tables_png_bytes_lists_and_footer(tmp_path):
     assert text.index('<footer class="footer"><p>seed 3</p></footer>') > text.index("<h2>S</h2>")
 
 
+def test_report_package_exports_bullet_list_and_figure_png(tmp_path):
+    """Report writers import the blocks from ``rockpipe.report``: the list and the figure helper are there."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import rockpipe.report as report
+    from rockpipe.report import html
+
+    assert {"BulletList", "figure_png"} <= set(report.__all__)
+    assert report.BulletList is html.BulletList and report.figure_png is html.figure_png
+    fig, ax = plt.subplots(figsize=(1, 1))
+    ax.plot([0, 1], [1, 0])
+    page = report.HtmlReport("Exports", sections=[report.Section("S", [
+        report.BulletList(["first", "second & third"]),
+        report.Figure.from_png(report.figure_png(fig, dpi=20), caption="a line")])])
+    text = page.write(tmp_path / "page.html").read_text()
+    assert "<ul><li>first</li><li>second &amp; third</li></ul>" in text
+    img = re.search(r'<img alt="a line" src="data:image/png;base64,([A-Za-z0-9+/=]+)">', text)
+    assert img and base64.b64decode(img.group(1)).startswith(b"\x89PNG\r\n\x1a\n")
+
+
 def test_table_row_length_is_checked():
     with pytest.raises(InputError, match=r"rows\[1\]"):
         Table(["a", "b"], [[1, 2], [3]])

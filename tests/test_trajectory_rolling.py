@@ -359,6 +359,20 @@ def _scenario(tmp_path, ext):
      "outputs.percentiles[1] = 100 is not allowed: expected a number in (0, 100)"),
     ("seed = 4", "seed = 4\n[extensions.air_drag]\ndrag_coefficient = 3.0",
      "extensions.air_drag.drag_coefficient = 3.0 is not allowed: expected a number in (0, 2]"),
+    ("volume = 0.5", 'volume = { distribution = "uniform", min = 2.0, max = 1.0 }',
+     "release.volume.max = 1.0 is not allowed: expected a number in (2.0, 100000] [m^3] (above release.volume.min)"),
+    ("fall_height = 2.0", "fall_height = 2.0\nvelocity = [0.0, 250.0, 0.0]",
+     "release.velocity[1] = 250.0 is not allowed: expected a number in [-200, 200] [m/s]"),
+    ("fall_height = 2.0", "fall_height = 2.0\nvelocity = [1.0, 2.0]",
+     "release.velocity = [1.0, 2.0] is not allowed: expected a list of 3 values, each a number in [-200, 200] [m/s]"),
+    ("seed = 4", "seed = 4\n[outputs]\npercentiles = 50",
+     "outputs.percentiles = 50 is not allowed: expected a non-empty list, each a number in (0, 100)"),
+    ('law = "classical"', 'law = "matrix"\n[[bounce.nodes]]\nrb_rm = 1.0\nM_a = [0.7, 0, 0, 0, -0.35, 0, 0, 0, 11.0]\n'
+                          'Sigma_a_sd = [0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03]',
+     "bounce.nodes[0].M_a[8] = 11.0 is not allowed: expected a number in [-10, 10]"),
+    ('law = "classical"', 'law = "matrix"\n[[bounce.nodes]]\nrb_rm = 1.0\nM_a = [0.7, 0, 0, 0, -0.35, 0, 0, 0, 0.3]\n'
+                          'Sigma_a_sd = [-0.1, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03]',
+     "bounce.nodes[0].Sigma_a_sd[0] = -0.1 is not allowed: expected a number in [0, 10] (standard deviations)"),
 ])
 def test_scenario_range_errors_say_the_key_the_value_and_the_range(tmp_path, old, new, message):
     from rockpipe.trajectory import load_scenario

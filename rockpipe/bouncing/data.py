@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from ..checks import check_each, check_range
 from ..errors import InputError
 
 IN_COLUMNS = ("vx_in", "vy_in", "Rw_in")
@@ -169,17 +170,15 @@ class Priors:
     lkj_eta: float = 2.0
 
     def to_data(self, imp: Impacts) -> dict:
-        mean = np.asarray(self.M_a_prior_mean, dtype=float)
-        if mean.shape != (9,):
-            raise InputError("M_a_prior_mean", self.M_a_prior_mean, "9 numbers (row-major vec(A))")
+        mean = np.asarray(check_each("M_a_prior_mean", self.M_a_prior_mean, -np.inf, np.inf, low_open=True,
+                                     high_open=True, length=9, note="row-major vec(A)"), dtype=float)
         sigma_sd = self.sigma_prior_sd
         if sigma_sd is None:
             sigma_sd = float(max(np.std(imp.y, axis=0).max(), 1e-6))
         for name, value in (("M_a_prior_sd", self.M_a_prior_sd), ("tau_a_prior_sd", self.tau_a_prior_sd),
                             ("sigma_prior_sd", sigma_sd), ("lkj_eta_a", self.lkj_eta_a),
                             ("lkj_eta", self.lkj_eta)):
-            if not (np.isfinite(value) and value > 0):
-                raise InputError(name, value, "a positive number")
+            check_range(name, value, 0.0, np.inf, low_open=True, high_open=True)
         return {"M_a_prior_mean": mean, "M_a_prior_sd": float(self.M_a_prior_sd),
                 "tau_a_prior_sd": float(self.tau_a_prior_sd), "sigma_prior_sd": float(sigma_sd),
                 "lkj_eta_a": float(self.lkj_eta_a), "lkj_eta": float(self.lkj_eta)}

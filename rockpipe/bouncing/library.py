@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_range
 from ..errors import InputError, RockpipeError
 from ..rundir import write_json_atomic
 from . import data as _data
@@ -378,9 +379,7 @@ class PosteriorLibrary:
         Interpolates between the two bracketing fitted R_b/R_m (module
         docstring); clamps with a warning outside the fitted range.
         """
-        r = float(rb_rm)
-        if not np.isfinite(r):
-            raise InputError("rb_rm", rb_rm, "a finite R_b/R_m")
+        r = float(check_range("rb_rm", rb_rm, 0.0, np.inf, low_open=True, high_open=True, note="R_b/R_m"))
         entries = self._entries(grain_shape, porosity, porosity_tol)
         nodes = np.array([float(e["rb_rm"]) for e in entries])
         por = entries[0].get("porosity")

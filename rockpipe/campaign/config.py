@@ -48,7 +48,7 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from ..checks import check_range
+from ..checks import check_each, check_range
 from ..dem.settings import RB_RATIO_RANGE, ContactLaw, ImpactSettings, RollingResistance, SampleSettings
 from ..errors import InputError
 
@@ -187,11 +187,7 @@ def _numbers(table: dict, key: str, default, low: float, high: float, **range_kw
     """The list ``grid.<key>`` (or ``default``): distinct numbers in [low, high] (``range_kw``: see check_range)."""
     if key not in table:
         return tuple(float(v) for v in default)
-    values = table[key]
-    if not isinstance(values, list) or not values:
-        raise InputError(f"grid.{key}", values, "a non-empty list of numbers")
-    for i, v in enumerate(values):
-        check_range(f"grid.{key}[{i}]", v, low, high, **range_kw)
+    values = check_each(f"grid.{key}", table[key], low, high, **range_kw)
     if len(set(values)) != len(values):
         raise InputError(f"grid.{key}", values, "distinct values")
     return tuple(float(v) for v in values)
@@ -243,10 +239,7 @@ def _samples(table, base: Path) -> tuple[SampleSpec, ...]:
         if len(set(ids)) != len(ids):
             raise InputError("samples.folders", folders, "folders with distinct names (the sample ids)")
         return tuple(specs)
-    if not isinstance(seeds, list) or not seeds:
-        raise InputError("samples.seeds", seeds, "a non-empty list of integers >= 0")
-    for i, s in enumerate(seeds):
-        check_range(f"samples.seeds[{i}]", s, 0, integer=True)
+    seeds = check_each("samples.seeds", seeds, 0, integer=True)
     if len(set(seeds)) != len(seeds):
         raise InputError("samples.seeds", seeds, "distinct seeds")
     n_layout = _int(table, "impact_points", "samples.impact_points", 100, 1)

@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
+from ..checks import check_range
 from ..dem.sample import Sample, generate_sample
 from ..dem.settings import ContactLaw, ImpactSettings
 from ..errors import InputError, RockpipeError
@@ -166,8 +167,8 @@ def _samples(config: CampaignConfig, out_dir: Path) -> list[tuple[str, Sample]]:
 def _point_indices(n_available: int, n_points: int | None) -> list[int]:
     if n_points is None:
         return list(range(n_available))
-    if n_points > n_available:
-        raise InputError("campaign.n_points", n_points, f"at most the sample's {n_available} impact points")
+    check_range("campaign.n_points", n_points, 1, n_available, integer=True,
+                note="at most the sample's impact points")
     return sorted({int(round(i)) for i in np.linspace(0, n_available - 1, n_points)})
 
 

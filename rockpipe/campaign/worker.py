@@ -219,7 +219,7 @@ class ImpactWorker:
                               folder=self.scratch.path) from None
         track = read_dump(dump)
         radius = settings.radius_ratio * self.sample.settings.mean_radius
-        analysis = analyse_trajectory(track, radius, values["timestep"], halted=halted)
+        analysis = analyse_trajectory(track, radius, values["timestep"], halted=halted, dump=dump)
         vx, vy = settings.incident_velocity
         metadata = {"engine": "lammps-python-persistent", "rockpipe_version": __version__,
                     "deck_sha256": deck_hash(deck), "sample": str(self.sample.folder),

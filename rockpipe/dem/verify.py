@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..checks import check_range
 from ..engine import Engine, find_engine, run_and_check
-from ..errors import InputError, RockpipeError
+from ..errors import RockpipeError
 from ..parsing import read_dump, read_key_values
 from ..physics import hertz
 from ..rundir import RunFolder
@@ -216,8 +217,7 @@ def wall_impact_values(radius: float, velocity: tuple[float, float], omega: floa
         Expected contact steps; the run lasts 1.5 times that after the approach.
     """
     vx, vy = velocity
-    if not vy < 0.0:
-        raise InputError("velocity[1]", vy, "a negative normal velocity (towards the wall)")
+    check_range("velocity[1]", vy, high=0.0, high_open=True, unit="m/s", note="a normal velocity towards the wall")
     gap = APPROACH_STEPS * abs(vy) * timestep
     steps = APPROACH_STEPS + int(math.ceil(1.5 * steps_per_contact)) + 20
     travel = (abs(vx) + abs(omega) * radius + abs(vy)) * steps * timestep
@@ -401,15 +401,16 @@ def oblique_case(angle_deg: float, *, speed: float = CHUNG_OOI_SPEED, radius: fl
     Raises
     ------
     InputError
-        If the angle is below the gross-sliding threshold.
+        If the angle is below the gross-sliding threshold (rounded up to 0.01 deg) or not below 90 deg.
     """
     contact = chung_ooi_contact() if contact is None else contact
     mu = contact.friction_coefficient
     e_law = 1.0 if contact.restitution is None else contact.restitution
+    # the threshold rounded up to 0.01 deg, so that every accepted angle slides and the message stays short
+    threshold = math.ceil(gross_sliding_angle(mu, e_law) * 100.0) / 100.0
+    check_range("angle_deg", angle_deg, threshold, 90.0, high_open=True, unit="deg",
+                note=f"gross sliding for mu = {mu:g}, e = {e_law:g}")
     v_t, v_n = speed * math.sin(math.radians(angle_deg)), -speed * math.cos(math.radians(angle_deg))
-    if not is_gross_sliding(v_t, v_n, 0.0, mu, e_law):
-        raise InputError("angle_deg", angle_deg,
-                         f"gross sliding, >= {gross_sliding_angle(mu, e_law):.2f} deg for mu = {mu:g}")
     timestep = choose_timestep(radius, abs(v_n), contact, steps_per_contact)
     run = RunFolder.create(folder)
     values = wall_impact_values(radius, (v_t, v_n), 0.0, timestep, contact, run, steps_per_contact)

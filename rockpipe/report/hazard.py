@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import check_range
 from ..errors import InputError
 
 #: Reference paper, section 4.3, Table 2: H^max [m] and Ec^max [kJ] at EL1 (mean, standard deviation).
@@ -100,8 +101,7 @@ def pass_frequency_limit(frequency, xc, yc, origin, level: float = 0.01) -> dict
         ``at_grid_edge`` (that cell is on the outer ring of the grid: the zone may go on beyond the
         modelled area) (None values when no cell reaches the level).
     """
-    if not 0 < level < 1:
-        raise InputError("level", level, "a pass frequency in (0, 1)")
+    check_range("level", level, 0.0, 1.0, low_open=True, high_open=True, note="a pass frequency")
     f = np.nan_to_num(np.asarray(frequency, float), nan=0.0)
     xc, yc = np.asarray(xc, float), np.asarray(yc, float)
     if f.shape != (len(yc), len(xc)):

@@ -323,6 +323,10 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
     crossed = False                                 # a triangle edge was crossed since the last turning point
     a = np.empty(3)
     u = np.empty(3)
+    # the step's exit conditions, each a quadratic c0 + c1 t + c2 t^2 / 2 that stays >= 0 until the boulder
+    # leaves (columns c0, c1, c2); row e is event e + 1: barycentric l1, l2, l0 (triangle edges), then the
+    # cell's sides x+, x-, y+, y-
+    exits = np.empty((7, 3))
     code = ROLL_STOPPED
     while True:
         cnt[2] += 1
@@ -364,29 +368,19 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
         l2 = minv[tri, 1, 0] * q0 + minv[tri, 1, 1] * q1
         d2 = minv[tri, 1, 0] * v[0] + minv[tri, 1, 1] * v[1]
         e2 = minv[tri, 1, 0] * a[0] + minv[tri, 1, 1] * a[1]
+        exits[0, 0], exits[0, 1], exits[0, 2] = l1, d1, e1
+        exits[1, 0], exits[1, 1], exits[1, 2] = l2, d2, e2
+        exits[2, 0], exits[2, 1], exits[2, 2] = 1.0 - l1 - l2, -d1 - d2, -e1 - e2
+        exits[3, 0], exits[3, 1], exits[3, 2] = gp[0] + (i + 1) * gp[2] - p[0], -v[0], -a[0]
+        exits[4, 0], exits[4, 1], exits[4, 2] = p[0] - gp[0] - i * gp[2], v[0], a[0]
+        exits[5, 0], exits[5, 1], exits[5, 2] = gp[1] + (j + 1) * gp[3] - p[1], -v[1], -a[1]
+        exits[6, 0], exits[6, 1], exits[6, 2] = p[1] - gp[1] - j * gp[3], v[1], a[1]
         te = t_zero
         ev = 0                                      # 0 zero speed, 1..3 edge (l1, l2, l0), 4..7 cell side
-        tq = _exit_time(l1, d1, e1)
-        if tq < te:
-            te, ev = tq, 1
-        tq = _exit_time(l2, d2, e2)
-        if tq < te:
-            te, ev = tq, 2
-        tq = _exit_time(1.0 - l1 - l2, -d1 - d2, -e1 - e2)
-        if tq < te:
-            te, ev = tq, 3
-        tq = _exit_time(gp[0] + (i + 1) * gp[2] - p[0], -v[0], -a[0])
-        if tq < te:
-            te, ev = tq, 4
-        tq = _exit_time(p[0] - gp[0] - i * gp[2], v[0], a[0])
-        if tq < te:
-            te, ev = tq, 5
-        tq = _exit_time(gp[1] + (j + 1) * gp[3] - p[1], -v[1], -a[1])
-        if tq < te:
-            te, ev = tq, 6
-        tq = _exit_time(p[1] - gp[1] - j * gp[3], v[1], a[1])
-        if tq < te:
-            te, ev = tq, 7
+        for e in range(7):                          # the earliest exit; a tie keeps the first row
+            tq = _exit_time(exits[e, 0], exits[e, 1], exits[e, 2])
+            if tq < te:
+                te, ev = tq, e + 1
         if not np.isfinite(te):
             code = ROLL_STOPPED                     # cannot happen for a moving boulder; never loop forever
             break

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rockpipe.checks import check_range
+from rockpipe.checks import check_each, check_range
 from rockpipe.errors import InputError
 
 from .bounce import BounceLaw, ClassicalBounceLaw, MatrixBounceLaw
@@ -212,16 +212,6 @@ def _points(v, dotted: str, min_points: int = 1) -> np.ndarray:
     return a
 
 
-def _vector(v, dotted: str, n: int) -> np.ndarray:
-    try:
-        a = np.asarray(v, float)
-    except (TypeError, ValueError):
-        raise InputError(dotted, v, f"a list of {n} numbers") from None
-    if a.shape != (n,) or not np.isfinite(a).all():
-        raise InputError(dotted, v, f"a list of {n} finite numbers")
-    return a
-
-
 def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | None = None) -> Scenario:
     """Validate a parsed scenario document (paths relative to ``base``)."""
     from .io import MESH_SUFFIXES, RASTER_SUFFIXES, soil_from_mapping
@@ -291,13 +281,13 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
     volume = _volume(rel_t.get("volume", {"distribution": "fixed", "value": 1.0}))
     release = Release(points=points, polygons=polygons, volume=volume,
                       density=_num(rel_t, "density", "release.density", 2650.0, 100, 20000, unit="kg/m^3"),
-                      velocity=tuple(_vector(rel_t.get("velocity", [0.0, 0.0, 0.0]), "release.velocity", 3)),
+                      velocity=tuple(float(c) for c in check_each("release.velocity",
+                                                                   rel_t.get("velocity", [0.0, 0.0, 0.0]),
+                                                                   -200, 200, length=3, unit="m/s")),
                       velocity_sd=_num(rel_t, "velocity_sd", "release.velocity_sd", 0.0, 0, 100, unit="m/s"),
                       fall_height=_num(rel_t, "fall_height", "release.fall_height", 0.0, 0, 1000, unit="m"),
                       volume_min=_num(rel_t, "volume_min", "release.volume_min", 1e-3, 0, 10_000, lo_open=True,
                                       unit="m^3"))
-    if np.any(np.abs(release.velocity) > 200):
-        raise InputError("release.velocity", list(release.velocity), "components in [-200, 200] m/s")
 
     bounce = _bounce(_table(data, "bounce", "bounce", required=True), base)
 
@@ -363,11 +353,8 @@ def scenario_from_dict(data: dict, base: Path | None = None, overrides: dict | N
                                       hi_open=True),
                    histogram_bins=_int(out, "histogram_bins", "outputs.histogram_bins", 30, 1, 10_000),
                    png=_bool(out, "png", "outputs.png", True))
-    pct = out.get("percentiles", [50, 95, 99])
-    if not isinstance(pct, list) or not pct:
-        raise InputError("outputs.percentiles", pct, "a non-empty list of numbers in (0, 100)")
-    for i, q in enumerate(pct):
-        check_range(f"outputs.percentiles[{i}]", q, 0, 100, low_open=True, high_open=True)
+    pct = check_each("outputs.percentiles", out.get("percentiles", [50, 95, 99]), 0, 100, low_open=True,
+                     high_open=True)
     outputs["percentiles"] = [float(q) for q in pct]
     kw["record_paths"] = max(outputs["trajectories"], 0)
     if "extensions" in data:
@@ -402,8 +389,9 @@ def _volume(v) -> tuple:
             raise InputError(f"release.volume.{key}", None, f"a number (required by distribution '{kind}')")
         lo_open = key != "sd"
         vals.append(_num(v, key, f"release.volume.{key}", None, 0, 100_000, lo_open=lo_open, unit="m^3"))
-    if kind == "uniform" and vals[1] <= vals[0]:
-        raise InputError("release.volume.max", vals[1], f"> release.volume.min = {vals[0]}")
+    if kind == "uniform":
+        check_range("release.volume.max", vals[1], vals[0], 100_000, low_open=True, unit="m^3",
+                    note="above release.volume.min")
     return (kind, *vals)
 
 
@@ -467,15 +455,12 @@ def _bounce(t: dict, base: Path | None = None) -> dict:
         seen.add((shape, rb))
         if "M_a" not in node:
             raise InputError(f"{p}.M_a", None, "9 numbers a_xx a_xy a_xw a_yx a_yy a_yw a_wx a_wy a_ww")
-        M = _vector(node["M_a"], f"{p}.M_a", 9)
-        if np.any(np.abs(M) > 10):
-            raise InputError(f"{p}.M_a", node["M_a"], "9 numbers in [-10, 10]")
+        M = np.array(check_each(f"{p}.M_a", node["M_a"], -10, 10, length=9), float)
         if ("Sigma_a" in node) == ("Sigma_a_sd" in node):
             raise InputError(f"{p}.Sigma_a", None, "exactly one of Sigma_a (9 x 9) or Sigma_a_sd (9 sds)")
         if "Sigma_a_sd" in node:
-            sd = _vector(node["Sigma_a_sd"], f"{p}.Sigma_a_sd", 9)
-            if np.any(sd < 0) or np.any(sd > 10):
-                raise InputError(f"{p}.Sigma_a_sd", node["Sigma_a_sd"], "9 standard deviations in [0, 10]")
+            sd = np.array(check_each(f"{p}.Sigma_a_sd", node["Sigma_a_sd"], 0, 10, length=9,
+                                     note="standard deviations"), float)
             S = np.diag(sd ** 2)
         else:
             try:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rockpipe.errors import InputError
+from rockpipe.checks import check_range
 from rockpipe.trajectory import Zones
 
 from . import loaders, metrics
@@ -133,8 +133,7 @@ def validate_authume(data_dir, out_dir, *, n_boulders: int = 4000, seed: int = 0
     """
     import time
     t_start = time.perf_counter()
-    if not 1 <= int(n_boulders) <= 10_000_000:
-        raise InputError("n_boulders", n_boulders, "1 <= n <= 1e7")
+    check_range("n_boulders", n_boulders, 1, 10_000_000, integer=True)
     root = dataset_dir(data_dir, "authume")
     terrain = loaders.read_authume_terrain(root / "Geometries" / "STL")
     obs = loaders.read_authume_endpoints(root / "EXP_endpoints" / "Endpoints_P1.txt")

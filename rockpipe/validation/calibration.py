@@ -30,7 +30,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from rockpipe.calibration import parabola_vertex
-from rockpipe.checks import check_range
+from rockpipe.checks import check_each, check_range
 from rockpipe.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -179,11 +179,13 @@ def fit_zone_dissipation(objective_of: Callable[[int | None, float, int], float]
     -------
     ZoneCalibration
     """
-    grid = sorted(float(g) for g in grid)
     if not zones:
         raise InputError("calibration zones", list(zones), "at least one zone id")
-    if len(grid) < 3 or grid[0] != 0.0 or grid[-1] >= 1.0:
-        raise InputError("calibration factor grid", grid, "at least 3 factors in [0, 1), starting at 0")
+    grid = sorted(float(g) for g in check_each("calibration factor grid", grid, 0.0, 1.0, high_open=True,
+                                               min_length=3))
+    if grid[0] != 0.0:
+        raise InputError("calibration factor grid", grid, "at least 3 factors in [0, 1), one of them 0 (the "
+                         "uncalibrated model)")
     base = float(objective_of(None, 0.0, seed))
     n = 1
     table, fits = {}, {}

@@ -36,6 +36,7 @@ import time
 import numpy as np
 import pandas as pd
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 from rockpipe.trajectory import ClassicalBounceLaw, reflect, sample_deviation
 from rockpipe.trajectory.bounce import incident_frame
@@ -148,8 +149,7 @@ def validate_chant_sura(data_dir, out_dir, *, n_draws: int = 4000, seed: int = 0
     Writes ``report.html`` and ``metrics.json`` into ``out_dir``; returns the metrics.
     """
     t_start = time.perf_counter()
-    if not 20 <= int(n_draws) <= 1_000_000:
-        raise InputError("n_draws", n_draws, "20 <= n <= 1e6 draws per event")
+    check_range("n_draws", n_draws, 20, 1_000_000, integer=True, note="draws per event")
     root = dataset_dir(data_dir, "chant_sura")
     events = loaders.read_contact_events(root / events_file)
     traj_path = root / trajectories_file

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rockpipe.checks import check_each, check_range
 from rockpipe.errors import InputError
 from rockpipe.trajectory import Raster, TriSurface, read_raster, surface_from_dem, surface_from_mesh
 from rockpipe.trajectory.grid import GridSpec
@@ -148,8 +149,7 @@ def read_authume_terrain(stl_dir: str | Path, zone_cell: float = 0.5) -> Authume
     zone_cell : float
         Cell size of the zone raster [m] (the TIN is about 0.5 m).
     """
-    if not zone_cell > 0:
-        raise InputError("zone_cell", zone_cell, "> 0 m")
+    check_range("zone_cell", zone_cell, 0.0, low_open=True, unit="m")
     verts, tris, zone = [], [], []
     off = 0
     for zid, (colour, _) in AUTHUME_ZONES.items():
@@ -204,8 +204,9 @@ def read_authume_endpoints(path: str | Path) -> pd.DataFrame:
     p = authume_to_local(a[:, :3])
     df = pd.DataFrame({"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "mass": a[:, 3],
                        "L1": a[:, 4], "L2": a[:, 5], "L3": a[:, 6]})
-    if (df["mass"] <= 0).any() or (df[["L1", "L2", "L3"]] <= 0).any().any():
-        raise InputError("authume endpoints mass/L1-L3", "non-positive values", "> 0 kg and > 0 m")
+    # item i of the error is the i-th data line of the file (from 0)
+    for col, unit in (("mass", "kg"), ("L1", "m"), ("L2", "m"), ("L3", "m")):
+        check_each(f"authume endpoints {col}", df[col].to_numpy(), 0.0, low_open=True, unit=unit)
     if not ((df.L1 >= df.L2) & (df.L2 >= df.L3)).all():
         raise InputError("authume endpoints L1, L2, L3", "unsorted bounding box", "L1 >= L2 >= L3 [m]")
     return df
@@ -249,8 +250,8 @@ def read_rockable_endpoints(path: str | Path, profile: str | None = "P1") -> pd.
 def read_contact_events(path: str | Path) -> pd.DataFrame:
     """Contact events (``observed_contact_events*.csv``): position [m], in/out velocity [m/s], mass [kg], radius [m]."""
     df = read_table(path, "chant sura contact events", CONTACT_COLUMNS)
-    if (df["mass_kg"] <= 0).any() or (df["radius_m"] <= 0).any():
-        raise InputError("chant sura contact events mass_kg/radius_m", "non-positive", "> 0")
+    for col, unit in (("mass_kg", "kg"), ("radius_m", "m")):     # item i: the i-th data row (from 0)
+        check_each(f"chant sura contact events {col}", df[col].to_numpy(), 0.0, low_open=True, unit=unit)
     return df
 
 

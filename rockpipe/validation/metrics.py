@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats
 
+from rockpipe.checks import check_range
 from rockpipe.errors import InputError
 from rockpipe.trajectory import Raster
 
@@ -64,8 +65,7 @@ def share_inside_frequency(pass_frequency: Raster, points, level: float) -> floa
     a hazard map) encloses the cells that at least that share of the
     simulated boulders crossed; a point off the grid is outside.
     """
-    if not 0 < level < 1:
-        raise InputError("pass-frequency level", level, "0 < level < 1")
+    check_range("pass-frequency level", level, 0.0, 1.0, low_open=True, high_open=True)
     p = np.atleast_2d(np.asarray(points, float))
     f = pass_frequency.sample(p[:, 0], p[:, 1], fill=0.0)
     return float(np.mean(np.nan_to_num(f) >= level))
@@ -73,8 +73,7 @@ def share_inside_frequency(pass_frequency: Raster, points, level: float) -> floa
 
 def share_inside_quantiles(sim, obs, level: float) -> float:
     """Share of ``obs`` inside the central ``1 - 2 level`` interval of ``sim`` (e.g. 0.01 -> [q1, q99])."""
-    if not 0 < level < 0.5:
-        raise InputError("quantile level", level, "0 < level < 0.5")
+    check_range("quantile level", level, 0.0, 0.5, low_open=True, high_open=True)
     lo, hi = np.quantile(_finite(sim, "quantile sample"), [level, 1 - level])
     o = _finite(obs, "quantile observations")
     return float(np.mean((o >= lo) & (o <= hi)))
@@ -95,8 +94,7 @@ def interval_coverage(samples, obs, width: float) -> np.ndarray:
     -------
     ndarray of bool, shape (n, ...)
     """
-    if not 0 < width < 1:
-        raise InputError("interval width", width, "0 < width < 1")
+    check_range("interval width", width, 0.0, 1.0, low_open=True, high_open=True)
     s = np.asarray(samples, float)
     lo, hi = np.quantile(s, [(1 - width) / 2, (1 + width) / 2], axis=0)
     o = np.asarray(obs, float)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rockpipe.checks import check_range
+from rockpipe.checks import check_each, check_range
 from rockpipe.errors import InputError
 from rockpipe.trajectory import Raster, Release, simulate
 
@@ -32,9 +32,7 @@ class RecordedSizesRelease(Release):
     recorded_volumes: tuple = ()
 
     def sample_volumes(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        v = np.asarray(self.recorded_volumes, float)
-        if v.size == 0 or not np.all(v > 0):
-            raise InputError("recorded_volumes", self.recorded_volumes, "positive volumes [m^3]")
+        v = np.asarray(check_each("recorded_volumes", self.recorded_volumes, 0.0, low_open=True, unit="m^3"), float)
         return v[rng.integers(0, len(v), n)]
 
 
