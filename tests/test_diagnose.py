@@ -499,3 +499,102 @@ def test_a_moved_band_is_scored_by_its_overlap():
     assert band_located("band 39.5-91.5 m", (48.0, 97.0), bands)      # 43.5 m of the 49 m area
     assert not band_located("band 13-39 m", (48.0, 97.0), bands)
     assert not band_located("band 78-130.5 m", (48.0, 97.0), bands)   # 19 m of a 49 m area
+
+
+def test_goodness_of_fit_accepts_the_generating_model_and_rejects_a_mimic(slope):
+    """Recordings of the fitted model itself score inside the simulated recording sets' deviances
+    (p below 0.05 about 5 % of the time: measured 5/100 on this slope); a sideways tilt (out of the
+    catalogue) fitted as the dissipative zone that best mimics it does not."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.locate import chi2_discrepancy
+
+    path, level, gen = slope
+    cand = [c for c in level.candidates() if c.location == "zone 2"][0]
+    fitted = level.simulate(cand, 0.35, 7)
+    fit_f = level.features(fitted)
+    d = Diagnosis(level, seed=0)
+
+    def p_value(obs):
+        comps = level.components(obs, fitted)
+        chi2 = chi2_discrepancy(level.features(obs), fit_f, comps)
+        gof = d._goodness_of_fit(obs, cand, 0.35, fit_f, None, comps, chi2)
+        assert gof["sets"] >= 19 and gof["chi2"] == round(chi2, 3)
+        return gof["p"]
+
+    p_model = np.array([p_value(_obs_zone(gen, 2, 0.35, 4300 + k)) for k in range(20)])
+    assert np.mean(p_model < 0.05) <= 0.2 and np.median(p_model) > 0.2, p_model
+    assert p_value(gen.simulate(None, None, 4246, extra={"tilt_deg": 4.0})) <= 0.05
+    sets = level.replicate_observations(gen.simulate(None, None, 4247), cand, 0.35, 3, 11)
+    assert all(len(s.stops) == s.n_released > 0 for s in sets)
+    assert not sets[0].stops.equals(sets[1].stops)            # each set its own boulders
+
+
+def test_an_ensemble_is_named_over_a_deterministic_candidate_only_when_clearly_better():
+    """One-standard-error rule: a random-field ensemble within one SE of an explaining deterministic
+    candidate is not named; clearly better, it is."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.core import Diagnosis, Modelled
+
+    rng = np.random.default_rng(3)
+    base = rng.normal(-2.0, 0.5, (20, 300))
+
+    def modelled(name, ll, ensemble):
+        fitted = SimpleNamespace(parts=(1, 2, 3) if ensemble else ())
+        m = Modelled({"mechanism": name}, None, fitted, None, 0.0, None, None, {}, ll)
+        m.loo = loo_compare(base, ll)
+        return m
+
+    def centred(sd):
+        e = rng.normal(0.0, sd, (1, 300))
+        return e - e.mean()
+
+    forest_ll = base + 0.05 + centred(0.3)
+    forest = modelled("forest", forest_ll, False)
+    # +9 nats over the forest with a pairwise SE of about 0.4 sqrt(300) = 6.9 (more than 1, less than
+    # ENSEMBLE_MARGIN_SE = 2 standard errors); then +30
+    rough_close = modelled("terrain_roughness", forest_ll + 0.03 + centred(0.4), True)
+    rough_far = modelled("terrain_roughness", forest_ll + 0.1 + centred(0.4), True)
+    d = Diagnosis(SimpleNamespace(), seed=0)
+    assert rough_close.loo["elpd_diff"] > forest.loo["elpd_diff"]        # the ensemble scores higher ...
+    assert d._choose([forest, rough_close]) is forest                    # ... but within one SE
+    assert "loo_vs_chosen" in rough_close.entry
+    assert d._choose([forest, rough_far]) is rough_far
+    assert d._choose([rough_close]) is rough_close                       # no deterministic alternative
+
+
+def test_a_stratum_some_realisations_never_reach_stays_in_the_low_rank_model():
+    from rockpipe.diagnose.locate import Component, realisations
+
+    rng = np.random.default_rng(0)
+    comps = [Component("H_max", "line far"), Component("runout", "all")]
+    parts = [{("H_max", "line far"): rng.normal(1.0 + 0.3 * r, 0.1, 50 if r else 0),
+              ("runout", "all"): rng.normal(100 + r, 2.0, 50)} for r in range(8)]
+    rz = realisations(parts, comps)
+    far = rz.means[("H_max", "line far")]
+    assert len(far) == 8 and np.isfinite(far).all()
+    assert far[0] == pytest.approx(far[1:].mean())      # the realisation without boulders there: no deviation
+    parts[1][("H_max", "line far")] = np.zeros(0)
+    parts[2][("H_max", "line far")] = np.zeros(1)
+    parts[3][("H_max", "line far")] = np.zeros(0)
+    parts[4][("H_max", "line far")] = np.zeros(0)
+    assert ("H_max", "line far") not in realisations(parts, comps).means     # fewer than half reach it
+
+
+def test_realisation_shifts_move_each_pattern_towards_the_recordings_without_using_them():
+    from rockpipe.diagnose.trajectory import realisation_shifts
+
+    rng = np.random.default_rng(1)
+    shifts = rng.normal(0.0, 5.0, (16, 2))
+    sims = [rng.normal(0.0, 1.0, (400, 2)) + d for d in shifts]
+    obs = rng.normal(0.0, 1.0, (300, 2)) + np.array([7.0, -4.0])
+    d = realisation_shifts(obs, sims)
+    assert d.shape == (16, 300, 2)
+    # each realisation is moved by about the recordings' displacement from it (gain near 1: tau >> se)
+    assert np.allclose(d.mean(1), np.array([7.0, -4.0]) - shifts, atol=0.3)
+    i = 5                                  # leave-one-out: recording i does not move its own shift
+    loo_mean = np.delete(obs, i, axis=0).mean(0)
+    assert np.allclose(d[:, i], (loo_mean - np.array([s.mean(0) for s in sims])) * (d[0, 0] / (
+        np.delete(obs, 0, axis=0).mean(0) - sims[0].mean(0))), atol=1e-9)
+    same = [rng.normal(0.0, 1.0, (400, 2)) for _ in range(16)]       # realisations that agree: no freedom
+    assert np.abs(realisation_shifts(obs, same)).max() < 0.5

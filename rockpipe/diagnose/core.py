@@ -42,6 +42,13 @@ REFINE = 5
 MIN_REALISATION_P = 0.2
 #: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate.
 BOOTSTRAP_VALUES = 7
+#: Standard errors of the pairwise PSIS-LOO difference by which a random-field ensemble must beat an
+#: explaining deterministic candidate to be named (:meth:`Diagnosis._choose`).
+ENSEMBLE_MARGIN_SE = 2.0
+#: Goodness-of-fit test of a fitted candidate (levels with ``replicate_observations``): simulated
+#: recording sets at the estimate, and the smallest Monte Carlo p-value of the recordings' deviance.
+GOF_SETS = 39
+MIN_GOF_P = 0.05
 #: Location search when nothing explains (levels with ``neighbours``): modelled candidates searched
 #: (lowest deviance first) and moves per step size.
 LOCATION_SEARCHED = 2
@@ -60,6 +67,12 @@ class Modelled:
     grid: np.ndarray         # evaluated parameter values, increasing
     grid_samples: list       # the level's samples at ``grid``
     loo: dict                # PSIS-LOO comparison with the baseline (fit.loo_compare)
+    ll: np.ndarray = None    # pointwise log-likelihood (draws, observations) of the recordings under ``fitted``
+
+    @property
+    def ensemble(self) -> bool:
+        """Whether the fitted model is an ensemble over random-field realisations."""
+        return len(getattr(self.fitted, "parts", ())) >= 2
 
 
 class Level(Protocol):
@@ -153,8 +166,12 @@ class Diagnosis:
         self.bootstrap = BOOTSTRAP if bootstrap is None else int(bootstrap)
         self._sims = 0
 
-    def _sim(self, cand, value, seed, what=""):
-        out = self.level.simulate(cand, value, seed)
+    def _sim(self, cand, value, seed, what="", fitted=False):
+        # a level may simulate the fitted model more richly than its grid points (``simulate_fitted``:
+        # the trajectory level's roughness ensemble gets as many boulders per realisation as the
+        # baseline has, so the predictive densities of the PSIS-LOO comparison are equally sharp)
+        sim = getattr(self.level, "simulate_fitted", None) if fitted else None
+        out = sim(cand, value, seed) if callable(sim) else self.level.simulate(cand, value, seed)
         self._sims += 1
         if self.progress is not None:
             self.progress(self._sims, what)
@@ -166,9 +183,11 @@ class Diagnosis:
         base = self._sim(None, None, self.seed, "baseline")
         comps = lv.components(observed, base)
         obs_f, base_f = lv.features(observed), lv.features(base)
-        table0 = compare_components(obs_f, base_f, comps)
+        # a baseline made of parts (replicate beds, realisations) is checked with their scatter
+        rv0 = self._realisation_var(base, comps)
+        table0 = compare_components(obs_f, base_f, comps, realisation_var=rv0)
         mismatch = mismatch_list(table0)
-        chi2_0 = chi2_discrepancy(obs_f, base_f, comps)
+        chi2_0 = chi2_discrepancy(obs_f, base_f, comps, rv0)
         samples = {"observed": observed, "baseline": base, "fitted": None, "table_before": table0,
                    "table_after": None, "components": comps}
         ll_base = lv.log_likelihood(observed, base, LOO_DRAWS)
@@ -190,7 +209,7 @@ class Diagnosis:
                 sim = self._sim(cand, probe, self._seed(cand, cands, j), f"signature {cand.label}")
                 signatures[(cand.label, probe)] = component_moments(lv.features(sim), comps)
                 rv = self._realisation_var(sim, comps)
-                if rv:
+                if isinstance(rv, Realisations):        # the signatures' ranking charges ensembles only
                     realisation[(cand.label, probe)] = rv
         ranked = rank_candidates(obs_m, base_m, signatures, cands, comps, realisation)
 
@@ -203,15 +222,19 @@ class Diagnosis:
             modelled.append(self._model(observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry))
 
         explaining = [m for m in modelled if m.entry["explains"]]
-        if not explaining and modelled:
-            explaining = self._search_location(observed, modelled, cands, obs_f, comps, chi2_0, ll_base)
+        if modelled and all(m.ensemble for m in explaining):
+            # nothing explains, or only a random-field ensemble does, whose realisation freedom mimics
+            # what a deterministic mechanism at a better location would explain (seed 5555 case 1: a
+            # forest at s 82-139 m, roughness 0.26 m at band 104-156 m, +330, against the forest moved
+            # to band 84.5-143 m, +428)
+            explaining += self._search_location(observed, modelled, cands, obs_f, comps, chi2_0, ll_base)
             ranked += [m.entry for m in modelled if m.entry.get("rank") is None]     # the moved locations
         if explaining:
             # the explaining candidates leave at most small residual effects, so their deviances differ
             # by noise (and a random-field ensemble reaches a low deviance by its realisation freedom
             # alone); the PSIS-LOO predictive score charges that freedom
             verdict = "missing_physics"
-            chosen = max(explaining, key=lambda m: m.loo["elpd_diff"])
+            chosen = self._choose(explaining)
         elif modelled:
             verdict = "unexplained"
             chosen = min(modelled, key=lambda m: m.chi2)
@@ -290,7 +313,7 @@ class Diagnosis:
         entry = {} if entry is None else entry
         est = self._floor_interval(fitmod.profile_estimate(grid, chi2, cand.allowed), cand)
         est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
-        fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
+        fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}", fitted=True)
         fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
         table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
         chi2_1 = chi2_discrepancy(obs_f, fit_f, comps, rv)
@@ -299,13 +322,30 @@ class Diagnosis:
         entry["chi2_fitted"] = round(chi2_1, 3)
         entry["n_significant_after"] = int(table1["significant"].sum())
         entry["explains"] = explains(table1, chi2_0, chi2_1)
-        if rv is not None and len(fitted.parts) >= 3:
+        if isinstance(rv, Realisations) and len(fitted.parts) >= 3:
             # an ensemble: per-component checks with the realisation variance tolerate any pattern
             # of shifts; the recordings must also look like one more realisation as a whole
             check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts], [c.key for c in comps])
             entry["realisation_check"] = check
             entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
-        loo = fitmod.loo_compare(ll_base, lv.log_likelihood(observed, fitted, LOO_DRAWS))
+        gof = self._goodness_of_fit(observed, cand, est["estimate"], fit_f, rv, comps, chi2_1)
+        if gof is not None:
+            entry["goodness_of_fit"] = gof
+            if isinstance(rv, Realisations):
+                # an ensemble: the recordings are a realisation the ensemble does not hold, and the
+                # per-component checks' low-rank model (the span of 16 realisations' deviations)
+                # cannot represent one, so with sharp simulated means a right fit kept significant
+                # components (seed 5555 case 2: lateral mean and spread at 0.43 / 0.21 effect). The
+                # goodness-of-fit test scores new realisations against the same ensemble: it asks
+                # exactly whether the recordings look like one, and replaces the residual rule.
+                entry["residual_rule"] = entry["explains"]
+                entry["explains"] = bool(chi2_1 < chi2_0
+                                         and entry.get("realisation_check", {"p": 1.0})["p"] >= MIN_REALISATION_P
+                                         and gof["p"] >= MIN_GOF_P)
+            else:
+                entry["explains"] = bool(entry["explains"] and gof["p"] >= MIN_GOF_P)
+        ll = lv.log_likelihood(observed, fitted, LOO_DRAWS)
+        loo = fitmod.loo_compare(ll_base, ll)
         entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
         # a mechanism that matches every stratified mean but predicts the recordings worse than the
         # baseline (a denser boulder mimicked by contact damping), or better by less than the standard
@@ -313,10 +353,64 @@ class Diagnosis:
         # not explained them
         entry["loo_improves"] = bool(loo["elpd_diff"] > max(loo["dse"], 0.0))
         entry["explains"] = bool(entry["explains"] and entry["loo_improves"])
-        return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo)
+        return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo, ll)
+
+    def _choose(self, explaining: list) -> Modelled:
+        """The named candidate among those that explain: the highest PSIS-LOO, unless an ensemble.
+
+        The explaining candidates leave at most small residual effects, so their deviances differ by
+        noise; PSIS-LOO charges a random-field ensemble for its realisation freedom only in part (a
+        finite ensemble whose realisations each can displace the recordings' cloud), and a weak
+        forest's shortened runout is mimicked by a low-amplitude rough band whose best realisation
+        shortens it too (seed 5555 case 0: roughness 0.24 m +22.6, the forest +15.9; pairwise 6.7,
+        SE 5.6). The LOO score does not charge a realisation effect that the other recordings
+        determine (:func:`rockpipe.diagnose.trajectory.realisation_shifts`), so an ensemble is named
+        over an explaining deterministic candidate only when it predicts better by more than
+        :data:`ENSEMBLE_MARGIN_SE` standard errors of their pairwise difference (the k-standard-error
+        rule of model selection, applied against the more flexible model); otherwise the best
+        deterministic one is.
+        Each candidate's entry gets ``loo_vs_chosen`` (elpd difference and SE to the named one).
+        """
+        best = max(explaining, key=lambda m: m.loo["elpd_diff"])
+        plain = [m for m in explaining if not m.ensemble]
+        chosen = best
+        if best.ensemble and plain:
+            alt = max(plain, key=lambda m: m.loo["elpd_diff"])
+            cmp = fitmod.loo_compare(alt.ll, best.ll, names=("deterministic", "ensemble"))
+            if not cmp["elpd_diff"] > ENSEMBLE_MARGIN_SE * cmp["dse"]:
+                chosen = alt
+        for m in explaining:
+            if m is not chosen:
+                cmp = fitmod.loo_compare(chosen.ll, m.ll, names=("chosen", "other"))
+                m.entry["loo_vs_chosen"] = {"elpd_diff": cmp["elpd_diff"], "dse": cmp["dse"]}
+        return chosen
+
+    def _goodness_of_fit(self, observed, cand, value, fit_f, rv, comps, chi2_obs) -> dict | None:
+        """Could the recordings have come from the fitted model? A parametric-bootstrap test.
+
+        The "explains" rule is relative (most of the baseline's deviance removed, small residual
+        effects): a strong mismatch that a wrong mechanism only half mimics passes it with a
+        deviance several times what recordings of the fitted model itself give (a sideways tilt of
+        2.2 deg fitted as terrain roughness: deviance 3668 before, 164 after, where recordings of
+        a model score about 18). The level simulates :data:`GOF_SETS` recording sets like the
+        observed ones at the estimate (an ensemble candidate: each on a new random-field
+        realisation), each is scored against the same fitted sample, and
+        ``p = (1 + #{chi2_j >= chi2_obs}) / (GOF_SETS + 1)``. The recordings' deviance is that of a
+        fit to them, so the test is conservative for the right mechanism. Levels without
+        ``replicate_observations`` (the impact level: a recording set is a DEM campaign) skip it.
+        """
+        make = getattr(self.level, "replicate_observations", None)
+        if not callable(make) or GOF_SETS < 1:
+            return None
+        sets = make(observed, cand, value, GOF_SETS, self.seed + 50_000)
+        ref = np.array([chi2_discrepancy(self.level.features(s), fit_f, comps, rv) for s in sets])
+        p = (1 + int(np.sum(ref >= chi2_obs))) / (len(ref) + 1)
+        return {"chi2": round(float(chi2_obs), 3), "p": float(p), "sets": int(len(ref)),
+                "chi2_reference": {"median": round(float(np.median(ref)), 3),
+                                   "q95": round(float(np.percentile(ref, 95)), 3)}}
 
     def _search_location(self, observed, modelled, cands, obs_f, comps, chi2_0, ll_base) -> list:
-        """When no modelled candidate explains the mismatch, move the locations of the closest ones.
+        """When no deterministic modelled candidate explains the mismatch, move the locations of the closest ones.
 
         The candidate locations are a fixed, coarse set (bands of a third of the runout, a sixth
         apart). A forest stand offset from every band can be explained by none of them: its edges
@@ -473,15 +567,19 @@ class Diagnosis:
             est["resolution"] = 2 * half
         return est
 
-    def _realisation_var(self, sample, comps) -> Realisations | None:
-        """Per-realisation component means of an ensemble sample (else None).
+    def _realisation_var(self, sample, comps) -> Realisations | dict | None:
+        """Per-realisation component means of an ensemble sample, or the level's ``bed_variance``
+        ``{component key: variance of the mean}`` of a sample spread over a few beds (else None).
 
         An ensemble over random fields (``sample.parts``) predicts the mean of one unknown
         realisation only up to the realisations' scatter; see :class:`locate.Realisations`.
         """
         parts = getattr(sample, "parts", ())
         if len(parts) < 2:
-            return None
+            # a level whose samples are spread over a few beds (the impact level) gives the
+            # bed-to-bed variance of each component mean as a plain {key: variance} dict
+            fn = getattr(self.level, "bed_variance", None)
+            return fn(sample, comps) if callable(fn) else None
         return realisations([self.level.features(p) for p in parts], comps)
 
     def _seed(self, cand, cands, j):

@@ -256,22 +256,33 @@ def realisation_shares(dev: np.ndarray, mc: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(f, 0.0, 1.0))
 
 
+#: Share of an ensemble's realisations that must reach a stratum (>= 2 values) for it to be part of
+#: the low-rank realisation model (:func:`realisations`).
+MIN_PRESENT_SHARE = 0.5
+
+
 def realisations(part_features: list[dict], components: list[Component]) -> Realisations:
     """:class:`Realisations` of an ensemble from its parts' features."""
     means, mc = {}, {}
+    R = len(part_features)
     for c in components:
-        m, v = [], []
-        for f in part_features:
+        m, v = np.full(R, np.nan), []
+        for j, f in enumerate(part_features):
             a = np.asarray(f.get(c.key, []), float)
             a = a[np.isfinite(a)]
-            if len(a) < 2:
-                break
-            m.append(float(a.mean()))
-            v.append(float(a.var(ddof=1)) / len(a))
-        else:
-            if len(m) >= 2:
-                means[c.key] = np.array(m)
-                mc[c.key] = float(np.mean(v))
+            if len(a) >= 2:
+                m[j] = float(a.mean())
+                v.append(float(a.var(ddof=1)) / len(a))
+        present = np.isfinite(m)
+        # a stratum that a few rough fields never reach (no boulder crossing a far line on one of
+        # them) stays in the low-rank model: those realisations' means are set to the others'
+        # average, i.e. no deviation of their own. Dropping the component instead left it with a
+        # near-zero diagonal variance, and an amplitude whose rougher fields stop one realisation's
+        # boulders short of a line was charged hundreds (the amplitude was underestimated 2-3 times).
+        if present.sum() >= max(2, MIN_PRESENT_SHARE * R):
+            m[~present] = m[present].mean()
+            means[c.key] = m
+            mc[c.key] = float(np.mean(v))
     return Realisations(means, realisation_variance(part_features, components), mc)
 
 
@@ -456,6 +467,13 @@ def mismatch_list(table: pd.DataFrame) -> list[dict]:
              "n_observed": int(r.n_obs), "n_simulated": int(r.n_sim)} for r in sig.itertuples()]
 
 
+def _diagonal(realisation_var) -> dict:
+    """``{component key: variance}`` of a plain dict or of a :class:`Realisations` (its ``var``)."""
+    if isinstance(realisation_var, Realisations):
+        return realisation_var.var or {}
+    return realisation_var or {}
+
+
 def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
                      realisation_var: dict | None = None) -> float:
     """Sum over components of the squared Welch z of the means [-] (the synthetic-likelihood deviance).
@@ -487,10 +505,13 @@ def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
                 lr_keys.append(c.key)
                 lr_r.append(float(a.mean() - b.mean()))
                 lr_var.append(se * se)
-            else:
-                total += min(float(z) ** 2, 1e4) if np.isfinite(z) else 1e4
-            continue
-        ev = max(float((realisation_var or {}).get(c.key, 0.0)), 0.0)
+                continue
+        # a component that some realisation never reaches (no boulder crosses a far line on one of
+        # the fields) is outside the low-rank model: it keeps the diagonal realisation variance of the
+        # realisations that reach it, as in compare_components (before, it got the plain Welch z, and
+        # a fit of a large amplitude, whose rougher fields stop every boulder of one realisation short
+        # of the last line, scored thousands: the amplitude was underestimated two to three times)
+        ev = max(float(_diagonal(realisation_var).get(c.key, 0.0)), 0.0)
         z, se = welch_z(a, b, ev)
         total += min(float(z) ** 2, 1e4) if np.isfinite(z) else 1e4
         if ev > 0:

@@ -58,6 +58,9 @@ ROUGHNESS_SEED = 12345
 #: between them): the realisation effect is modelled by the span of their deviations, so more
 #: realisations span more of the patterns a new one can make (docs/diagnose.md).
 ROUGHNESS_REALISATIONS = 16
+#: First random-field seed of the goodness-of-fit recording sets of a roughness candidate
+#: (:meth:`TrajectoryLevel.replicate_observations`; none of the ensemble's own fields).
+GOF_ROUGHNESS_SEED = 777_000
 #: Seed of the bootstrap weights of the PSIS-LOO draws (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
 LOO_SEED = 0
 #: Recording resolution added to the predictive kernels of the PSIS-LOO scores (standard deviation of a
@@ -415,11 +418,28 @@ class TrajectoryLevel:
                 "roughness_realisations": ROUGHNESS_REALISATIONS, "loo_bootstrap_seed": LOO_SEED}
 
     # -- simulation ------------------------------------------------------------------------
+    def simulate_fitted(self, candidate: Candidate | None, value: float | None, seed: int) -> TrajectorySample:
+        """The simulation at a candidate's estimate (:meth:`rockpipe.diagnose.core.Diagnosis._model`).
+
+        A roughness ensemble gets ``n_boulders`` boulders per realisation, not per ensemble: its
+        PSIS-LOO predictive is a mixture of per-realisation densities, and with a sixteenth of the
+        baseline's boulders each of them was a coarser kernel estimate than the baseline's, a
+        penalty of tens of nats on 300 recordings that had nothing to do with the fit. Other
+        candidates are simulated as on the grid.
+        """
+        if candidate is not None and candidate.mechanism == "terrain_roughness":
+            return self.simulate(candidate, value, seed, per_realisation=self.n_boulders)
+        return self.simulate(candidate, value, seed)
+
     def simulate(self, candidate: Candidate | None, value: float | None, seed: int,
-                 extra: dict | None = None) -> TrajectorySample:
-        """Simulate the scenario (with one mechanism switched on) and return its sample (cached)."""
+                 extra: dict | None = None, per_realisation: int | None = None) -> TrajectorySample:
+        """Simulate the scenario (with one mechanism switched on) and return its sample (cached).
+
+        ``per_realisation``: boulders on each random field of a roughness ensemble (default: the
+        ``n_boulders`` shared between the :data:`ROUGHNESS_REALISATIONS` fields).
+        """
         key = (None if candidate is None else candidate.label, None if value is None else round(float(value), 9),
-               int(seed), None if extra is None else repr(sorted(extra.items())))
+               int(seed), None if extra is None else repr(sorted(extra.items())), per_realisation)
         if key in self._cache:
             return self._cache[key]
         extra = extra or {}
@@ -428,7 +448,7 @@ class TrajectoryLevel:
             # realisation is unknown): the boulders are shared between ROUGHNESS_REALISATIONS fields
             parts = [self._sample(self._run(candidate, value, seed * ROUGHNESS_REALISATIONS + k,
                                             {"roughness_seed": ROUGHNESS_SEED + k},
-                                            n=self.n_boulders // ROUGHNESS_REALISATIONS))
+                                            n=per_realisation or self.n_boulders // ROUGHNESS_REALISATIONS))
                      for k in range(ROUGHNESS_REALISATIONS)]
             sample = TrajectorySample(pd.concat([p.stops for p in parts], ignore_index=True),
                                       pd.concat([p.lines for p in parts], ignore_index=True),
@@ -637,10 +657,34 @@ class TrajectoryLevel:
         if not blocks:
             return np.zeros((draws, 0))
         if ensemble:
-            L = np.concatenate([realisation_log_densities(obs, sims, res) for obs, sims, res in blocks], axis=1)
+            L = np.concatenate([realisation_log_densities(obs, sims, res, shift=True) for obs, sims, res in blocks],
+                               axis=1)
             return np.tile(ensemble_loo_density(L), (draws, 1))
         return np.concatenate([_block_log_likelihood(obs, sims, draws, LOO_SEED + b, res)
                                for b, (obs, sims, res) in enumerate(blocks)], axis=1)
+
+    def replicate_observations(self, observed: TrajectorySample, candidate: Candidate | None, value,
+                               n_sets: int, seed: int) -> list[TrajectorySample]:
+        """``n_sets`` recording sets simulated like ``observed`` with the candidate at ``value``.
+
+        As many boulders as were recorded, the same kinds of records (stop points, line records,
+        speeds); a roughness candidate draws each set on a new random-field realisation (seeds
+        :data:`GOF_ROUGHNESS_SEED` + j), since the recordings' own realisation is not one of the
+        ensemble's. Not cached (about 0.04 s per set of 300 boulders).
+        """
+        n = observed.n_released if observed.has_stops else int(observed.lines["line"].value_counts().max())
+        rough = candidate is not None and candidate.mechanism == "terrain_roughness"
+        out = []
+        for j in range(int(n_sets)):
+            extra = {"roughness_seed": GOF_ROUGHNESS_SEED + j} if rough else {}
+            s = self._sample(self._run(candidate, value, int(seed) + j, extra, n=max(n, 1)))
+            stops = s.stops if observed.has_stops else s.stops.iloc[:0]
+            lines = s.lines if len(observed.lines) else s.lines.iloc[:0]
+            if len(lines) and not observed.has_speed:
+                lines = lines.assign(speed=np.nan)
+            out.append(TrajectorySample(stops.reset_index(drop=True), lines.reset_index(drop=True),
+                                        s.n_released if observed.has_stops else 0))
+        return out
 
     def resample(self, observed: TrajectorySample, rng) -> TrajectorySample:
         """Bootstrap resample: stop points and line records, each with replacement (an ensemble: per part)."""
@@ -669,16 +713,51 @@ def _block_log_likelihood(obs: np.ndarray, sims: list, draws: int, seed: int, re
                               seed=seed, resolution=resolution)
 
 
-def realisation_log_densities(obs: np.ndarray, sims: list, resolution=None) -> np.ndarray:
+def realisation_log_densities(obs: np.ndarray, sims: list, resolution=None, shift: bool = False) -> np.ndarray:
     """Log density (realisations, n_obs) of each recording under each realisation's KDE.
 
     A realisation without any record in this block gets the broad component only
     (:func:`rockpipe.diagnose.fit.kde_log_likelihood` with an empty sample).
+
+    ``shift``: each realisation's KDE is moved by the recordings' leave-one-out mean shift from it
+    (:func:`realisation_shifts`), the random effect of a realisation the ensemble does not hold.
     """
     from .fit import kde_log_likelihood
     k = obs.shape[1]
-    return np.array([kde_log_likelihood(obs, s if len(s) else np.zeros((0, k)), 1, bootstrap=False,
-                                        resolution=resolution)[0] for s in sims])
+    d = realisation_shifts(obs, sims) if shift else np.zeros((len(sims),) + obs.shape)
+    return np.array([kde_log_likelihood(obs - d[r], s if len(s) else np.zeros((0, k)), 1, bootstrap=False,
+                                        resolution=resolution)[0] for r, s in enumerate(sims)])
+
+
+def realisation_shifts(obs: np.ndarray, sims: list) -> np.ndarray:
+    """Leave-one-out shift (realisations, n_obs, k) of each realisation towards the recordings [units].
+
+    A random field of the recordings' own amplitude displaces the whole cloud of their values (a
+    gully or a mound deflects most boulders alike) by an amount that differs from one realisation
+    to the next, and sixteen realisations hold few of the displacements a new one can make. The
+    ensemble's realisations are each taken as a pattern plus a random mean shift: for recording
+    ``i`` and realisation ``r`` the shift is the empirical-Bayes estimate from the *other* recordings,
+    ``d = k (mean(y_-i) - mu_r)`` with ``k = tau^2 / (tau^2 + s_obs^2 + s_mc^2)`` per dimension:
+    ``tau^2`` the between-realisation variance of the means beyond their Monte Carlo error
+    ``s_mc^2``, ``s_obs^2`` the sampling variance of the recordings' mean. ``k`` is 0 where the
+    realisations agree (no freedom where the ensemble has none) and the estimate never uses
+    recording ``i``, so the score stays a leave-one-out predictive.
+    """
+    n, k = obs.shape
+    out = np.zeros((len(sims), n, k))
+    ok = [j for j, s in enumerate(sims) if len(s) >= 2]
+    if n < 3 or len(ok) < 3:
+        return out
+    mu = np.array([sims[j].mean(0) for j in ok])
+    mc = np.mean([sims[j].var(0, ddof=1) / len(sims[j]) for j in ok], axis=0)
+    tau2 = np.maximum(mu.var(0, ddof=1) - mc, 0.0)
+    s_obs = obs.var(0, ddof=1) / (n - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gain = np.where(tau2 > 0, tau2 / (tau2 + s_obs + mc), 0.0)
+    loo_mean = (obs.sum(0)[None, :] - obs) / (n - 1)
+    for r, j in enumerate(ok):
+        out[j] = gain * (loo_mean - mu[r])
+    return out
 
 
 def ensemble_loo_density(L: np.ndarray) -> np.ndarray:
