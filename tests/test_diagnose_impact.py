@@ -155,8 +155,10 @@ def test_porosity_calibration_names_porosity_on_a_looser_bed(engine, tmp_path):
                           "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n), "omega_in": np.zeros(n)})
     truth = setup.with_mechanism("porosity", 0.26)
     obs = pd.concat([simulate_impacts(truth, conds.iloc[k::beds], seed=5000 + k, bed_seed=5000 + k,
-                                      cache_dir=tmp_path / "cache", workers=1) for k in range(beds)]).sort_index()
-    obs = obs[obs["status"] == "ok"][["v_in", "alpha_in", "omega_in", "vt_out", "vn_out", "omega_out"]]
+                                      cache_dir=tmp_path / "cache", workers=1).assign(bed=k)
+                     for k in range(beds)]).sort_index()
+    # the bed column tells the diagnosis the recordings average 4 beds' scatter (ImpactLevel.bed_variance)
+    obs = obs[obs["status"] == "ok"][["v_in", "alpha_in", "omega_in", "vt_out", "vn_out", "omega_out", "bed"]]
     r = diagnose_impact(obs, setup, tmp_path / "out", seed=0, progress=False, mechanisms=["porosity"],
                         replicates=4, cache_dir=tmp_path / "cache")
     assert r.verdict == "missing_physics" and r.mechanism["name"] == "porosity"
@@ -223,3 +225,80 @@ def test_derived_outputs_are_components_only_when_asked():
     assert {c.quantity for c in level.components(obs, obs)} >= {"slip", "a_out"}
     # the stand-in rolls exactly (omega_out = vt_out / 0.3, the set-up's boulder radius)
     assert np.allclose(f[("slip", "all")], 0.0) and len(f[("a_out", "all")]) == len(obs)
+
+
+# -- bed-to-bed variance of the component means ----------------------------------------------------
+def test_between_bed_share_recovers_the_bed_variance():
+    from rockpipe.diagnose.impact import between_bed_share
+    rng = np.random.default_rng(5)
+    # 40 strata of 3 beds x 50 impacts, bed effect variance 0.02 against impact variance 1
+    with_beds = [[rng.normal(u, 1.0, 50) for u in rng.normal(0, np.sqrt(0.02), 3)] for _ in range(40)]
+    without = [[rng.normal(0, 1.0, 50) for _ in range(3)] for _ in range(40)]
+    assert between_bed_share(with_beds) == pytest.approx(0.02, abs=0.012)
+    assert between_bed_share(without) < 0.01
+    assert between_bed_share([[np.ones(5)]]) == 0.0          # one bed: nothing to estimate
+
+
+def _bed_observed(k, n=120, beds=3):
+    """Recordings of the stand-in's baseline on ``beds`` fresh beds (numbered in column ``bed``)."""
+    rng = np.random.default_rng(k)
+    table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n),
+                          "omega_in": np.zeros(n)})
+    parts = [BedSimulator()(_Setup(), table.iloc[b::beds], seed=7000 + 10 * k + b, bed_seed=7000 + 10 * k + b)
+             .assign(bed=b) for b in range(beds)]
+    return pd.concat(parts).sort_index().drop(columns="status").reset_index(drop=True)
+
+
+def test_bed_variance_keeps_null_recordings_on_other_beds_consistent():
+    """The stand-in's beds shift vn_out by a bed draw: impact-independent tests raise false alarms."""
+    from rockpipe.diagnose.locate import compare_components
+    alarms = {"independent": 0, "with beds": 0}
+    for k in range(12):
+        level = ImpactLevel(_bed_observed(k), _Setup(), simulator=BedSimulator(), replicates=3)
+        assert level.observed_beds == 3
+        base = level.simulate(None, None, 0)
+        assert sorted(base["bed"].unique()) == [0, 1, 2]
+        comps = level.components(level.observed, base)
+        of, bf = level.features(level.observed), level.features(base)
+        rv = level.bed_variance(base, comps)
+        assert rv[("vn_out", "all")] > 0
+        alarms["independent"] += bool(compare_components(of, bf, comps)["significant"].any())
+        alarms["with beds"] += bool(compare_components(of, bf, comps, realisation_var=rv)["significant"].any())
+    assert alarms["independent"] >= 6 and alarms["with beds"] <= 1, alarms
+
+
+def test_bed_variance_still_locates_a_real_shift():
+    from rockpipe.diagnose.locate import compare_components
+    # the stand-in's beds scatter vn_out only: a 30 % loss of tangential speed is still located
+    obs = _bed_observed(1)
+    obs["vt_out"] *= 0.7
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator(), replicates=3)
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    t = compare_components(level.features(level.observed), level.features(base), comps,
+                           realisation_var=level.bed_variance(base, comps))
+    assert set(t[t["significant"]]["quantity"]) == {"vt_out"}
+
+
+def test_bed_variance_needs_beds_and_a_valid_count():
+    plain = ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), replicates=1)
+    base = plain.simulate(None, None, 0)
+    assert plain.observed_beds == 1                       # no bed column: every recording on one bed
+    assert plain.bed_variance(base, plain.components(plain.observed, base)) is None   # one simulated bed
+    with pytest.raises(InputError, match="observed_beds"):
+        ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), observed_beds=0)
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_swapped_recordings_get_their_own_beds(pooled, monkeypatch):
+    """The benchmark keeps the level and swaps ``observed``: the recordings' bed terms must follow."""
+    monkeypatch.setattr(ImpactLevel, "bed_share_from_observed", pooled)
+    level = ImpactLevel(_bed_observed(2), _Setup(), simulator=BedSimulator(), replicates=3)
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    first = level.bed_variance(base, comps)
+    level.observed = _bed_observed(3, beds=4)
+    assert level.observed_beds == 4
+    fresh = ImpactLevel(_bed_observed(2), _Setup(), simulator=BedSimulator(), replicates=3)
+    fresh.observed = _bed_observed(3, beds=4)          # swapped before any bed term was computed
+    assert level.bed_variance(base, comps) == fresh.bed_variance(fresh.simulate(None, None, 0), comps) != first

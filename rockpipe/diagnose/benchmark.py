@@ -285,7 +285,8 @@ def impact_observations(case: dict, truth, conds: pd.DataFrame, simulator, cache
         parts = [simulator(truth, conds.iloc[k::IMPACT_OBS_BEDS], seed=case["obs_seed"] + 100_000 * k,
                            bed_seed=case["obs_seed"] + 100_000 * k, cache_dir=cache, progress=False)
                  for k in range(IMPACT_OBS_BEDS)]
-        obs = pd.concat(parts).sort_index()
+        # the bed of each recording: the diagnosis adds the bed-to-bed variance of the means
+        obs = pd.concat([p.assign(bed=k) for k, p in enumerate(parts)]).sort_index()
         case["obs_bed_porosity"] = [round(float(p.attrs.get("impact_sim", {}).get("bed_porosity", np.nan)), 4)
                                     for p in parts]
     else:

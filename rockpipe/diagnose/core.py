@@ -148,7 +148,8 @@ class Diagnosis:
         The simulator of the level (it caches its simulations, so one ``Diagnosis`` of the same
         level and set-up reuses the baseline, the signatures and the grid simulations).
     seed : int
-        Root seed: the baseline uses ``seed``, mechanism ``k``'s simulations ``seed + 1000 (k + 1) + j``.
+        Root seed: the baseline uses ``seed``, mechanism ``k``'s simulations ``seed + 1000 (k + 1) + j``,
+        the fitted simulations ``seed + 7``, the goodness-of-fit recording sets ``seed + 50000 + j``.
     progress : callable, optional
         ``progress(n_done, what)`` after every simulation.
     top_candidates, refine, bootstrap : int, optional
@@ -231,8 +232,7 @@ class Diagnosis:
             ranked += [m.entry for m in modelled if m.entry.get("rank") is None]     # the moved locations
         if explaining:
             # the explaining candidates leave at most small residual effects, so their deviances differ
-            # by noise (and a random-field ensemble reaches a low deviance by its realisation freedom
-            # alone); the PSIS-LOO predictive score charges that freedom
+            # by noise: PSIS-LOO decides, with a margin against a random-field ensemble (_choose)
             verdict = "missing_physics"
             chosen = self._choose(explaining)
         elif modelled:
@@ -240,24 +240,24 @@ class Diagnosis:
             chosen = min(modelled, key=lambda m: m.chi2)
         else:
             verdict, chosen = "unexplained", None
-        entry, cand, fitted, table1, chi2_1, grid, grid_s, loo_fit = (
-            (chosen.entry, chosen.candidate, chosen.fitted, chosen.table, chosen.chi2, chosen.grid,
-             chosen.grid_samples, chosen.loo) if chosen else (None,) * 8)
-        if entry is not None and self.bootstrap > 0:
+        cand = chosen.candidate if chosen else None
+        if chosen is not None and self.bootstrap > 0:
             # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
-            entry["estimate"].update(self._bootstrap_interval(observed, grid, grid_s, comps, cand.allowed))
-            self._floor_interval(entry["estimate"], cand)
+            est = chosen.entry["estimate"]
+            est.update(self._bootstrap_interval(observed, chosen.grid, chosen.grid_samples, comps, cand.allowed))
+            self._floor_interval(est, cand)
 
         fit_after = dict(fit_before)
-        if fitted is not None:
-            loo = loo_fit
+        if chosen is not None:
+            loo, table1 = chosen.loo, chosen.table
             fit_before["elpd_loo"] = loo["elpd_baseline"]
-            fit_after = {"chi2": round(chi2_1, 3), "n_components": int(len(table1)),
+            fit_after = {"chi2": round(chosen.chi2, 3), "n_components": int(len(table1)),
                          "n_significant": int(table1["significant"].sum()),
-                         "energy_distance": fitmod.energy_distances(lv.marginals(observed), lv.marginals(fitted)),
+                         "energy_distance": fitmod.energy_distances(lv.marginals(observed),
+                                                                    lv.marginals(chosen.fitted)),
                          "elpd_loo": loo["elpd_fitted"], "loo": loo, "model": cand.label}
-            fit_after["improved"] = bool(chi2_1 < chi2_0 and loo["elpd_diff"] > 0)
-            samples.update(fitted=fitted, table_after=table1)
+            fit_after["improved"] = bool(chosen.chi2 < chi2_0 and loo["elpd_diff"] > 0)
+            samples.update(fitted=chosen.fitted, table_after=table1)
         else:
             loo = fitmod.loo_compare(ll_base, ll_base)
             fit_before["elpd_loo"] = loo["elpd_baseline"]
@@ -265,9 +265,9 @@ class Diagnosis:
         if verdict == "missing_physics":
             mechanism = {"name": cand.mechanism, "location": cand.location, "doc": cand.doc}
             params = {"name": cand.parameter, "units": cand.units, "baseline": cand.baseline,
-                      **{k: entry["estimate"][k] for k in ("estimate", "low", "high", "at_edge")}}
-        elif entry is not None:
-            fit_after["closest_candidate"] = entry["mechanism"] + " @ " + entry["location"]
+                      **{k: chosen.entry["estimate"][k] for k in ("estimate", "low", "high", "at_edge")}}
+        elif chosen is not None:
+            fit_after["closest_candidate"] = chosen.entry["mechanism"] + " @ " + chosen.entry["location"]
         samples["candidate"] = cand
         return self._result(verdict, mismatch, mechanism, params, ranked, fit_before, fit_after), samples
 
@@ -353,6 +353,12 @@ class Diagnosis:
         # not explained them
         entry["loo_improves"] = bool(loo["elpd_diff"] > max(loo["dse"], 0.0))
         entry["explains"] = bool(entry["explains"] and entry["loo_improves"])
+        if est["at_edge"] and not getattr(lv, "edge_estimate_explains", True):
+            # the deviance still falls at the last value the level can simulate: the mechanism at its
+            # limit only approaches the recordings (the impact level's denser boulder fitted as porosity
+            # at the loosest bed, seed 31 cases 3 and 8), which is not an estimate
+            entry["explains"] = False
+            entry["edge_estimate"] = True
         return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo, ll)
 
     def _choose(self, explaining: list) -> Modelled:

@@ -3,7 +3,9 @@
 Observations (:func:`read_impact_observations`): one row per impact with
 ``v_in`` [m/s], ``alpha_in`` [deg from the surface], ``omega_in`` [rad/s],
 ``vt_out``, ``vn_out`` [m/s], optional ``omega_out`` [rad/s],
-``boulder_radius`` [m], ``id``. The set-up is an
+``boulder_radius`` [m], ``id``, optional ``bed`` (the bed or test site of
+the impact: the tests add the bed-to-bed variance of the means,
+:meth:`ImpactLevel.bed_variance`). The set-up is an
 :class:`rockpipe.diagnose.impact_sim.ImpactSetup` (``SETUP.toml``).
 
 The predictive sample of a model is the DEM's response to the *observed*
@@ -55,6 +57,8 @@ REPLICATE_SEED_STEP = 100_000
 RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
 #: Weight of the broad component of the PSIS-LOO predictive (robust to an outlying recording).
 OUTLIER = 0.01
+#: Optional column of the recordings (and of the simulated samples): the bed (test site) of each impact.
+BED = "bed"
 
 
 def read_impact_observations(source) -> pd.DataFrame:
@@ -91,6 +95,51 @@ def outgoing_angle(df: pd.DataFrame) -> np.ndarray:
     return np.degrees(np.arctan2(df["vn_out"].to_numpy(float), df["vt_out"].to_numpy(float)))
 
 
+def between_bed_share(groups) -> float:
+    """Share of the bed-to-bed variance in a quantity, ``rho = tau^2 / sigma^2`` [-] (method of moments).
+
+    Model: an impact's output on bed b is ``mu + u_b + e``, ``u_b`` one draw per bed (its packing
+    near the impact points) of variance ``tau^2``, ``e`` of variance ``sigma^2``. With beds of
+    ``n_b`` impacts, the variance of the bed means exceeds ``mean(sigma^2 / n_b)`` by ``tau^2``.
+    Three beds give 2 degrees of freedom per component, so ``rho`` is pooled over the components
+    of one quantity (its strata), assuming ``tau^2`` proportional to ``sigma^2`` there.
+
+    Parameters
+    ----------
+    groups : iterable of list of ndarray
+        For each (sample, component): the component's values on each bed [unit of the quantity].
+
+    Returns
+    -------
+    float
+        ``max(0, sum_g (B_g - 1) (var(bed means) - mean(s2 / n_b)) / sum_g (B_g - 1) s2)`` over the
+        groups with at least 2 beds of at least 2 values (0 when there are none).
+    """
+    num = den = 0.0
+    for beds in groups:
+        beds = [np.asarray(b, float)[np.isfinite(b)] for b in beds]
+        beds = [b for b in beds if len(b) >= 2]
+        if len(beds) < 2:
+            continue
+        n = np.array([len(b) for b in beds], float)
+        s2 = float(np.sum([(len(b) - 1) * b.var(ddof=1) for b in beds]) / np.sum(n - 1))
+        if s2 <= 0:
+            continue
+        means = np.array([b.mean() for b in beds])
+        num += (len(beds) - 1) * (means.var(ddof=1) - float(np.mean(s2 / n)))
+        den += (len(beds) - 1) * s2
+    return max(0.0, num / den) if den > 0 else 0.0
+
+
+def bed_mean_variance(rho: float, sigma2: float, beds_observed: int, beds_simulated: int) -> float:
+    """Bed-to-bed variance of ``mean(observed) - mean(simulated)`` [unit^2].
+
+    ``rho sigma2 (1 / B_o + 1 / B_s)``: the recordings average the bed effects of their ``B_o`` beds,
+    the simulation those of its ``B_s`` beds, independently (different beds).
+    """
+    return float(rho) * float(sigma2) * (1.0 / beds_observed + 1.0 / beds_simulated)
+
+
 def normal_restitution(df: pd.DataFrame) -> np.ndarray:
     """``e_n = vn_out / (v_in sin alpha_in)`` [-]."""
     return df["vn_out"].to_numpy(float) / (df["v_in"].to_numpy(float) * np.sin(np.radians(df["alpha_in"])))
@@ -120,6 +169,10 @@ class ImpactLevel:
     bed_seed : int
         First bed seed of the replicates (DEM only): replicate r runs on the
         bed of seed ``bed_seed + r`` in every simulation.
+    observed_beds : int, optional
+        Beds (independent impact sites) the recordings are spread over; default: the number of
+        distinct values of the recordings' ``bed`` column, else 1 (every recording on one bed: the
+        most cautious).
     """
 
     name = "impact"
@@ -137,9 +190,27 @@ class ImpactLevel:
     #: Smallest share explained of those extra mechanisms (read by ``core`` when it supports it); a
     #: share of 0 means the signature points away from the mismatch, which no grid fit changes.
     min_share_each = 0.1
+    #: Add the bed-to-bed variance of the component means to the tests (:meth:`bed_variance`, read by
+    #: ``core``): an impact depends on the packing of its bed near the impact point, so the impacts of
+    #: one bed are not independent (seed 7, case 0: the variance of the 3 replicate-bed means of
+    #: omega_out is 4.5 times its sampling variance on average over the strata, vn_out 2.6).
+    bed_scatter = True
+    #: Estimate the bed share from the simulation's beds only (False, the default) or pooled with the
+    #: recordings' beds (True). Under the null "the recordings are draws of the model" both means carry
+    #: the model's bed scatter, as :func:`rockpipe.diagnose.locate.null_z` gives both the simulated
+    #: variance; pooled, a mechanism that makes beds scatter more (a shallow layer, clumps) widens its
+    #: own test. Seed 7 (development), located components of the 1.003 m layer: 14 without the bed
+    #: term, 2 pooled, 13 from the simulation; 22 null recordings on fresh beds: 5, 0 and 1 false alarms.
+    bed_share_from_observed = False
+    #: A fit whose deviance minimum is the first or last evaluated value (the grid spans the allowed
+    #: range but for 2 % at each end) does not explain (read by ``core``): the mechanism at its limit only
+    #: approaches the recordings. Seed 31 (session 5): both denser boulders (x2-3, out of the catalogue)
+    #: were named porosity at 0.2718, the last grid value; session 4 proposed it for the seed-23 one.
+    edge_estimate_explains = False
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
-                 cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0):
+                 cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0,
+                 observed_beds: int | None = None):
         from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
         if simulator is None or simulator is simulate_impacts:  # the DEM, also when passed explicitly
             simulator = simulate_impacts
@@ -158,6 +229,10 @@ class ImpactLevel:
         if not isinstance(bed_seed, int) or isinstance(bed_seed, bool) or bed_seed < 0:
             raise InputError("bed_seed", bed_seed, "an integer >= 0")
         self.bed_seed = bed_seed
+        if observed_beds is not None and (not isinstance(observed_beds, (int, np.integer))
+                                          or isinstance(observed_beds, bool) or observed_beds < 1):
+            raise InputError("observed_beds", observed_beds, "an integer >= 1")
+        self._observed_beds_arg = observed_beds
         self.observed = read_impact_observations(observed)
         self.setup = setup
         self.simulator = simulator
@@ -177,6 +252,19 @@ class ImpactLevel:
         self._radius = float(getattr(getattr(setup, "boulder", None), "radius", np.nan))
         self._bins = self._strata_edges()
         self._cache: dict = {}
+
+    @property
+    def observed(self) -> pd.DataFrame:
+        """The recorded impacts; setting them (the benchmark swaps the recordings of a case and keeps
+        the cached simulations) also resets what is derived from their beds."""
+        return self._observed
+
+    @observed.setter
+    def observed(self, frame: pd.DataFrame):
+        self._observed = frame
+        self._obs_by_bed = None
+        n = self._observed_beds_arg
+        self.observed_beds = int(n) if n is not None else (int(frame[BED].nunique()) if BED in frame else 1)
 
     def _strata_edges(self) -> dict:
         """Stratum edges per covariate: tertiles, or one stratum per value of a set covariate.
@@ -208,6 +296,7 @@ class ImpactLevel:
     def describe(self) -> dict:
         d = self.setup.to_dict() if hasattr(self.setup, "to_dict") else {"setup": repr(self.setup)}
         return {"setup": d, "n_observed": len(self.observed), "replicates": self.replicates,
+                "observed_beds": self.observed_beds, "bed_scatter": bool(self.bed_scatter),
                 "beds": ({"bed_seeds": [self.bed_seed + r for r in range(self.replicates)],
                           "point_seeds": f"seed + {REPLICATE_SEED_STEP} r"} if self._per_bed else None),
                 "mechanisms": self.mechanism_names, "strata": {k: v.tolist() for k, v in self._bins.items()}}
@@ -252,7 +341,7 @@ class ImpactLevel:
             parts = [self.simulator(setup, self._conditions_once, seed=int(seed) + REPLICATE_SEED_STEP * r,
                                     bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
                      for r in range(self.replicates)]
-            out = pd.concat(parts, ignore_index=True)
+            out = pd.concat([p.assign(**{BED: r}) for r, p in enumerate(parts)], ignore_index=True)
             out.attrs = {"impact_sim_parts": [p.attrs.get("impact_sim", {}) for p in parts]}
         else:
             out = self.simulator(setup, self.conditions, seed=int(seed), cache_dir=self.cache_dir,
@@ -261,6 +350,38 @@ class ImpactLevel:
             out = out[out["status"] == "ok"]
         out = out.reset_index(drop=True)
         self._cache[key] = out
+        return out
+
+    def bed_variance(self, sample: pd.DataFrame, components: list[Component]) -> dict | None:
+        """Bed-to-bed variance of each component's ``mean(observed) - mean(sample)`` [unit^2].
+
+        ``rho_q s_k^2 (1 / B_o + 1 / B_s)`` (:func:`bed_mean_variance`), ``s_k^2`` the sample's variance
+        of component k, ``B_s`` its beds (column ``bed``), ``B_o`` :attr:`observed_beds`, and
+        ``rho_q`` (:func:`between_bed_share`) pooled over the strata of quantity q and over the
+        sample's beds (and the recordings' beds, when they have a ``bed`` column and
+        :attr:`bed_share_from_observed` is set). None (no extra variance) when :attr:`bed_scatter` is
+        off or the sample is not spread over 2 or more beds.
+        """
+        if not self.bed_scatter or BED not in sample or sample[BED].nunique() < 2:
+            return None
+        beds = sorted(sample[BED].unique())
+        sim_by_bed = [self.features(sample[sample[BED] == b]) for b in beds]
+        if self._obs_by_bed is None:
+            self._obs_by_bed = ([self.features(self.observed[self.observed[BED] == b])
+                                 for b in sorted(self.observed[BED].unique())]
+                                if BED in self.observed and self.bed_share_from_observed else [])
+        whole = self.features(sample)
+        out = {}
+        for q in dict.fromkeys(c.quantity for c in components):
+            keys = [c.key for c in components if c.quantity == q]
+            groups = [[f.get(k, []) for f in by_bed] for k in keys for by_bed in (sim_by_bed, self._obs_by_bed)
+                      if by_bed]
+            rho = between_bed_share(groups)
+            for k in keys:
+                v = np.asarray(whole.get(k, []), float)
+                v = v[np.isfinite(v)]
+                if len(v) >= 2:
+                    out[k] = bed_mean_variance(rho, float(v.var(ddof=1)), self.observed_beds, len(beds))
         return out
 
     def components(self, observed, baseline) -> list[Component]:

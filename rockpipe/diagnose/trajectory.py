@@ -415,7 +415,8 @@ class TrajectoryLevel:
                 "downslope_direction": None if self._axis is None else [round(float(v), 5) for v in self._axis],
                 "release_origin": [float(v) for v in self._origin],
                 "bands": [list(b) for b in getattr(self, "bands", [])],
-                "roughness_realisations": ROUGHNESS_REALISATIONS, "loo_bootstrap_seed": LOO_SEED}
+                "roughness_realisations": ROUGHNESS_REALISATIONS, "loo_bootstrap_seed": LOO_SEED,
+                "goodness_of_fit_roughness_seed": GOF_ROUGHNESS_SEED}
 
     # -- simulation ------------------------------------------------------------------------
     def simulate_fitted(self, candidate: Candidate | None, value: float | None, seed: int) -> TrajectorySample:
@@ -633,7 +634,8 @@ class TrajectoryLevel:
         An ensemble over random fields predicts one unknown realisation, whose effect is shared by
         all the recordings (stop points and line records of the same boulders), not i.i.d. scatter:
         the predictive of recording ``i`` is the exact leave-one-out mixture over the realisations
-        (:func:`ensemble_loo_density`), repeated over the draws. Scoring the recordings against the
+        (:func:`ensemble_loo_density`), each realisation's density moved by its leave-one-out shift
+        towards the recordings (:func:`realisation_shifts`), repeated over the draws. Scoring the recordings against the
         pooled mixture instead treats one realisation's recordings as draws from all realisations
         at once, and importance-sampling the realisations as PSIS draws is dominated by the worst
         of them (tried: -162 and -1723 nats on a correctly fitted roughness case).
