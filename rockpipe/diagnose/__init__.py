@@ -82,7 +82,7 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
 
 def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool = True, simulator=None,
                     mechanisms=None, replicates: int = 2, cache_dir=None, grid_points: int = 5,
-                    **options) -> DiagnosisResult:
+                    bed_seed: int = 0, observed_beds: int | None = None, **options) -> DiagnosisResult:
     """Diagnose recorded impacts against the DEM model of the described soil and boulder; write the report.
 
     Parameters
@@ -109,6 +109,11 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
         Cache of beds and impacts (passed to the simulator).
     grid_points : int
         Parameter values simulated per modelled candidate.
+    bed_seed : int
+        First bed seed of the replicates (replicate r runs on the bed of seed ``bed_seed + r``).
+    observed_beds : int, optional
+        Beds the recordings are spread over (default: their ``bed`` column, else 1); see
+        :meth:`rockpipe.diagnose.impact.ImpactLevel.bed_variance`.
     **options
         ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
     """
@@ -116,7 +121,7 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
     from .report import write_report
     obs = read_impact_observations(observed)
     lv = ImpactLevel(obs, setup, simulator=simulator, mechanisms=mechanisms, replicates=replicates,
-                     cache_dir=cache_dir, grid_points=grid_points)
+                     cache_dir=cache_dir, grid_points=grid_points, bed_seed=bed_seed, observed_beds=observed_beds)
     step, bar = _progress(progress, "impact")
     try:
         result, samples = Diagnosis(lv, seed=seed, progress=step, **options).run(lv.observed)
