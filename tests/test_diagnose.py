@@ -598,3 +598,13 @@ def test_realisation_shifts_move_each_pattern_towards_the_recordings_without_usi
         np.delete(obs, 0, axis=0).mean(0) - sims[0].mean(0))), atol=1e-9)
     same = [rng.normal(0.0, 1.0, (400, 2)) for _ in range(16)]       # realisations that agree: no freedom
     assert np.abs(realisation_shifts(obs, same)).max() < 0.5
+
+
+def test_realisation_shifts_ignore_non_finite_simulated_rows():
+    from rockpipe.diagnose.trajectory import realisation_shifts
+
+    rng = np.random.default_rng(2)
+    sims = [rng.normal(r, 1.0, (50, 2)) for r in range(5)]
+    sims[2][3] = np.nan                                  # e.g. a record whose energy is missing
+    d = realisation_shifts(rng.normal(0.0, 1.0, (40, 2)), sims)
+    assert np.isfinite(d).all() and np.abs(d).max() > 0.5

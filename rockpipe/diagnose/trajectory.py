@@ -747,6 +747,9 @@ def realisation_shifts(obs: np.ndarray, sims: list) -> np.ndarray:
     """
     n, k = obs.shape
     out = np.zeros((len(sims), n, k))
+    # non-finite simulated rows (kde_log_likelihood drops them too) must not make every shift NaN
+    sims = [np.asarray(s, float).reshape(-1, k) for s in sims]
+    sims = [s[np.isfinite(s).all(1)] for s in sims]
     ok = [j for j, s in enumerate(sims) if len(s) >= 2]
     if n < 3 or len(ok) < 3:
         return out
@@ -759,7 +762,7 @@ def realisation_shifts(obs: np.ndarray, sims: list) -> np.ndarray:
     loo_mean = (obs.sum(0)[None, :] - obs) / (n - 1)
     for r, j in enumerate(ok):
         out[j] = gain * (loo_mean - mu[r])
-    return out
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def ensemble_loo_density(L: np.ndarray) -> np.ndarray:
