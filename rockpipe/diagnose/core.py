@@ -356,7 +356,7 @@ class Diagnosis:
         if est["at_edge"] and not getattr(lv, "edge_estimate_explains", True):
             # the deviance still falls at the last value the level can simulate: the mechanism at its
             # limit only approaches the recordings (the impact level's denser boulder fitted as porosity
-            # at the loosest bed, seed 31 cases 3 and 8), which is not an estimate
+            # at the loosest bed, seed 31 cases 0 and 7), which is not an estimate
             entry["explains"] = False
             entry["edge_estimate"] = True
         return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo, ll)

@@ -278,7 +278,7 @@ def realisations(part_features: list[dict], components: list[Component]) -> Real
         # them) stays in the low-rank model: those realisations' means are set to the others'
         # average, i.e. no deviation of their own. Dropping the component instead left it with a
         # near-zero diagonal variance, and an amplitude whose rougher fields stop one realisation's
-        # boulders short of a line was charged hundreds (the amplitude was underestimated 2-3 times).
+        # boulders short of a line was charged hundreds (docs/diagnose.md, "Locate").
         if present.sum() >= max(2, MIN_PRESENT_SHARE * R):
             m[~present] = m[present].mean()
             means[c.key] = m
@@ -508,9 +508,9 @@ def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
                 continue
         # a component that some realisation never reaches (no boulder crosses a far line on one of
         # the fields) is outside the low-rank model: it keeps the diagonal realisation variance of the
-        # realisations that reach it, as in compare_components (before, it got the plain Welch z, and
-        # a fit of a large amplitude, whose rougher fields stop every boulder of one realisation short
-        # of the last line, scored thousands: the amplitude was underestimated two to three times)
+        # realisations that reach it, as in compare_components (before, it got the plain Welch z: the
+        # hidden amplitude on the hidden band of seed 5555 case 3 scored 2579, 2510 of it from the few
+        # components outside the model)
         ev = max(float(_diagonal(realisation_var).get(c.key, 0.0)), 0.0)
         z, se = welch_z(a, b, ev)
         total += min(float(z) ** 2, 1e4) if np.isfinite(z) else 1e4
