@@ -249,7 +249,20 @@ def _bed_observed(k, n=120, beds=3):
     return pd.concat(parts).sort_index().drop(columns="status").reset_index(drop=True)
 
 
-def test_bed_variance_keeps_null_recordings_on_other_beds_consistent():
+@pytest.fixture
+def bed_scatter_on(monkeypatch):
+    """The bed term is off by default (blind runs of session 5 lost their power with it)."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+
+
+def test_bed_term_is_off_by_default():
+    level = ImpactLevel(_bed_observed(4), _Setup(), simulator=BedSimulator(), replicates=3)
+    base = level.simulate(None, None, 0)
+    assert level.bed_variance(base, level.components(level.observed, base)) is None
+    assert level.describe()["bed_scatter"] is False
+
+
+def test_bed_variance_keeps_null_recordings_on_other_beds_consistent(bed_scatter_on):
     """The stand-in's beds shift vn_out by a bed draw: impact-independent tests raise false alarms."""
     from rockpipe.diagnose.locate import compare_components
     alarms = {"independent": 0, "with beds": 0}
@@ -267,7 +280,7 @@ def test_bed_variance_keeps_null_recordings_on_other_beds_consistent():
     assert alarms["independent"] >= 6 and alarms["with beds"] <= 1, alarms
 
 
-def test_bed_variance_still_locates_a_real_shift():
+def test_bed_variance_still_locates_a_real_shift(bed_scatter_on):
     from rockpipe.diagnose.locate import compare_components
     # the stand-in's beds scatter vn_out only: a 30 % loss of tangential speed is still located
     obs = _bed_observed(1)
@@ -290,7 +303,7 @@ def test_bed_variance_needs_beds_and_a_valid_count():
 
 
 @pytest.mark.parametrize("pooled", [False, True])
-def test_swapped_recordings_get_their_own_beds(pooled, monkeypatch):
+def test_swapped_recordings_get_their_own_beds(pooled, monkeypatch, bed_scatter_on):
     """The benchmark keeps the level and swaps ``observed``: the recordings' bed terms must follow."""
     monkeypatch.setattr(ImpactLevel, "bed_share_from_observed", pooled)
     level = ImpactLevel(_bed_observed(2), _Setup(), simulator=BedSimulator(), replicates=3)

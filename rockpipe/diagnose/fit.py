@@ -77,6 +77,22 @@ def profile_estimate(values, chi2, allowed) -> dict:
             "high": float(min(high, hi_a)), "chi2_min": float(y[i]), "at_edge": bool(i in (0, len(x) - 1))}
 
 
+def robust_log_density(log_predictive, log_broad, outlier: float):
+    """``log((1 - eps) p + eps q)`` [log 1/units]: a predictive density mixed with a broad one.
+
+    Both levels' PSIS-LOO predictives use it (:func:`kde_log_likelihood`,
+    :meth:`rockpipe.diagnose.impact.ImpactLevel.log_likelihood`), so a recording far outside the
+    simulated range, or a model that never reaches it, gets a finite, comparable density.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> round(float(np.exp(robust_log_density(np.log(0.5), np.log(0.1), 0.01))), 6)
+    0.496
+    """
+    return np.logaddexp(np.log1p(-outlier) + log_predictive, np.log(outlier) + log_broad)
+
+
 def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlier: float = 0.01,
                        seed: int = 0, bootstrap: bool = True, resolution=None) -> np.ndarray:
     """Pointwise log predictive density of observations under bootstrap draws of a simulated sample.
@@ -134,8 +150,8 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
     cov = np.atleast_2d(np.cov(pooled.T)) if len(pooled) > 1 else np.eye(k)
     cov = 4.0 * cov + 1e-9 * np.eye(k)
     broad = stats.multivariate_normal(pooled.mean(0), cov, allow_singular=True).logpdf(obs)
-    broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,)) + np.log(outlier)
-    out = np.tile(broad, (draws, 1))
+    broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,))
+    out = np.tile(broad + np.log(outlier), (draws, 1))
     m = len(sim)
     if m <= k + 1 or (resolution is None and np.any(sim.std(0) == 0)):
         return out
@@ -155,7 +171,7 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
     for t in range(draws):
         wgt = rng.multinomial(m, np.full(m, 1.0 / m)) / m if bootstrap else np.full(m, 1.0 / m)
         dens = logsumexp(logk, b=wgt[None, :], axis=1)
-        out[t] = np.logaddexp(np.log1p(-outlier) + dens, broad)
+        out[t] = robust_log_density(dens, broad, outlier)
     return out
 
 

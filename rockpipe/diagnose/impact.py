@@ -4,8 +4,8 @@ Observations (:func:`read_impact_observations`): one row per impact with
 ``v_in`` [m/s], ``alpha_in`` [deg from the surface], ``omega_in`` [rad/s],
 ``vt_out``, ``vn_out`` [m/s], optional ``omega_out`` [rad/s],
 ``boulder_radius`` [m], ``id``, optional ``bed`` (the bed or test site of
-the impact: the tests add the bed-to-bed variance of the means,
-:meth:`ImpactLevel.bed_variance`). The set-up is an
+the impact: with :attr:`ImpactLevel.bed_scatter` on, the tests add the
+bed-to-bed variance of the means, :meth:`ImpactLevel.bed_variance`). The set-up is an
 :class:`rockpipe.diagnose.impact_sim.ImpactSetup` (``SETUP.toml``).
 
 The predictive sample of a model is the DEM's response to the *observed*
@@ -38,6 +38,7 @@ import pandas as pd
 
 from rockpipe.errors import InputError
 
+from .fit import robust_log_density
 from .locate import Component, read_observed_table
 from .name import Candidate
 
@@ -194,7 +195,12 @@ class ImpactLevel:
     #: ``core``): an impact depends on the packing of its bed near the impact point, so the impacts of
     #: one bed are not independent (seed 7, case 0: the variance of the 3 replicate-bed means of
     #: omega_out is 4.5 times its sampling variance on average over the strata, vn_out 2.6).
-    bed_scatter = True
+    #: Off by default: in the blind runs with it on (session 5) the impact level lost nearly all its
+    #: power - seed 31 (share pooled with the recordings' beds) 1/6 effect cases located, seed 37
+    #: (share from the simulation's beds) 0/7, a contact damping of 0.61 among them - while the nulls
+    #: were consistent (2/2, 1/1). Three beds per simulation seem to overstate the share; to be
+    #: investigated before it is switched on (docs/diagnose.md, "Impact-level blind benchmark").
+    bed_scatter = False
     #: Estimate the bed share from the simulation's beds only (False, the default) or pooled with the
     #: recordings' beds (True). Under the null "the recordings are draws of the model" both means carry
     #: the model's bed scatter, as :func:`rockpipe.diagnose.locate.null_z` gives both the simulated
@@ -465,7 +471,7 @@ class ImpactLevel:
             for d in range(draws):
                 b = xs[rng.integers(0, len(xs), len(xs))]
                 dens = _mvn_logpdf(xo, b.mean(0), np.atleast_2d(np.cov(b.T)) + res2)
-                ll[d, io] = np.logaddexp(np.log1p(-OUTLIER) + dens, np.log(OUTLIER) + broad[io])
+                ll[d, io] = robust_log_density(dens, broad[io], OUTLIER)
         return ll
 
     def resample(self, observed: pd.DataFrame, rng) -> pd.DataFrame:
