@@ -197,7 +197,7 @@ class ImpactLevel:
     #: omega_out is 4.5 times its sampling variance on average over the strata, vn_out 2.6).
     #: Off by default: in the blind runs with it on (session 5) the impact level lost nearly all its
     #: power - seed 31 (share pooled with the recordings' beds) 1/6 effect cases located, seed 37
-    #: (share from the simulation's beds) 0/7, a contact damping of 0.61 among them - while the nulls
+    #: (share from the simulation's beds) 0/6, a contact damping of 0.61 among them - while the nulls
     #: were consistent (2/2, 1/1). Three beds per simulation seem to overstate the share; to be
     #: investigated before it is switched on (docs/diagnose.md, "Impact-level blind benchmark").
     bed_scatter = False
