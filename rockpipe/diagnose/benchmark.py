@@ -210,6 +210,8 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
         if reports:
             write_report(result, samples, lv, out / f"case_{c['case']:03d}")
         rows.append(_row(c, result, _trajectory_correct(c, result, lv.bands), time.perf_counter() - t))
+        # an interrupted run keeps every finished case (as the impact level does)
+        (out / "cases_so_far.json").write_text(json.dumps(rows, indent=1, default=str))
         if bar is not None:
             bar.update(1)
     if bar is not None:
