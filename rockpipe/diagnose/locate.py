@@ -427,10 +427,8 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         mean_obs, mean_sim, effect_size (standardized mean difference), ks (KS distance, 0 for
         indicators), z (:func:`null_z`), p, q, significant.
     """
-    cond = {}
-    if isinstance(realisation_var, Realisations):
-        cond = conditional_z(obs, sim, components, realisation_var)
-        realisation_var = realisation_var.var
+    cond = conditional_z(obs, sim, components, realisation_var) if isinstance(realisation_var, Realisations) else {}
+    diagonal = _diagonal(realisation_var)
     rows = []
     for c in components:
         a = np.asarray(obs.get(c.key, []), float)
@@ -438,7 +436,7 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         a, b = a[np.isfinite(a)], b[np.isfinite(b)]
         if len(a) < MIN_COUNT or len(b) < 2:   # an observed stratum the model hardly reaches is still tested
             continue
-        ev = (realisation_var or {}).get(c.key, 0.0)
+        ev = diagonal.get(c.key, 0.0)
         z = null_z(a, b, ev)
         mean_only = c.binary or not c.shape_test
         ks = 0.0 if mean_only else float(stats.ks_2samp(a, b).statistic)

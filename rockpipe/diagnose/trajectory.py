@@ -428,7 +428,7 @@ class TrajectoryLevel:
         penalty of tens of nats on 300 recordings that had nothing to do with the fit. Other
         candidates are simulated as on the grid.
         """
-        if candidate is not None and candidate.mechanism == "terrain_roughness":
+        if _is_ensemble(candidate):
             return self.simulate(candidate, value, seed, per_realisation=self.n_boulders)
         return self.simulate(candidate, value, seed)
 
@@ -444,7 +444,7 @@ class TrajectoryLevel:
         if key in self._cache:
             return self._cache[key]
         extra = extra or {}
-        if candidate is not None and candidate.mechanism == "terrain_roughness" and "roughness_seed" not in extra:
+        if _is_ensemble(candidate) and "roughness_seed" not in extra:
             # the candidate is the ensemble over random-field realisations (the recordings' own
             # realisation is unknown): the boulders are shared between ROUGHNESS_REALISATIONS fields
             parts = [self._sample(self._run(candidate, value, seed * ROUGHNESS_REALISATIONS + k,
@@ -675,7 +675,7 @@ class TrajectoryLevel:
         ensemble's. Not cached (about 0.04 s per set of 300 boulders).
         """
         n = observed.n_released if observed.has_stops else int(observed.lines["line"].value_counts().max())
-        rough = candidate is not None and candidate.mechanism == "terrain_roughness"
+        rough = _is_ensemble(candidate)
         out = []
         for j in range(int(n_sets)):
             extra = {"roughness_seed": GOF_ROUGHNESS_SEED + j} if rough else {}
@@ -704,6 +704,11 @@ class TrajectoryLevel:
         """Distance along (s) and across (l) the slope [m] of points ``xy``."""
         self._ensure_axis()
         return self._sl(xy)
+
+
+def _is_ensemble(candidate: Candidate | None) -> bool:
+    """Whether the candidate is simulated as an ensemble over random-field realisations (terrain roughness)."""
+    return candidate is not None and candidate.mechanism == "terrain_roughness"
 
 
 def _block_log_likelihood(obs: np.ndarray, sims: list, draws: int, seed: int, resolution=None) -> np.ndarray:
