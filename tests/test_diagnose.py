@@ -608,3 +608,31 @@ def test_realisation_shifts_ignore_non_finite_simulated_rows():
     sims[2][3] = np.nan                                  # e.g. a record whose energy is missing
     d = realisation_shifts(rng.normal(0.0, 1.0, (40, 2)), sims)
     assert np.isfinite(d).all() and np.abs(d).max() > 0.5
+
+
+def test_the_checks_use_a_grid_like_simulation_and_psis_loo_the_richer_predictive():
+    """A level's ``simulate_fitted`` (richer) feeds only the PSIS-LOO comparison: the checks, the
+    deviance and the goodness-of-fit test of the fit use a simulation like the grid's, so the
+    deviance after the fit is on the scale of the grid's and the baseline's."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.impact import ImpactLevel
+
+    obs = _toy_observed(ToySetup().with_mechanism("contact_damping", 0.5), n=200)
+    rich, scored = [], []
+
+    class RichLevel(ImpactLevel):
+        def simulate_fitted(self, candidate, value, seed):
+            s = self.simulate(candidate, value, seed + 1)        # another sample, told apart by identity
+            rich.append(s)
+            return s
+
+        def log_likelihood(self, observed, sample, draws):
+            scored.append(sample)
+            return super().log_likelihood(observed, sample, draws)
+
+    level = RichLevel(obs, ToySetup(), simulator=toy_simulator, replicates=4, grid_points=5)
+    result, samples = Diagnosis(level, seed=0, bootstrap=0).run(level.observed)
+    assert result.verdict == "missing_physics" and rich
+    assert all(any(r is s for s in scored) for r in rich)            # every richer predictive is scored
+    assert not any(samples["fitted"] is s for s in scored)          # the checked simulation is not
+    assert not any(samples["fitted"] is r for r in rich)

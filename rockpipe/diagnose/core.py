@@ -168,9 +168,9 @@ class Diagnosis:
         self._sims = 0
 
     def _sim(self, cand, value, seed, what="", fitted=False):
-        # a level may simulate the fitted model more richly than its grid points (``simulate_fitted``:
-        # the trajectory level's roughness ensemble gets as many boulders per realisation as the
-        # baseline has, so the predictive densities of the PSIS-LOO comparison are equally sharp)
+        # a level may simulate the PSIS-LOO predictive at an estimate more richly than its grid points
+        # (``simulate_fitted``: the trajectory level's roughness ensemble gets as many boulders per
+        # realisation as the baseline has, so the predictive densities are equally sharp)
         sim = getattr(self.level, "simulate_fitted", None) if fitted else None
         out = sim(cand, value, seed) if callable(sim) else self.level.simulate(cand, value, seed)
         self._sims += 1
@@ -210,7 +210,9 @@ class Diagnosis:
                 sim = self._sim(cand, probe, self._seed(cand, cands, j), f"signature {cand.label}")
                 signatures[(cand.label, probe)] = component_moments(lv.features(sim), comps)
                 rv = self._realisation_var(sim, comps)
-                if isinstance(rv, Realisations):        # the signatures' ranking charges ensembles only
+                # the signatures' ranking charges ensembles only (not a level's bed-to-bed model,
+                # whose scatter does not grow with the mechanism's parameter)
+                if isinstance(rv, Realisations) and getattr(rv, "ensemble", True):
                     realisation[(cand.label, probe)] = rv
         ranked = rank_candidates(obs_m, base_m, signatures, cands, comps, realisation)
 
@@ -313,7 +315,15 @@ class Diagnosis:
         entry = {} if entry is None else entry
         est = self._floor_interval(fitmod.profile_estimate(grid, chi2, cand.allowed), cand)
         est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
-        fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}", fitted=True)
+        # the checks, the deviance and the goodness-of-fit test use a simulation like the grid's (the
+        # deviance of the fit is on the scale of the grid's and the baseline's: a roughness ensemble
+        # with 16 times the boulders has sharper realisation means, and the recordings' own field,
+        # which none of them is, scored 846 against 124 on the grid and 444 for the baseline; seed
+        # 3301 case 1, the hidden band); the PSIS-LOO predictive may be richer (``simulate_fitted``)
+        fitted = self._sim(cand, est["estimate"], self.seed + 7, f"fitted {cand.label}")
+        predictive = fitted
+        if callable(getattr(lv, "simulate_fitted", None)):
+            predictive = self._sim(cand, est["estimate"], self.seed + 7, f"predictive {cand.label}", fitted=True)
         fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
         table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
         chi2_1 = chi2_discrepancy(obs_f, fit_f, comps, rv)
@@ -322,7 +332,7 @@ class Diagnosis:
         entry["chi2_fitted"] = round(chi2_1, 3)
         entry["n_significant_after"] = int(table1["significant"].sum())
         entry["explains"] = explains(table1, chi2_0, chi2_1)
-        if isinstance(rv, Realisations) and len(fitted.parts) >= 3:
+        if isinstance(rv, Realisations) and len(getattr(fitted, "parts", ())) >= 3:
             # an ensemble: per-component checks with the realisation variance tolerate any pattern
             # of shifts; the recordings must also look like one more realisation as a whole
             check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts], [c.key for c in comps])
@@ -344,7 +354,7 @@ class Diagnosis:
                                          and gof["p"] >= MIN_GOF_P)
             else:
                 entry["explains"] = bool(entry["explains"] and gof["p"] >= MIN_GOF_P)
-        ll = lv.log_likelihood(observed, fitted, LOO_DRAWS)
+        ll = lv.log_likelihood(observed, predictive, LOO_DRAWS)
         loo = fitmod.loo_compare(ll_base, ll)
         entry["loo"] = {"elpd_diff": loo["elpd_diff"], "dse": loo["dse"]}
         # a mechanism that matches every stratified mean but predicts the recordings worse than the

@@ -420,7 +420,8 @@ class TrajectoryLevel:
 
     # -- simulation ------------------------------------------------------------------------
     def simulate_fitted(self, candidate: Candidate | None, value: float | None, seed: int) -> TrajectorySample:
-        """The simulation at a candidate's estimate (:meth:`rockpipe.diagnose.core.Diagnosis._model`).
+        """The PSIS-LOO predictive at a candidate's estimate (:meth:`rockpipe.diagnose.core.Diagnosis._model`;
+        its checks, deviance and goodness-of-fit test use :meth:`simulate`, like the grid).
 
         A roughness ensemble gets ``n_boulders`` boulders per realisation, not per ensemble: its
         PSIS-LOO predictive is a mixture of per-realisation densities, and with a sixteenth of the
