@@ -636,3 +636,38 @@ def test_the_checks_use_a_grid_like_simulation_and_psis_loo_the_richer_predictiv
     assert all(any(r is s for s in scored) for r in rich)            # every richer predictive is scored
     assert not any(samples["fitted"] is s for s in scored)          # the checked simulation is not
     assert not any(samples["fitted"] is r for r in rich)
+
+
+def test_a_psis_loo_tie_of_the_same_kind_is_broken_by_the_deviance():
+    """Two explaining candidates of one kind within TIE_SE pairwise standard errors of PSIS-LOO: the one
+    with the lower deviance after the fit is named; clearly apart, the PSIS-LOO leader is, whatever its
+    deviance."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.core import TIE_SE, Diagnosis, Modelled
+
+    rng = np.random.default_rng(5)
+    base = rng.normal(-2.0, 0.5, (20, 300))
+
+    def modelled(location, ll, chi2):
+        m = Modelled({"mechanism": "terrain_roughness", "location": location}, None,
+                     SimpleNamespace(parts=(1, 2, 3)), None, chi2, None, None, {}, ll)
+        m.loo = loo_compare(base, ll)
+        return m
+
+    def centred(sd):
+        e = rng.normal(0.0, sd, (1, 300))
+        return e - e.mean()
+
+    lead_ll = base + 0.2 + centred(0.3)
+    leader = modelled("band 104-156 m", lead_ll, 150.0)
+    # 3 nats behind with a pairwise SE of about 0.4 sqrt(300) = 6.9: a tie, and a lower deviance
+    close = modelled("band 78-130 m", lead_ll - 0.01 + centred(0.4), 116.0)
+    # 60 nats behind (more than TIE_SE standard errors): not a tie, even with the lowest deviance
+    far = modelled("band 52-104 m", lead_ll - 0.2 + centred(0.4), 90.0)
+    d = Diagnosis(SimpleNamespace(), seed=0)
+    assert leader.loo["elpd_diff"] > close.loo["elpd_diff"] > far.loo["elpd_diff"]
+    assert d._choose([leader, close]) is close
+    assert close.entry["loo_vs_leader"]["elpd_diff"] >= -TIE_SE * close.entry["loo_vs_leader"]["dse"]
+    assert d._choose([leader, far]) is leader
+    assert far.entry["loo_vs_leader"]["elpd_diff"] < -TIE_SE * far.entry["loo_vs_leader"]["dse"]
