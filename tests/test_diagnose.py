@@ -671,3 +671,36 @@ def test_a_psis_loo_tie_of_the_same_kind_is_broken_by_the_deviance():
     assert close.entry["loo_vs_leader"]["elpd_diff"] >= -TIE_SE * close.entry["loo_vs_leader"]["dse"]
     assert d._choose([leader, far]) is leader
     assert far.entry["loo_vs_leader"]["elpd_diff"] < -TIE_SE * far.entry["loo_vs_leader"]["dse"]
+
+
+def test_benchmark_recordings_drop_records_a_campaign_could_not_make():
+    """A line crossing without a finite height (a tilted slope's far line) is not a recording."""
+    from rockpipe.diagnose.benchmark import _recordable
+    from rockpipe.diagnose.trajectory import TrajectorySample
+
+    stops = pd.DataFrame({"x": [1.0, 2.0, np.nan], "y": [0.0, 1.0, 2.0]})
+    lines = pd.DataFrame({"line": ["L1", "L1", "L2"], "height": [0.5, np.nan, 1.0], "energy": [3.0, 4.0, np.inf],
+                          "speed": [1.0, 1.0, 1.0]})
+    out = _recordable(TrajectorySample(stops, lines, 3))
+    assert out.stops["x"].tolist() == [1.0, 2.0] and out.n_released == 2
+    assert out.lines["height"].tolist() == [0.5]
+    clean = TrajectorySample(stops.iloc[:2], lines.iloc[:1], 2)
+    assert _recordable(clean) is clean
+
+
+def test_an_interrupted_benchmark_resumes_after_its_finished_cases(tmp_path):
+    """cases_so_far.json of the same draw is resumed; a row of another draw ends the resumed part."""
+    import json
+
+    from rockpipe.diagnose.benchmark import _finished_cases
+
+    specs = [{"case": i, "kind": k, "obs_seed": 1_000_000 + 1000 * 7 + i} for i, k in enumerate(["null", "forest", "null"])]
+    assert _finished_cases(tmp_path, specs) == []
+    rows = [dict(s, verdict="consistent") for s in specs[:2]]
+    (tmp_path / "cases_so_far.json").write_text(json.dumps(rows))
+    assert [r["case"] for r in _finished_cases(tmp_path, specs)] == [0, 1]
+    other = [dict(specs[0]), dict(specs[1], kind="zone_dissipation")]
+    (tmp_path / "cases_so_far.json").write_text(json.dumps(other))
+    assert [r["case"] for r in _finished_cases(tmp_path, specs)] == [0]
+    (tmp_path / "cases_so_far.json").write_text("{not json")
+    assert _finished_cases(tmp_path, specs) == []

@@ -38,14 +38,15 @@ class BedSimulator:
 
     mechanisms = ("contact_damping",)
 
-    def __init__(self):
+    def __init__(self, bed_sd=0.2):
         self.calls = []
+        self.bed_sd = bed_sd
 
     def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
         self.calls.append({"seed": seed, "bed_seed": bed_seed, "n": len(conditions),
                            "restitution": setup.restitution})
         rng = np.random.default_rng(seed)
-        bed = np.random.default_rng(1000 + (seed if bed_seed is None else bed_seed)).normal(0, 0.2)
+        bed = np.random.default_rng(1000 + (seed if bed_seed is None else bed_seed)).normal(0, self.bed_sd)
         out = conditions.copy()
         v, a = out["v_in"].to_numpy(), np.radians(out["alpha_in"].to_numpy())
         out["vn_out"] = (0.4 * setup.restitution + bed) * v * np.sin(a) + 0.1 * rng.standard_normal(len(out))
@@ -251,15 +252,18 @@ def _bed_observed(k, n=120, beds=3):
 
 @pytest.fixture
 def bed_scatter_on(monkeypatch):
-    """The bed term is off by default (blind runs of session 5 lost their power with it)."""
+    """The bed term on (the default since session 6), whatever the class default."""
     monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
 
 
-def test_bed_term_is_off_by_default():
+def test_bed_term_is_on_by_default_in_the_diagonal_form(monkeypatch):
     level = ImpactLevel(_bed_observed(4), _Setup(), simulator=BedSimulator(), replicates=3)
     base = level.simulate(None, None, 0)
+    rv = level.bed_variance(base, level.components(level.observed, base))
+    assert isinstance(rv, dict) and rv[("vn_out", "all")] > 0
+    assert level.describe()["bed_scatter"] is True and level.describe()["bed_model"] == "diagonal"
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", False)
     assert level.bed_variance(base, level.components(level.observed, base)) is None
-    assert level.describe()["bed_scatter"] is False
 
 
 def test_bed_variance_keeps_null_recordings_on_other_beds_consistent(bed_scatter_on):
@@ -305,6 +309,7 @@ def test_bed_variance_needs_beds_and_a_valid_count():
 @pytest.mark.parametrize("pooled", [False, True])
 def test_swapped_recordings_get_their_own_beds(pooled, monkeypatch, bed_scatter_on):
     """The benchmark keeps the level and swaps ``observed``: the recordings' bed terms must follow."""
+    monkeypatch.setattr(ImpactLevel, "bed_model", "share")       # the share pooled with the recordings' beds
     monkeypatch.setattr(ImpactLevel, "bed_share_from_observed", pooled)
     level = ImpactLevel(_bed_observed(2), _Setup(), simulator=BedSimulator(), replicates=3)
     base = level.simulate(None, None, 0)
@@ -315,3 +320,179 @@ def test_swapped_recordings_get_their_own_beds(pooled, monkeypatch, bed_scatter_
     fresh = ImpactLevel(_bed_observed(2), _Setup(), simulator=BedSimulator(), replicates=3)
     fresh.observed = _bed_observed(3, beds=4)          # swapped before any bed term was computed
     assert level.bed_variance(base, comps) == fresh.bed_variance(fresh.simulate(None, None, 0), comps) != first
+
+
+# -- low-rank bed term: one bed draw shared by all components ----------------------------------------
+@pytest.fixture
+def lowrank_on(monkeypatch):
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    monkeypatch.setattr(ImpactLevel, "bed_model", "lowrank")
+
+
+#: Bed sd of the stand-in's vn_out coefficient in the low-rank tests: several sampling SE of the mean of
+#: e_n over all recordings (its bed pattern dominates), and small enough that the recordings' uneven share
+#: of each bed in a covariate stratum (not modelled) stays below the sampling error.
+LOWRANK_BED_SD = 0.02
+
+
+def _even_observed(k, n=240, restitution=1.0, shift_at=None, de_n=0.0):
+    """Recordings on 3 fresh stand-in beds, every set angle equally on every bed; optionally e_n raised by
+    ``de_n`` at the set angle ``shift_at`` only (a pattern no bed makes)."""
+    rng = np.random.default_rng(k)
+    table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": np.tile([25.0, 45.0, 65.0, 85.0], n // 4),
+                          "omega_in": np.zeros(n)})
+    bed = (np.arange(n) // 4) % 3
+    sim = BedSimulator(LOWRANK_BED_SD)
+    parts = [sim(_Setup(restitution), table[bed == b], seed=8000 + 10 * k + b, bed_seed=8000 + 10 * k + b)
+             .assign(bed=b) for b in range(3)]
+    out = pd.concat(parts).sort_index().drop(columns="status").reset_index(drop=True)
+    if shift_at is not None:
+        at = out["alpha_in"] == shift_at
+        out.loc[at, "vn_out"] += de_n * out.loc[at, "v_in"] * np.sin(np.radians(shift_at))
+    return out
+
+
+def _located(level):
+    from rockpipe.diagnose.locate import compare_components
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    t = compare_components(level.features(level.observed), level.features(base), comps,
+                           realisation_var=level.bed_variance(base, comps))
+    return t[t["significant"]]
+
+
+@pytest.mark.parametrize("scatter_beds", [0, 12])
+def test_lowrank_bed_term_keeps_null_recordings_on_other_beds_consistent(monkeypatch, scatter_beds):
+    """The stand-in's bed draw scales vn_out at every angle alike: one pattern, which the low-rank term absorbs
+    (estimated from the sample's own 3 beds, or from 3 + 12 beds of the described set-up)."""
+    from rockpipe.diagnose.impact import BedRealisations
+    monkeypatch.setattr(ImpactLevel, "scatter_beds", scatter_beds)
+    alarms = {}
+    for on, model in ((False, "diagonal"), (True, "lowrank")):
+        monkeypatch.setattr(ImpactLevel, "bed_scatter", on)
+        monkeypatch.setattr(ImpactLevel, "bed_model", model)
+        alarms[model if on else "independent"] = 0
+        for k in range(12):
+            level = ImpactLevel(_even_observed(k), _Setup(), simulator=BedSimulator(LOWRANK_BED_SD), replicates=3)
+            if on:
+                base = level.simulate(None, None, 0)
+                rv = level.bed_variance(base, level.components(level.observed, base))
+                assert isinstance(rv, BedRealisations) and rv.n == 3 + scatter_beds and not rv.ensemble
+            alarms[model if on else "independent"] += bool(len(_located(level)))
+    assert alarms["independent"] >= 6 and alarms["lowrank"] <= 1, alarms
+
+
+def test_scatter_beds_are_the_described_set_up_simulated_once(lowrank_on):
+    """The bed covariance comes from beds 0 .. replicates + scatter_beds - 1 of the baseline, for every sample."""
+    sim = BedSimulator(LOWRANK_BED_SD)
+    level = ImpactLevel(_even_observed(3), _Setup(), simulator=sim, replicates=3, bed_seed=4)
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    rv_base = level.bed_variance(base, comps)
+    n_before = len(sim.calls)
+    cand = level.simulate(level.candidates()[0], 0.5, 1000)
+    rv_cand = level.bed_variance(cand, comps)
+    scatter = [c for c in sim.calls if c["restitution"] == 1.0 and c["seed"] % REPLICATE_SEED_STEP == 0][3:]
+    assert [c["bed_seed"] for c in scatter] == list(range(4, 4 + 3 + ImpactLevel.scatter_beds))
+    assert len(sim.calls) == n_before + 3                  # the candidate's 3 beds only: scatter beds kept
+    keys = [c.key for c in comps if c.key in rv_base.means]
+    assert np.allclose(rv_base.deviations(keys), rv_cand.deviations(keys))
+
+
+def test_lowrank_bed_term_locates_a_pattern_the_beds_do_not_make(monkeypatch):
+    """e_n raised at 85 deg only, by about the bed sd: within the diagonal bed tolerance, but not a bed's pattern."""
+    found = {}
+    for model in ("diagonal", "lowrank"):
+        monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+        monkeypatch.setattr(ImpactLevel, "bed_model", model)
+        hits = 0
+        for k in range(6):
+            level = ImpactLevel(_even_observed(20 + k, shift_at=85.0, de_n=1.5 * LOWRANK_BED_SD), _Setup(),
+                                simulator=BedSimulator(LOWRANK_BED_SD), replicates=3)
+            sig = _located(level)
+            hits += bool(((sig["quantity"] == "e_n") & sig["where"].str.startswith("alpha_in in [75")).any())
+        found[model] = hits
+    assert found["lowrank"] >= 5 and found["diagonal"] <= 3, found
+
+
+def test_lowrank_variance_scale_is_that_of_a_mean_over_beds():
+    """Along the beds' pattern, a null mean difference over its low-rank variance is F(1, 2)-like (3 beds).
+
+    The estimate has the 2 degrees of freedom of 3 beds, so the median of the standardised square is
+    about 0.67 (median of F(1, 2)) with the right scale ``1/B_o + 1/B_s``, for 1 and 3 recorded beds;
+    a scale off by 2 either way (a realisation's ``1 + 1/R`` for 3 recorded beds is 2x) gives 0.3-0.45
+    or 1.2-1.7 (measured with this set-up).
+    """
+    from rockpipe.diagnose.impact import bed_realisations
+    from rockpipe.diagnose.locate import Component
+    rng = np.random.default_rng(11)
+    comps = [Component("q", f"s{j}") for j in range(6)]
+    keys = [c.key for c in comps]
+    pattern = np.linspace(0.5, 1.5, 6)                        # the one pattern of the beds
+    p = pattern / np.linalg.norm(pattern)
+    n = 400
+
+    def bed():
+        u = 0.3 * rng.standard_normal()
+        return {k: rng.normal(u * pattern[j], 1.0, n) for j, k in enumerate(keys)}
+
+    for b_obs in (1, 3):
+        z2 = []
+        for _ in range(400):
+            sim = [bed() for _ in range(3)]
+            obs_beds = [bed() for _ in range(b_obs)]
+            obs = {k: np.concatenate([f[k] for f in obs_beds]) for k in keys}
+            rz = bed_realisations(sim, comps, b_obs)
+            r = np.array([obs[k].mean() - np.concatenate([f[k] for f in sim]).mean() for k in keys])
+            se2 = np.array([obs[k].var(ddof=1) / len(obs[k]) + 1.0 / (3 * n) for k in keys])
+            V = rz.deviations(keys) * np.sqrt((1 + 1 / 3) / 2)   # as locate.conditional_z scales it
+            z2.append((p @ r) ** 2 / (p @ (np.diag(se2) + V @ V.T) @ p))
+        assert 0.47 < np.median(z2) < 1.1, (b_obs, np.median(z2))
+
+
+def test_bad_bed_model_names_the_parameter(monkeypatch):
+    from rockpipe.diagnose.impact import bed_realisations
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    monkeypatch.setattr(ImpactLevel, "bed_model", "full")
+    level = ImpactLevel(_bed_observed(1), _Setup(), simulator=BedSimulator(), replicates=3)
+    base = level.simulate(None, None, 0)
+    with pytest.raises(InputError, match="bed_model"):
+        level.bed_variance(base, level.components(level.observed, base))
+    with pytest.raises(InputError, match="simulated beds"):
+        bed_realisations([level.features(base)], level.components(level.observed, base), 3)
+
+
+def test_diagnosis_with_the_lowrank_bed_term_names_a_real_damping(lowrank_on):
+    """Whole diagnosis through core (DataFrame samples with a low-rank bed term): restitution 0.8 is named.
+
+    The stand-in's beds scatter vn_out by several sampling SE; the damping lowers its coefficient by 4 bed sd.
+    """
+    from rockpipe.diagnose.core import Diagnosis
+    obs = _even_observed(40, restitution=0.8)
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator(LOWRANK_BED_SD), replicates=3, grid_points=7)
+    result, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5).run(level.observed)
+    assert result.verdict == "missing_physics" and result.mechanism["name"] == "contact_damping"
+    assert 0.7 < result.parameters["estimate"] < 0.9
+
+
+def test_diagonal_bed_term_is_each_components_own_from_the_scatter_beds(monkeypatch):
+    """``bed_model = "diagonal"``: v_k (1/B_o + 1/B_s) from the bed means of the described set-up's
+    replicates + scatter beds, the same for the baseline and a candidate (it cannot widen its own test)."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    monkeypatch.setattr(ImpactLevel, "bed_model", "diagonal")
+    sim = BedSimulator()
+    level = ImpactLevel(_bed_observed(5), _Setup(), simulator=sim, replicates=3)
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    rv = level.bed_variance(base, comps)
+    assert rv == level.bed_variance(level.simulate(level.candidates()[0], 0.5, 1000), comps)
+    beds = level.scatter_beds_features()
+    assert len(beds) == 3 + ImpactLevel.scatter_beds
+    key = ("e_n", "all")
+    means = [np.mean(f[key]) for f in beds]
+    mc = np.mean([np.var(f[key], ddof=1) / len(f[key]) for f in beds])
+    v = max(np.var(means, ddof=1) - mc, 0.0)
+    assert v > 0 and rv[key] == pytest.approx(v * (1 / 3 + 1 / 3), rel=1e-9)
+    # one simulated bed per sample and one recorded bed: the recordings' bed counts fully
+    level.observed = _bed_observed(5).assign(bed=0)
+    assert level.bed_variance(base, comps)[key] == pytest.approx(v * (1 + 1 / 3), rel=1e-9)

@@ -101,21 +101,36 @@ def trajectory_cases(n: int, seed: int, level) -> list[dict]:
 
 
 def trajectory_observations(case: dict, gen):
-    """Simulate the recordings of a case with the generator level ``gen`` (its own boulder count)."""
+    """Simulate the recordings of a case with the generator level ``gen`` (its own boulder count).
+
+    Records a field campaign could not have made are dropped, as the impact level drops failed
+    impacts: a line crossing without a finite passing height or energy (seed 7717 case 10, a side
+    slope of -4.5 deg: 2 of 603 line records had no height) and a stop point without finite coordinates.
+    """
     from .name import Candidate
     from .trajectory import TRAJECTORY_MECHANISMS, band_polygon
     kind = case["kind"]
     if kind == "null":
-        return gen.simulate(None, None, case["obs_seed"])
+        return _recordable(gen.simulate(None, None, case["obs_seed"]))
     if kind == "side_slope":
-        return gen.simulate(None, None, case["obs_seed"], extra={"tilt_deg": case["value"]})
+        return _recordable(gen.simulate(None, None, case["obs_seed"], extra={"tilt_deg": case["value"]}))
     info = TRAJECTORY_MECHANISMS[kind]
     spec = {"zone": case["zone"]} if kind == "zone_dissipation" else \
         {"polygon": band_polygon(gen._origin, gen._axis, *case["area"])}
     cand = Candidate(kind, case["location"], info.parameter, info.units, info.baseline, info.allowed, (),
                      info.doc, spec)
-    return gen.simulate(cand, case["value"], case["obs_seed"],
-                        extra={"roughness_seed": case.get("roughness_seed", 1)})
+    return _recordable(gen.simulate(cand, case["value"], case["obs_seed"],
+                                    extra={"roughness_seed": case.get("roughness_seed", 1)}))
+
+
+def _recordable(sample):
+    """``sample`` without the stop points and line records that have non-finite values (a new sample)."""
+    from .trajectory import TrajectorySample
+    stops = sample.stops[np.isfinite(sample.stops[["x", "y"]].to_numpy(float)).all(1)]
+    lines = sample.lines[np.isfinite(sample.lines[["height", "energy"]].to_numpy(float)).all(1)]
+    if len(stops) == len(sample.stops) and len(lines) == len(sample.lines):
+        return sample
+    return TrajectorySample(stops.reset_index(drop=True), lines.reset_index(drop=True), len(stops))
 
 
 def _trajectory_correct(case: dict, result, bands) -> bool:
@@ -201,9 +216,11 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
     # the generator shares the geometry of the slope (axis, bands) to place hidden areas, nothing else
     gen._axis, gen.l_ref, gen.pass_distances, gen.bands = lv._axis, lv.l_ref, lv.pass_distances, lv.bands
     specs = trajectory_cases(n, seed, lv)
-    rows = []
+    rows = _finished_cases(out, specs)
     bar = _bar(n, progress, "benchmark trajectory")
-    for c in specs:
+    if bar is not None and rows:
+        bar.update(len(rows))
+    for c in specs[len(rows):]:
         t = time.perf_counter()
         obs = trajectory_observations(c, gen)
         result, samples = Diagnosis(lv, seed=0).run(obs)
@@ -216,6 +233,29 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
             bar.update(1)
     if bar is not None:
         bar.close()
+    return rows
+
+
+def _finished_cases(out: Path, specs: list[dict]) -> list[dict]:
+    """The rows of ``out/cases_so_far.json`` of an interrupted run of the same cases (resumed after them).
+
+    A row counts when its case number, kind and recording seed are those of the case drawn now (the
+    recording seed encodes the benchmark seed); the first case that differs ends the resumed part.
+    """
+    path = out / "cases_so_far.json"
+    if not path.is_file():
+        return []
+    try:
+        done = json.loads(path.read_text())
+    except ValueError:
+        return []
+    rows = []
+    for row, c in zip(done, specs):
+        if any(row.get(k) != c[k] for k in ("case", "kind", "obs_seed")):
+            break
+        rows.append(row)
+    if rows:
+        log.info("resuming the benchmark in %s after %d finished case(s)", out, len(rows))
     return rows
 
 

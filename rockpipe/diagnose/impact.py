@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,7 @@ import pandas as pd
 from rockpipe.errors import InputError
 
 from .fit import robust_log_density
-from .locate import Component, read_observed_table
+from .locate import Component, Realisations, read_observed_table, realisations
 from .name import Candidate
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,8 @@ RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
 OUTLIER = 0.01
 #: Optional column of the recordings (and of the simulated samples): the bed (test site) of each impact.
 BED = "bed"
+#: Forms of the bed term (:attr:`ImpactLevel.bed_model`).
+BED_MODELS = ("diagonal", "share", "lowrank")
 
 
 def read_impact_observations(source) -> pd.DataFrame:
@@ -141,6 +144,61 @@ def bed_mean_variance(rho: float, sigma2: float, beds_observed: int, beds_simula
     return float(rho) * float(sigma2) * (1.0 / beds_observed + 1.0 / beds_simulated)
 
 
+@dataclass
+class BedRealisations(Realisations):
+    """Bed means of a sample spread over a few beds: the bed effect as one draw shared by all components.
+
+    The packing of a bed near its impact points shifts every output of its impacts together, so the
+    bed-to-bed covariance of the component means has the low rank of the beds, as the random-field
+    realisations of the trajectory level (:class:`rockpipe.diagnose.locate.Realisations`): the
+    tests (:func:`~rockpipe.diagnose.locate.conditional_z`, :func:`~rockpipe.diagnose.locate.lowrank_deviance`)
+    then tolerate a mismatch only along the patterns the beds make, where the diagonal term
+    (:func:`bed_mean_variance`) tolerates any pattern, component by component.
+
+    Only the variance scale differs: the recordings average the effects of their ``B_o`` beds and the
+    simulation those of its ``B_s`` others, so a mean difference carries ``Sigma (1/B_o + 1/B_s)``,
+    not a realisation's ``Sigma (1 + 1/R)``. ``scale`` = ``sqrt((1/B_o + 1/B_s) / (1 + 1/R))`` (R beds estimate ``Sigma``)
+    multiplies :meth:`deviations` (the locate functions apply the ``(1 + 1/R) / (R - 1)`` of an ensemble);
+    ``var`` holds the diagonal ``v_k (1/B_o + 1/B_s)`` of the components outside the low-rank model.
+    """
+
+    scale: float = 1.0
+    #: Not an ensemble of the level's model (read by ``core`` where it treats realisations as one).
+    ensemble = False
+
+    def deviations(self, keys) -> np.ndarray:
+        return super().deviations(keys) * self.scale
+
+
+def bed_realisations(bed_features: list[dict], components: list[Component], beds_observed: int,
+                     beds_simulated: int | None = None) -> BedRealisations:
+    """:class:`BedRealisations` from the features of ``R >= 2`` beds.
+
+    Parameters
+    ----------
+    bed_features : list of dict
+        ``{component key: ndarray}`` of the impacts on each bed: the sample's own beds, or more beds
+        of the same model to estimate the bed covariance with more degrees of freedom.
+    components : list of Component
+    beds_observed : int
+        ``B_o``, beds the recordings are spread over (>= 1).
+    beds_simulated : int, optional
+        ``B_s``, beds the tested sample is spread over (default ``R``, the sample's own beds).
+    """
+    if len(bed_features) < 2:
+        raise InputError("simulated beds", len(bed_features), "at least 2 beds")
+    if beds_observed < 1:
+        raise InputError("observed_beds", beds_observed, "an integer >= 1")
+    rz = realisations(bed_features, components)
+    n_r = len(bed_features)
+    n_s = n_r if beds_simulated is None else int(beds_simulated)
+    if n_s < 1:
+        raise InputError("beds_simulated", beds_simulated, "an integer >= 1")
+    # the locate functions scale the deviations of R beds by (1 + 1/R) / (R - 1) (a realisation's)
+    factor = (1.0 / beds_observed + 1.0 / n_s) / (1.0 + 1.0 / n_r)
+    return BedRealisations(rz.means, {k: v * factor for k, v in rz.var.items()}, rz.mc, scale=float(np.sqrt(factor)))
+
+
 def normal_restitution(df: pd.DataFrame) -> np.ndarray:
     """``e_n = vn_out / (v_in sin alpha_in)`` [-]."""
     return df["vn_out"].to_numpy(float) / (df["v_in"].to_numpy(float) * np.sin(np.radians(df["alpha_in"])))
@@ -195,12 +253,14 @@ class ImpactLevel:
     #: ``core``): an impact depends on the packing of its bed near the impact point, so the impacts of
     #: one bed are not independent (seed 7, case 0: the variance of the 3 replicate-bed means of
     #: omega_out is 4.5 times its sampling variance on average over the strata, vn_out 2.6).
-    #: Off by default: in the blind runs with it on (session 5) the impact level lost nearly all its
-    #: power - seed 31 (share pooled with the recordings' beds) 1/6 effect cases located, seed 37
-    #: (share from the simulation's beds) 0/6, a contact damping of 0.61 among them - while the nulls
-    #: were consistent (2/2, 1/1). Three beds per simulation seem to overstate the share; to be
-    #: investigated before it is switched on (docs/diagnose.md, "Impact-level blind benchmark").
-    bed_scatter = False
+    #: Session 5 ran it in the ``"share"`` form (a share per quantity from the sample's 3 beds) and lost
+    #: nearly all power (seeds 31 and 37: 1/6 and 0/6 effect cases). Session 6 (seed-31 conditions, 18
+    #: baseline beds): the 3-bed share overstates the bed variance (omega_out's bed / Monte Carlo variance
+    #: of a bed mean 2.05 averaged over its strata from 18 beds; 3.9-7.6 in strata of beds 0-2), and the
+    #: ``"diagonal"`` form from 15 beds is calibrated on 60 null sets (z sd 0.99, P(|z| > 2.58) 0.009; no
+    #: bed term 1.30, 0.047 and 9/60 sets with a false alarm; diagonal 0/60) while contact dampings
+    #: 0.45-0.75 stay located (16, 4, 6 components). On by default since session 6.
+    bed_scatter = True
     #: Estimate the bed share from the simulation's beds only (False, the default) or pooled with the
     #: recordings' beds (True). Under the null "the recordings are draws of the model" both means carry
     #: the model's bed scatter, as :func:`rockpipe.diagnose.locate.null_z` gives both the simulated
@@ -208,6 +268,20 @@ class ImpactLevel:
     #: own test. Seed 7 (development), located components of the 1.003 m layer: 14 without the bed
     #: term, 2 pooled, 13 from the simulation; 22 null recordings on fresh beds: 5, 0 and 1 false alarms.
     bed_share_from_observed = False
+    #: Form of the bed term when :attr:`bed_scatter` is on (:data:`BED_MODELS`): ``"diagonal"`` (each
+    #: component's own bed variance ``v_k (1/B_o + 1/B_s)``, estimated from the ``replicates +
+    #: scatter_beds`` beds of the described set-up, :meth:`scatter_beds_features`), ``"share"`` (session 5:
+    #: ``rho_q s_k^2 (1/B_o + 1/B_s)``, ``rho_q`` pooled over the strata of a quantity from the sample's
+    #: own 3 beds) or ``"lowrank"`` (:class:`BedRealisations`: one bed draw shared by all components,
+    #: tested by the conditional z of each component given the others; it hides a contact damping,
+    #: whose pattern is that of a denser bed, see docs).
+    bed_model = "diagonal"
+    #: Low-rank bed term: beds of the described set-up simulated once, besides the ``replicates`` beds of
+    #: every simulation, to estimate the bed covariance of the component means (:meth:`scatter_beds_features`).
+    #: Three beds give it 2 degrees of freedom: the standardised mean difference along a bed pattern is
+    #: then t-distributed with 2 degrees of freedom (P(|t| > 1.96) = 0.19), not normal. With 0, or a
+    #: stand-in without beds, each sample's own beds estimate it.
+    scatter_beds = 12
     #: A fit whose deviance minimum is the first or last evaluated value (the grid spans the allowed
     #: range but for 2 % at each end) does not explain (read by ``core``): the mechanism at its limit only
     #: approaches the recordings. Seed 31 (session 5): both denser boulders (x2-3, out of the catalogue)
@@ -258,6 +332,7 @@ class ImpactLevel:
         self._radius = float(getattr(getattr(setup, "boulder", None), "radius", np.nan))
         self._bins = self._strata_edges()
         self._cache: dict = {}
+        self._scatter = None        # features of the scatter beds (scatter_beds_features)
 
     @property
     def observed(self) -> pd.DataFrame:
@@ -303,6 +378,7 @@ class ImpactLevel:
         d = self.setup.to_dict() if hasattr(self.setup, "to_dict") else {"setup": repr(self.setup)}
         return {"setup": d, "n_observed": len(self.observed), "replicates": self.replicates,
                 "observed_beds": self.observed_beds, "bed_scatter": bool(self.bed_scatter),
+                "bed_model": self.bed_model if self.bed_scatter else None, "scatter_beds": int(self.scatter_beds),
                 "beds": ({"bed_seeds": [self.bed_seed + r for r in range(self.replicates)],
                           "point_seeds": f"seed + {REPLICATE_SEED_STEP} r"} if self._per_bed else None),
                 "mechanisms": self.mechanism_names, "strata": {k: v.tolist() for k, v in self._bins.items()}}
@@ -358,6 +434,22 @@ class ImpactLevel:
         self._cache[key] = out
         return out
 
+    def scatter_beds_features(self) -> list[dict]:
+        """Features of the described set-up on each of ``replicates + scatter_beds`` beds (simulated once).
+
+        Bed r (bed seed ``bed_seed + r``) gets every recorded condition at the impact points of seed
+        ``REPLICATE_SEED_STEP r``: the first ``replicates`` are the beds of every simulation (with the
+        diagnosis's root seed 0, the baseline's very impacts), the others only estimate the bed covariance.
+        """
+        if self._scatter is None:
+            n = self.replicates + int(self.scatter_beds)
+            parts = [self.simulator(self.setup, self._conditions_once, seed=REPLICATE_SEED_STEP * r,
+                                    bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
+                     for r in range(n)]
+            parts = [p[p["status"] == "ok"] if "status" in p else p for p in parts]
+            self._scatter = [self.features(p.reset_index(drop=True)) for p in parts]
+        return self._scatter
+
     def bed_variance(self, sample: pd.DataFrame, components: list[Component]) -> dict | None:
         """Bed-to-bed variance of each component's ``mean(observed) - mean(sample)`` [unit^2].
 
@@ -370,8 +462,17 @@ class ImpactLevel:
         """
         if not self.bed_scatter or BED not in sample or sample[BED].nunique() < 2:
             return None
+        if self.bed_model not in BED_MODELS:
+            raise InputError("ImpactLevel.bed_model", self.bed_model, f"one of {BED_MODELS}")
         beds = sorted(sample[BED].unique())
         sim_by_bed = [self.features(sample[sample[BED] == b]) for b in beds]
+        scatter = (self.scatter_beds_features() if self.bed_model != "share" and self.scatter_beds > 0
+                   and self._per_bed else None)
+        if self.bed_model in ("diagonal", "lowrank"):
+            # the described set-up's bed covariance for every sample: under CRN the mechanisms act on
+            # the same beds, and a candidate cannot widen its own tolerance
+            rz = bed_realisations(scatter or sim_by_bed, components, self.observed_beds, beds_simulated=len(beds))
+            return dict(rz.var) if self.bed_model == "diagonal" else rz
         if self._obs_by_bed is None:
             self._obs_by_bed = ([self.features(self.observed[self.observed[BED] == b])
                                  for b in sorted(self.observed[BED].unique())]
