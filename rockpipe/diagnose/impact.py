@@ -257,7 +257,7 @@ class ImpactLevel:
     #: nearly all power (seeds 31 and 37: 1/6 and 0/6 effect cases). Session 6 (seed-31 conditions, 18
     #: baseline beds): the 3-bed share overstates the bed variance (omega_out's bed / Monte Carlo variance
     #: of a bed mean 2.05 averaged over its strata from 18 beds; 3.9-7.6 in strata of beds 0-2), and the
-    #: ``"diagonal"`` form from 15 beds is calibrated on 60 null sets (z sd 0.99, P(|z| > 2.58) 0.009; no
+    #: ``"diagonal"`` form from 15 beds is calibrated on 60 null sets (z sd 0.99, ``P(|z| > 2.58)`` 0.009; no
     #: bed term 1.30, 0.047 and 9/60 sets with a false alarm; diagonal 0/60) while contact dampings
     #: 0.45-0.75 stay located (16, 4, 6 components). On by default since session 6.
     bed_scatter = True
@@ -279,7 +279,7 @@ class ImpactLevel:
     #: Low-rank bed term: beds of the described set-up simulated once, besides the ``replicates`` beds of
     #: every simulation, to estimate the bed covariance of the component means (:meth:`scatter_beds_features`).
     #: Three beds give it 2 degrees of freedom: the standardised mean difference along a bed pattern is
-    #: then t-distributed with 2 degrees of freedom (P(|t| > 1.96) = 0.19), not normal. With 0, or a
+    #: then t-distributed with 2 degrees of freedom (``P(|t| > 1.96)`` = 0.19), not normal. With 0, or a
     #: stand-in without beds, each sample's own beds estimate it.
     scatter_beds = 12
     #: A fit whose deviance minimum is the first or last evaluated value (the grid spans the allowed
