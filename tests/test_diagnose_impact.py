@@ -496,3 +496,12 @@ def test_diagonal_bed_term_is_each_components_own_from_the_scatter_beds(monkeypa
     # one simulated bed per sample and one recorded bed: the recordings' bed counts fully
     level.observed = _bed_observed(5).assign(bed=0)
     assert level.bed_variance(base, comps)[key] == pytest.approx(v * (1 + 1 / 3), rel=1e-9)
+
+
+def test_scatter_beds_is_checked_and_set_per_level():
+    """``scatter_beds`` (the cost of the bed variance) is a per-level option with a clear error."""
+    level = ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), scatter_beds=3)
+    assert level.scatter_beds == 3 and ImpactLevel.scatter_beds == 12
+    for bad in (-1, 2.5, True):
+        with pytest.raises(InputError, match="scatter_beds"):
+            ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), scatter_beds=bad)

@@ -82,7 +82,8 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
 
 def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool = True, simulator=None,
                     mechanisms=None, replicates: int = 2, cache_dir=None, grid_points: int = 5,
-                    bed_seed: int = 0, observed_beds: int | None = None, **options) -> DiagnosisResult:
+                    bed_seed: int = 0, observed_beds: int | None = None, scatter_beds: int | None = None,
+                    **options) -> DiagnosisResult:
     """Diagnose recorded impacts against the DEM model of the described soil and boulder; write the report.
 
     Parameters
@@ -114,6 +115,10 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
     observed_beds : int, optional
         Beds the recordings are spread over (default: their ``bed`` column, else 1); see
         :meth:`rockpipe.diagnose.impact.ImpactLevel.bed_variance`.
+    scatter_beds : int, optional
+        Beds of the described set-up simulated once, besides the replicates, to estimate the bed-to-bed
+        variance of the component means (default :attr:`rockpipe.diagnose.impact.ImpactLevel.scatter_beds`,
+        12; each costs one bed generation, about 2 min for a clump bed on 2 cores; 0: the replicates only).
     **options
         ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
     """
@@ -121,7 +126,8 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
     from .report import write_report
     obs = read_impact_observations(observed)
     lv = ImpactLevel(obs, setup, simulator=simulator, mechanisms=mechanisms, replicates=replicates,
-                     cache_dir=cache_dir, grid_points=grid_points, bed_seed=bed_seed, observed_beds=observed_beds)
+                     cache_dir=cache_dir, grid_points=grid_points, bed_seed=bed_seed, observed_beds=observed_beds,
+                     scatter_beds=scatter_beds)
     step, bar = _progress(progress, "impact")
     try:
         result, samples = Diagnosis(lv, seed=seed, progress=step, **options).run(lv.observed)

@@ -22,6 +22,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     imp.add_argument("--replicates", type=int, default=2, help="simulated impacts per recorded condition")
     imp.add_argument("--mechanisms", nargs="*", default=None, help="catalogue subset")
     imp.add_argument("--cache", default=None, help="cache folder of beds and impacts")
+    imp.add_argument("--scatter-beds", type=int, default=None,
+                     help="extra beds of the bed-to-bed variance, simulated once (default 12; 0: the replicates only)")
     imp.add_argument("--quiet", action="store_true", help="no progress bar")
     imp.add_argument("--json", action="store_true", help="print report.json")
     imp.set_defaults(func=_cmd_impact)
@@ -73,7 +75,8 @@ def _cmd_impact(args) -> int:
     from . import diagnose_impact
     _check_seed(args.seed)
     r = diagnose_impact(args.observed, args.setup, args.out, seed=args.seed, progress=not args.quiet,
-                        mechanisms=args.mechanisms, replicates=args.replicates, cache_dir=args.cache)
+                        mechanisms=args.mechanisms, replicates=args.replicates, cache_dir=args.cache,
+                        scatter_beds=args.scatter_beds)
     return _print(r, args.json)
 
 

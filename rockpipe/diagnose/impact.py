@@ -290,7 +290,7 @@ class ImpactLevel:
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
                  cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0,
-                 observed_beds: int | None = None):
+                 observed_beds: int | None = None, scatter_beds: int | None = None):
         from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
         if simulator is None or simulator is simulate_impacts:  # the DEM, also when passed explicitly
             simulator = simulate_impacts
@@ -313,6 +313,10 @@ class ImpactLevel:
                                           or isinstance(observed_beds, bool) or observed_beds < 1):
             raise InputError("observed_beds", observed_beds, "an integer >= 1")
         self._observed_beds_arg = observed_beds
+        if scatter_beds is not None:
+            if not isinstance(scatter_beds, (int, np.integer)) or isinstance(scatter_beds, bool) or scatter_beds < 0:
+                raise InputError("scatter_beds", scatter_beds, "an integer >= 0 (extra beds of the bed variance)")
+            self.scatter_beds = int(scatter_beds)
         self.observed = read_impact_observations(observed)
         self.setup = setup
         self.simulator = simulator
