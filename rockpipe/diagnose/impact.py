@@ -457,12 +457,22 @@ class ImpactLevel:
     def bed_variance(self, sample: pd.DataFrame, components: list[Component]) -> dict | None:
         """Bed-to-bed variance of each component's ``mean(observed) - mean(sample)`` [unit^2].
 
-        ``rho_q s_k^2 (1 / B_o + 1 / B_s)`` (:func:`bed_mean_variance`), ``s_k^2`` the sample's variance
-        of component k, ``B_s`` its beds (column ``bed``), ``B_o`` :attr:`observed_beds`, and
-        ``rho_q`` (:func:`between_bed_share`) pooled over the strata of quantity q and over the
-        sample's beds (and the recordings' beds, when they have a ``bed`` column and
-        :attr:`bed_share_from_observed` is set). None (no extra variance) when :attr:`bed_scatter` is
-        off or the sample is not spread over 2 or more beds.
+        By :attr:`bed_model`, with ``B_s`` the sample's beds (column ``bed``) and ``B_o``
+        :attr:`observed_beds`:
+
+        * ``"diagonal"`` (default): ``{key: v_k (1 / B_o + 1 / B_s)}``, ``v_k`` the variance of
+          component k's bed means beyond their sampling variance over the ``replicates +``
+          :attr:`scatter_beds` beds of the described set-up (:meth:`scatter_beds_features`; the
+          sample's own beds when there are none), the same for every sample;
+        * ``"lowrank"``: the same beds as a :class:`BedRealisations` (one bed draw shared by all
+          components);
+        * ``"share"``: ``rho_q s_k^2 (1 / B_o + 1 / B_s)`` (:func:`bed_mean_variance`), ``s_k^2`` the
+          sample's variance of component k and ``rho_q`` (:func:`between_bed_share`) pooled over the
+          strata of quantity q and over the sample's beds (and the recordings' beds, when they have a
+          ``bed`` column and :attr:`bed_share_from_observed` is set).
+
+        None (no extra variance) when :attr:`bed_scatter` is off or the sample is not spread over 2
+        or more beds.
         """
         if not self.bed_scatter or BED not in sample or sample[BED].nunique() < 2:
             return None
