@@ -227,13 +227,18 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
         if reports:
             write_report(result, samples, lv, out / f"case_{c['case']:03d}")
         rows.append(_row(c, result, _trajectory_correct(c, result, lv.bands), time.perf_counter() - t))
-        # an interrupted run keeps every finished case (as the impact level does)
-        (out / "cases_so_far.json").write_text(json.dumps(rows, indent=1, default=str))
+        _save_finished(out, rows)
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
     return rows
+
+
+def _save_finished(out: Path, rows: list[dict]) -> None:
+    """Write the finished cases to ``out/cases_so_far.json`` (an interrupted run keeps them and resumes
+    after them at the trajectory level, :func:`_finished_cases`)."""
+    (out / "cases_so_far.json").write_text(json.dumps(rows, indent=1, default=str))
 
 
 def _finished_cases(out: Path, specs: list[dict]) -> list[dict]:
@@ -375,7 +380,7 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
         rows.append(_row(c, result, correct, time.perf_counter() - t))
         log.info("impact case %d (%s %s): %s, %.0f s", c["case"], c["kind"], c["value"], rows[-1]["predicted"],
                  rows[-1]["seconds"])
-        (out / "cases_so_far.json").write_text(json.dumps(rows, indent=1, default=str))
+        _save_finished(out, rows)
         if bar is not None:
             bar.update(1)
     if bar is not None:
