@@ -529,32 +529,39 @@ def test_goodness_of_fit_accepts_the_generating_model_and_rejects_a_mimic(slope)
     assert not sets[0].stops.equals(sets[1].stops)            # each set its own boulders
 
 
+def _modelled(base_ll, ll, *, ensemble=True, chi2=0.0, **entry):
+    """A :class:`Modelled` stand-in of pointwise log-likelihood ``ll`` (draws, n) and deviance ``chi2``,
+    its PSIS-LOO compared with ``base_ll``; an ensemble has 3 parts."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.core import Modelled
+    m = Modelled(dict(entry), None, SimpleNamespace(parts=(1, 2, 3) if ensemble else ()), None, chi2, None,
+                 None, {}, ll)
+    m.loo = loo_compare(base_ll, ll)
+    return m
+
+
+def _centred(rng, sd, n=300):
+    """Zero-mean pointwise noise (1, n) of standard deviation ``sd``: a pairwise SE of about sd sqrt(n)."""
+    e = rng.normal(0.0, sd, (1, n))
+    return e - e.mean()
+
+
 def test_an_ensemble_is_named_over_a_deterministic_candidate_only_when_clearly_better():
     """One-standard-error rule: a random-field ensemble within one SE of an explaining deterministic
     candidate is not named; clearly better, it is."""
     from types import SimpleNamespace
 
-    from rockpipe.diagnose.core import Diagnosis, Modelled
+    from rockpipe.diagnose.core import Diagnosis
 
     rng = np.random.default_rng(3)
     base = rng.normal(-2.0, 0.5, (20, 300))
-
-    def modelled(name, ll, ensemble):
-        fitted = SimpleNamespace(parts=(1, 2, 3) if ensemble else ())
-        m = Modelled({"mechanism": name}, None, fitted, None, 0.0, None, None, {}, ll)
-        m.loo = loo_compare(base, ll)
-        return m
-
-    def centred(sd):
-        e = rng.normal(0.0, sd, (1, 300))
-        return e - e.mean()
-
-    forest_ll = base + 0.05 + centred(0.3)
-    forest = modelled("forest", forest_ll, False)
+    forest_ll = base + 0.05 + _centred(rng, 0.3)
+    forest = _modelled(base, forest_ll, ensemble=False, mechanism="forest")
     # +9 nats over the forest with a pairwise SE of about 0.4 sqrt(300) = 6.9 (more than 1, less than
     # ENSEMBLE_MARGIN_SE = 2 standard errors); then +30
-    rough_close = modelled("terrain_roughness", forest_ll + 0.03 + centred(0.4), True)
-    rough_far = modelled("terrain_roughness", forest_ll + 0.1 + centred(0.4), True)
+    rough_close = _modelled(base, forest_ll + 0.03 + _centred(rng, 0.4), mechanism="terrain_roughness")
+    rough_far = _modelled(base, forest_ll + 0.1 + _centred(rng, 0.4), mechanism="terrain_roughness")
     d = Diagnosis(SimpleNamespace(), seed=0)
     assert rough_close.loo["elpd_diff"] > forest.loo["elpd_diff"]        # the ensemble scores higher ...
     assert d._choose([forest, rough_close]) is forest                    # ... but within one SE
@@ -644,27 +651,16 @@ def test_a_psis_loo_tie_of_the_same_kind_is_broken_by_the_deviance():
     deviance."""
     from types import SimpleNamespace
 
-    from rockpipe.diagnose.core import TIE_SE, Diagnosis, Modelled
+    from rockpipe.diagnose.core import TIE_SE, Diagnosis
 
     rng = np.random.default_rng(5)
     base = rng.normal(-2.0, 0.5, (20, 300))
-
-    def modelled(location, ll, chi2):
-        m = Modelled({"mechanism": "terrain_roughness", "location": location}, None,
-                     SimpleNamespace(parts=(1, 2, 3)), None, chi2, None, None, {}, ll)
-        m.loo = loo_compare(base, ll)
-        return m
-
-    def centred(sd):
-        e = rng.normal(0.0, sd, (1, 300))
-        return e - e.mean()
-
-    lead_ll = base + 0.2 + centred(0.3)
-    leader = modelled("band 104-156 m", lead_ll, 150.0)
+    lead_ll = base + 0.2 + _centred(rng, 0.3)
+    leader = _modelled(base, lead_ll, chi2=150.0, location="band 104-156 m")
     # 3 nats behind with a pairwise SE of about 0.4 sqrt(300) = 6.9: a tie, and a lower deviance
-    close = modelled("band 78-130 m", lead_ll - 0.01 + centred(0.4), 116.0)
+    close = _modelled(base, lead_ll - 0.01 + _centred(rng, 0.4), chi2=116.0, location="band 78-130 m")
     # 60 nats behind (more than TIE_SE standard errors): not a tie, even with the lowest deviance
-    far = modelled("band 52-104 m", lead_ll - 0.2 + centred(0.4), 90.0)
+    far = _modelled(base, lead_ll - 0.2 + _centred(rng, 0.4), chi2=90.0, location="band 52-104 m")
     d = Diagnosis(SimpleNamespace(), seed=0)
     assert leader.loo["elpd_diff"] > close.loo["elpd_diff"] > far.loo["elpd_diff"]
     assert d._choose([leader, close]) is close
