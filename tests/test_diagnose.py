@@ -700,3 +700,36 @@ def test_an_interrupted_benchmark_resumes_after_its_finished_cases(tmp_path):
     assert [r["case"] for r in _finished_cases(tmp_path, specs)] == [0]
     (tmp_path / "cases_so_far.json").write_text("{not json")
     assert _finished_cases(tmp_path, specs) == []
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known (session 6): the line-record PSIS-LOO scores the hidden forest "
+                                       "+101.6 and zone 1 dissipation +307.4 (line L60); docs/diagnose.md, seed 7717")
+def test_the_generating_forest_predicts_its_recordings_at_least_as_well_as_a_mimic(tmp_path):
+    """Oracle check of the trajectory PSIS-LOO: recordings of a forest (seed 7717 case 14 of the blind
+    benchmark, 835 stems/ha at s 16-77 m) must not be predicted clearly better (by 2 pairwise standard
+    errors) by a zone dissipation than by the forest that generated them."""
+    from rockpipe.diagnose import benchmark as B
+    from rockpipe.diagnose.name import Candidate
+    from rockpipe.diagnose.synthetic import write_synthetic_scenario
+    from rockpipe.diagnose.trajectory import TRAJECTORY_MECHANISMS, TrajectoryLevel, band_polygon
+
+    path = write_synthetic_scenario(tmp_path / "scenario")
+    lv = TrajectoryLevel(path, n_boulders=B.N_SIMULATED)
+    gen = TrajectoryLevel(path, n_boulders=B.N_OBSERVED)
+    lv.simulate(None, None, 0)
+    gen._axis, gen.l_ref, gen.pass_distances, gen.bands = lv._axis, lv.l_ref, lv.pass_distances, lv.bands
+    case = B.trajectory_cases(20, 7717, lv)[14]
+    assert case["kind"] == "forest"
+    obs = B.trajectory_observations(case, gen)
+
+    def candidate(name, spec):
+        m = TRAJECTORY_MECHANISMS[name]
+        return Candidate(name, "x", m.parameter, m.units, m.baseline, m.allowed, (), "", spec)
+
+    forest = candidate("forest", {"band": case["area"], "polygon": band_polygon(lv._origin, lv._axis, *case["area"])})
+    zone = candidate("zone_dissipation", {"zone": 1})
+    ll_forest = lv.log_likelihood(obs, lv.simulate(forest, case["value"], 7), 20)
+    ll_zone = lv.log_likelihood(obs, lv.simulate(zone, 0.121, 7), 20)
+    cmp = loo_compare(ll_forest, ll_zone)              # elpd(zone) - elpd(forest)
+    assert cmp["elpd_diff"] <= 2.0 * cmp["dse"]
