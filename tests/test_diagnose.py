@@ -703,12 +703,11 @@ def test_an_interrupted_benchmark_resumes_after_its_finished_cases(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known (session 6): the line-record PSIS-LOO scores the hidden forest "
-                                       "+101.6 and zone 1 dissipation +307.4 (line L60); docs/diagnose.md, seed 7717")
 def test_the_generating_forest_predicts_its_recordings_at_least_as_well_as_a_mimic(tmp_path):
     """Oracle check of the trajectory PSIS-LOO: recordings of a forest (seed 7717 case 14 of the blind
     benchmark, 835 stems/ha at s 16-77 m) must not be predicted clearly better (by 2 pairwise standard
-    errors) by a zone dissipation than by the forest that generated them."""
+    errors) by a zone dissipation than by the forest that generated them (before the broad component
+    of the kernel density carried the recording resolution: forest +101.6, zone 1 +307.4)."""
     from rockpipe.diagnose import benchmark as B
     from rockpipe.diagnose.name import Candidate
     from rockpipe.diagnose.synthetic import write_synthetic_scenario
@@ -733,3 +732,18 @@ def test_the_generating_forest_predicts_its_recordings_at_least_as_well_as_a_mim
     ll_zone = lv.log_likelihood(obs, lv.simulate(zone, 0.121, 7), 20)
     cmp = loo_compare(ll_forest, ll_zone)              # elpd(zone) - elpd(forest)
     assert cmp["elpd_diff"] <= 2.0 * cmp["dse"]
+
+
+def test_the_broad_component_is_never_sharper_than_a_kernel():
+    """Recordings and simulation all alike in one dimension (every boulder rolls past a line: height 0):
+    the log density is that of the kernel with the recording resolution, not of a broad component
+    of 4 x their (zero) spread."""
+    rng = np.random.default_rng(2)
+    obs = np.column_stack([np.zeros(200), rng.normal(4.0, 0.5, 200)])
+    sim = np.column_stack([np.zeros(3000), rng.normal(4.0, 0.5, 3000)])
+    ll = kde_log_likelihood(obs, sim, 1, bootstrap=False, resolution=(0.1, 0.05))[0]
+    # the height factor of the density is about the kernel's N(0; 0, 0.1), log 3.99 = 1.38 (the energy
+    # factor differs a little: a 1-D bandwidth); a spike of 4 x zero spread gave it about log(0.01 x 10^4)
+    height_factor = -0.5 * np.log(2 * np.pi * 0.1 ** 2)
+    energy = kde_log_likelihood(obs[:, 1:], sim[:, 1:], 1, bootstrap=False, resolution=(0.05,))[0]
+    assert np.max(ll - energy) < height_factor + 0.5

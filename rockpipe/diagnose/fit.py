@@ -149,6 +149,13 @@ def kde_log_likelihood(obs: np.ndarray, sim: np.ndarray, draws: int = 20, outlie
     pooled = np.concatenate([obs, sim]) if len(sim) else obs
     cov = np.atleast_2d(np.cov(pooled.T)) if len(pooled) > 1 else np.eye(k)
     cov = 4.0 * cov + 1e-9 * np.eye(k)
+    if resolution is not None:
+        # the broad component must never be sharper than a kernel: where the recordings and the
+        # simulation are all alike in one dimension (every boulder rolls past a line, height 0) a
+        # broad covariance of 4 x their tiny spread was a spike worth log(0.01 x 10^4) per recording,
+        # and a model without a single flying boulder there scored 212 nats above the forest that
+        # made the recordings (seed 7717 case 14, line L60)
+        cov = cov + np.diag(np.broadcast_to(np.asarray(resolution, float), (k,)) ** 2)
     broad = stats.multivariate_normal(pooled.mean(0), cov, allow_singular=True).logpdf(obs)
     broad = np.broadcast_to(np.atleast_1d(broad), (n_obs,))
     out = np.tile(broad + np.log(outlier), (draws, 1))
