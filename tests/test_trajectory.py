@@ -121,6 +121,34 @@ def test_energy_never_increases_when_dissipative():
             assert np.all(imp.E_out <= imp.E_in * (1 + 1e-9) + 1e-9)
 
 
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_first_crossing_points_lie_on_the_line_where_the_boulder_passed(engine):
+    surf = _slope(n=(200, 100))
+    zones = Zones.uniform(SoilParams(0.3, "disc"))
+    rel = Release(points=[[5.0, 50.0]], volume=("normal", 0.8, 0.15), fall_height=5.0)
+    # a line across the slope and one bent line: the crossing point is on one of its segments
+    lines = [[[60, 0], [60, 100]], [[90, 0], [100, 50], [90, 100]]]
+    r = simulate(surf, zones, rel, default_test_law(), 200, seed=2, lines=lines, engine=engine, record_paths=200)
+    xy = r.line_first_xy
+    assert xy.shape == (200, 2, 2)
+    assert np.array_equal(np.isfinite(xy[..., 0]), r.line_crossed)
+    c0 = r.line_crossed[:, 0]
+    assert c0.mean() > 0.9
+    np.testing.assert_allclose(xy[c0, 0, 0], 60.0, atol=1e-9)
+    c1 = r.line_crossed[:, 1]
+    p1 = xy[c1, 1]
+    on_a = np.abs((p1[:, 0] - 90) * 50 - (p1[:, 1] - 0) * 10) / np.hypot(10, 50)
+    on_b = np.abs((p1[:, 0] - 100) * 50 - (p1[:, 1] - 50) * -10) / np.hypot(10, 50)
+    assert np.all(np.minimum(on_a, on_b) < 1e-6)
+    # the recorded path passes the same point: its lateral position where x first reaches 60
+    for b in np.nonzero(c0)[0][:20]:
+        path = r.paths[r.paths.boulder == b].sort_values("t")
+        t_first = r.line_first_time[b, 0]
+        before = path[path.t <= t_first].iloc[-1]
+        assert before.x <= 60.0 + 1e-9
+        assert abs(xy[b, 0, 1] - before.y) < 3.0       # within one step of the path sample before it
+
+
 def test_matrix_law_interpolation_and_clamp():
     M1 = np.zeros(9); M1[0] = 0.6
     M5 = np.zeros(9); M5[0] = 0.8

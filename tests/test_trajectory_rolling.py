@@ -69,6 +69,7 @@ def test_rolling_accelerates_on_a_steep_plane_and_zone_mu_applies():
         v = np.sqrt(first.Vre_t ** 2 + 2 * a * s)
         assert r.line_ecmax[0, 0] == pytest.approx(0.5 * r.mass[0] * v ** 2, rel=1e-6)
         assert r.line_hmax[0, 0] == 0.0                                       # rolling: the centre is on the ground
+        np.testing.assert_allclose(r.line_first_xy[0, 0], [80.0, 10.0], atol=1e-6)   # straight down the plane
         out[mu] = r.line_ecmax[0, 0]
     assert out[0.2] > out[0.4]
     with pytest.raises(InputError, match="mu_roll"):

@@ -80,6 +80,8 @@ class SimulationResult:
     line_crossed, line_hmax, line_ecmax, line_first_time : ndarray (n, n_lines)
         Evaluation-line crossings: crossed at least once, H^max [m],
         Ec^max [J] (translational) over the crossings, first crossing time [s].
+    line_first_xy : ndarray (n, n_lines, 2) or None
+        Where the boulder first crossed each line: x, y [m] (NaN: never crossed).
     n_clamped : int
         Impacts whose R_b/R_m was clamped to the fitted range of the law.
     n_capped : int
@@ -114,6 +116,7 @@ class SimulationResult:
     settings: dict = field(default_factory=dict)
     n_steps: np.ndarray | None = None
     n_capped: int = 0
+    line_first_xy: np.ndarray | None = None
 
     @property
     def n_boulders(self) -> int:
@@ -255,7 +258,7 @@ class _NumpyRoller:
             st = np.array([float(t)])
             cnt = np.array([0, 0, steps], np.int64)
             lines = (np.zeros((1, self.nl), bool), np.full((1, self.nl), np.nan), np.full((1, self.nl), np.nan),
-                     np.full((1, self.nl), np.nan))
+                     np.full((1, self.nl), np.nan), np.full((1, self.nl, 2), np.nan))
             cb, cE, cH = np.empty((1, cap), np.int64), np.empty((1, cap)), np.empty((1, cap))
             pb = np.empty((1, cap if rec else 0, self.kn.N_PATH_COLS))
             code = self.kn.roll(0, b, self.state.copy(), pp, vv, oo, tri, st, float(R), float(m), *self.ter,
@@ -431,6 +434,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
     l_h = np.full((n, nl), np.nan)
     l_e = np.full((n, nl), np.nan)
     l_t = np.full((n, nl), np.nan)
+    l_xy = np.full((n, nl, 2), np.nan)
     cell_rows, imp_rows, path_rows = [], [], []
     if record_paths:
         rec = np.nonzero(~bad[:record_paths])[0]
@@ -448,7 +452,7 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         steps = res["n_steps"]
         max_energy = res["max_energy"]
         n_capped = int(res["n_capped"].sum())
-        l_cross, l_h, l_e, l_t = res["l_cross"], res["l_h"], res["l_e"], res["l_t"]
+        l_cross, l_h, l_e, l_t, l_xy = res["l_cross"], res["l_h"], res["l_e"], res["l_t"], res["l_xy"]
         cell_rows = [res["cell"]]
         imp_rows = [res["impacts"]]
         path_rows = [res["paths"]]
@@ -486,7 +490,14 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
         hv, ev, tv = l_h.reshape(-1), l_e.reshape(-1), l_t.reshape(-1)
         np.fmax.at(hv, flat, H)
         np.fmax.at(ev, flat, E)
-        np.fmin.at(tv, flat, t0[b] + tc)
+        tcross = t0[b] + tc
+        # the first crossing's point: of the crossings earlier than the one kept so far, the earliest
+        # (ordered latest first, so a repeated index keeps the earliest in numpy's assignment order)
+        earlier = ~(tcross >= tv[flat])
+        order = np.argsort(-tcross[earlier], kind="stable")
+        xy = l_xy.reshape(-1, 2)
+        xy[flat[earlier][order]] = pc[earlier][order][:, :2]
+        np.fmin.at(tv, flat, tcross)
 
     def finish(idx, code, T):
         reason[idx] = code
@@ -585,10 +596,13 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                 cell_rows.append((bq * ncell + cells_q[0], cells_q[1], cells_q[2]))
                 max_energy[bq] = max(max_energy[bq], E_hi)
                 if nl:
-                    lc, lh, le, lt = lines_q
+                    lc, lh, le, lt, lxy = lines_q
                     l_cross[bq] |= lc
                     l_h[bq] = np.fmax(l_h[bq], lh)
                     l_e[bq] = np.fmax(l_e[bq], le)
+                    first = ~(lt >= l_t[bq])              # crossed first while rolling (NaN: not crossed)
+                    first &= np.isfinite(lt)
+                    l_xy[bq][first] = lxy[first]
                     l_t[bq] = np.fmin(l_t[bq], lt)
                 if len(path_q):
                     path_rows.append(path_q)
@@ -664,6 +678,6 @@ def simulate(terrain: TriSurface, zones: Zones, release: Release, bounce_law: Bo
                             max_energy=max_energy, impacts=imp, paths=paths, cell_grid=grid,
                             pass_count=pass_count, energy_max=e_max.reshape(grid.nrows, grid.ncols),
                             height_max=h_max.reshape(grid.nrows, grid.ncols), cell_records=cell_df,
-                            line_crossed=l_cross, line_hmax=l_h, line_ecmax=l_e, line_first_time=l_t,
+                            line_crossed=l_cross, line_hmax=l_h, line_ecmax=l_e, line_first_time=l_t, line_first_xy=l_xy,
                             n_clamped=int(bounce_law.n_clamped), settings=settings, n_steps=np.asarray(steps),
                             n_capped=n_capped)

@@ -144,14 +144,16 @@ def _call(shared, idx, states, P, V, radius, mass, upar, cap_i, cap_c, cap_p):
              n_imp=np.zeros(m, np.int64), n_steps=np.zeros(m, np.int64), max_energy=np.zeros(m),
              n_clamped=np.zeros(m, np.int64), n_capped=np.zeros(m, np.int64), err=np.zeros(m, np.int64),
              l_cross=np.zeros((m, nl), bool),
-             l_h=np.full((m, nl), np.nan), l_e=np.full((m, nl), np.nan), l_t=np.full((m, nl), np.nan))
+             l_h=np.full((m, nl), np.nan), l_e=np.full((m, nl), np.nan), l_t=np.full((m, nl), np.nan),
+             l_xy=np.full((m, nl, 2), np.nan))
     bufs = (np.empty((m, cap_i, kn.N_IMP_COLS)), np.zeros(m, np.int64), np.empty((m, cap_c), np.int64),
             np.empty((m, cap_c)), np.empty((m, cap_c)), np.zeros(m, np.int64),
             np.empty((m, cap_p, kn.N_PATH_COLS)), np.zeros(m, np.int64))
     with _KERNEL_LOCK:
         kn.run_chunk(idx, states, P, V, radius, mass, upar, *shared["args"],
                      o["reason"], o["stop_pos"], o["stop_time"], o["n_imp"], o["n_steps"], o["max_energy"],
-                     o["n_clamped"], o["n_capped"], o["err"], o["l_cross"], o["l_h"], o["l_e"], o["l_t"], *bufs)
+                     o["n_clamped"], o["n_capped"], o["err"], o["l_cross"], o["l_h"], o["l_e"], o["l_t"],
+                     o["l_xy"], *bufs)
     return o, bufs
 
 
@@ -290,7 +292,8 @@ def run(surf, zones, law, pos, vel, radius, mass, params, seed, *, S0, S1, seg_l
                n_imp=np.zeros(n, np.int64), n_steps=np.zeros(n, np.int64), max_energy=np.zeros(n),
                n_clamped=np.zeros(n, np.int64), n_capped=np.zeros(n, np.int64), err=np.zeros(n, np.int64),
                l_cross=np.zeros((n, nl), bool),
-               l_h=np.full((n, nl), np.nan), l_e=np.full((n, nl), np.nan), l_t=np.full((n, nl), np.nan))
+               l_h=np.full((n, nl), np.nan), l_e=np.full((n, nl), np.nan), l_t=np.full((n, nl), np.nan),
+               l_xy=np.full((n, nl, 2), np.nan))
     imp_rows, cells, path_rows = [], [], []
     for idx, parts in results:
         for pos_, (o, imp, cell, pth) in parts:

@@ -259,11 +259,12 @@ def _path_row(k, nP, path_buf, b, t, p, v, kind):
 
 
 @njit(cache=True, inline="always")
-def _line_record(k, li, H, E, t, l_cross, l_h, l_e, l_t):
+def _line_record(k, li, H, E, t, xc, yc, l_cross, l_h, l_e, l_t, l_xy):
     """Merge one crossing of evaluation line ``li`` into boulder slot ``k``'s maxima.
 
-    Passing height ``H`` [m] (NaN: no terrain below, not counted), energy ``E`` [J] and time ``t`` [s]:
-    H^max and Ec^max are kept, the first time is the smallest; the flight and the rolling phase share it.
+    Passing height ``H`` [m] (NaN: no terrain below, not counted), energy ``E`` [J], time ``t`` [s] and
+    crossing point ``xc, yc`` [m]: H^max and Ec^max are kept, the first time is the smallest and the
+    point is the first crossing's; the flight and the rolling phase share it.
     """
     l_cross[k, li] = True
     if not np.isnan(H) and (np.isnan(l_h[k, li]) or H > l_h[k, li]):
@@ -272,6 +273,8 @@ def _line_record(k, li, H, E, t, l_cross, l_h, l_e, l_t):
         l_e[k, li] = E
     if np.isnan(l_t[k, li]) or t < l_t[k, li]:
         l_t[k, li] = t
+        l_xy[k, li, 0] = xc
+        l_xy[k, li, 1] = yc
 
 
 @njit(cache=True, inline="always")
@@ -296,7 +299,7 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
          zkind, zgp, zncols, znrows, zidx, zdefault, zmu, zdiss,
          fidx, f_rate, f_dbh, f_ht, f_loss, tau,
          S0, S1, seg_line, vn_min, vn_roll, max_steps, rec, g,
-         cnt, l_cross, l_h, l_e, l_t, cell_bk, cell_E, cell_H, path_buf):
+         cnt, l_cross, l_h, l_e, l_t, l_xy, cell_bk, cell_E, cell_H, path_buf):
     """Rolling phase of boulder slot ``k`` from ``p`` (on triangle ``tri``) with velocity ``v`` (in its plane).
 
     Per step (one facet and one cell at a time): acceleration
@@ -423,7 +426,7 @@ def roll(k, b, s, p, v, om, tri, st, R, m,
                         vcx, vcy, vcz = v[0] + a[0] * tc, v[1] + a[1] * tc, v[2] + a[2] * tc
                         Ec = 0.5 * m * (vcx * vcx + vcy * vcy + vcz * vcz)
                         # rolling: the centre is on the surface, passing height 0
-                        _line_record(k, seg_line[si], 0.0, Ec, st[0] + tc, l_cross, l_h, l_e, l_t)
+                        _line_record(k, seg_line[si], 0.0, Ec, st[0] + tc, xc, yc, l_cross, l_h, l_e, l_t, l_xy)
         for q in range(3):
             p[q] += v[q] * te + 0.5 * a[q] * te * te
             v[q] += a[q] * te
@@ -596,7 +599,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
          vn_min, stop_energy, stop_speed, max_impacts, max_steps, record_paths, record_impacts, friction, vn_roll,
          energy_cap, g,
          reason, stop_pos, stop_time, n_imp, n_steps, max_energy, n_clamped, n_capped, err,
-         l_cross, l_h, l_e, l_t,
+         l_cross, l_h, l_e, l_t, l_xy,
          imp_buf, imp_n, cell_bk, cell_E, cell_H, cell_n, path_buf, path_n):
     cap_i = imp_buf.shape[1]
     K = table.shape[1]
@@ -794,7 +797,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
                         vzc = vz - g * tc
                         Hc = zc - _height(table, plane, tp0, minv, gp, ncols, nrows, xc, yc)
                         Ec = 0.5 * m * (h2 + vzc * vzc)
-                        _line_record(k, seg_line[si], Hc, Ec, t0 + tc, l_cross, l_h, l_e, l_t)
+                        _line_record(k, seg_line[si], Hc, Ec, t0 + tc, xc, yc, l_cross, l_h, l_e, l_t, l_xy)
         if left:
             code = 2
             T_end = T
@@ -997,7 +1000,7 @@ def _one(k, b, s, P, V, radius, mass, u_par,
                           zkind, zgp, zncols, znrows, zidx, zdefault, zmu, zdiss,
                           fidx, f_rate, f_dbh, f_ht, f_loss, tau,
                           S0, S1, seg_line, vn_min, vn_roll, max_steps, rec, g,
-                          cnt, l_cross, l_h, l_e, l_t, cell_bk, cell_E, cell_H, path_buf)
+                          cnt, l_cross, l_h, l_e, l_t, l_xy, cell_bk, cell_E, cell_H, path_buf)
                 t0 = st[0]
                 if rc == ROLL_STOPPED:
                     code = 1

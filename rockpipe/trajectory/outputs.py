@@ -247,14 +247,16 @@ def write_outputs(result: SimulationResult, folder: str | Path, terrain: TriSurf
     for k, name in enumerate(names):
         cr = result.line_crossed[:, k]
         b = np.nonzero(cr)[0]
+        xy = result.line_first_xy
         for i in b:
+            x1, y1 = (np.nan, np.nan) if xy is None else xy[i, k]
             rows.append((name, k, int(i), result.line_hmax[i, k], result.line_ecmax[i, k],
-                         result.line_first_time[i, k], result.radius[i], result.mass[i]))
+                         result.line_first_time[i, k], x1, y1, result.radius[i], result.mass[i]))
         h, e = result.line_hmax[b, k], result.line_ecmax[b, k]
         summary.append({"line": name, "n_crossed": int(cr.sum()), "fraction": float(cr.mean()) if n else 0.0,
                         **_stats(h, "H_max"), **_stats(e, "Ec_max")})
-    pd.DataFrame(rows, columns=["line", "line_index", "boulder", "H_max", "Ec_max", "t_first", "radius",
-                                "mass"]).to_csv(out / "lines.csv", index=False)
+    pd.DataFrame(rows, columns=["line", "line_index", "boulder", "H_max", "Ec_max", "t_first", "x_first",
+                                "y_first", "radius", "mass"]).to_csv(out / "lines.csv", index=False)
     pd.DataFrame(summary, columns=["line", "n_crossed", "fraction", "H_max_mean", "H_max_p50", "H_max_p95",
                                    "H_max_p99", "H_max_max", "Ec_max_mean", "Ec_max_p50", "Ec_max_p95",
                                    "Ec_max_p99", "Ec_max_max"]).to_csv(out / "lines_summary.csv", index=False)
