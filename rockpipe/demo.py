@@ -568,8 +568,9 @@ N_RECORDED = 200
 def synthetic_recordings(scenario, hidden: dict, n: int, seed: int) -> pd.DataFrame:
     """Field recordings made by ``scenario`` with one hidden mechanism switched on (seeded).
 
-    Rows without ``line``: stop points ``x, y`` [m]; rows with ``line``: ``height`` [m], ``energy`` [kJ]
-    and ``speed`` [m/s] at the line (the observation schema of :mod:`rockpipe.diagnose`).
+    Rows without ``line``: stop points ``x, y`` [m]; rows with ``line``: ``height`` [m], ``energy`` [kJ],
+    ``speed`` [m/s] and the crossing point ``x, y`` [m] at the line (the observation schema of
+    :mod:`rockpipe.diagnose`).
     """
     from .diagnose.trajectory import TrajectoryLevel
 
@@ -581,7 +582,7 @@ def synthetic_recordings(scenario, hidden: dict, n: int, seed: int) -> pd.DataFr
                         f"the catalogue of this scenario: {[(c.mechanism, c.location) for c in level.candidates()]}")
     sample = level.simulate(cand, hidden["value"], seed)
     stops = sample.stops[["x", "y"]].assign(line=None, height=np.nan, energy=np.nan, speed=np.nan)
-    lines = sample.lines.assign(x=np.nan, y=np.nan)
+    lines = sample.lines
     return pd.concat([stops, lines], ignore_index=True)[["line", "x", "y", "height", "energy", "speed"]]
 
 

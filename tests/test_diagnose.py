@@ -345,6 +345,31 @@ def test_trajectory_observations_are_validated(slope):
         read_trajectory_observations(pd.DataFrame({"line": ["L60"], "height": [-1.0], "energy": [3.0]}), ["L60"])
 
 
+def test_line_crossing_points_are_read_checked_and_become_components(slope):
+    from rockpipe.diagnose.trajectory import TrajectorySample, read_trajectory_observations
+    path, level, gen = slope
+    obs = gen.simulate(None, None, 4245)
+    assert obs.has_crossings                      # the engine records where each boulder crossed a line
+    df = pd.concat([obs.stops.assign(line=""), obs.lines[["line", "height", "energy", "x", "y"]]],
+                   ignore_index=True)
+    back = read_trajectory_observations(df, level.line_names)
+    assert back.has_crossings
+    np.testing.assert_allclose(back.line_crossings("L60"), obs.line_crossings("L60"))
+    keys = {c.key for c in level.components(back, level.simulate(None, None, 0))}
+    assert ("crossing_lateral", "line L60") in keys and ("crossing_dispersion", "line L120") in keys
+    f = level.features(back)
+    np.testing.assert_allclose(f[("crossing_lateral", "line L60")], level.sl(obs.line_crossings("L60"))[1])
+    # without crossing points there are no crossing components (recordings of heights and energies only)
+    plain = read_trajectory_observations(df.drop(columns=["x", "y"]).iloc[len(obs.stops):], level.line_names)
+    assert not plain.has_crossings
+    assert not any(c.quantity.startswith("crossing_") for c in level.components(plain, level.simulate(None, None, 0)))
+    # a crossing point with one coordinate is an error that names the columns
+    bad = df.copy()
+    bad.loc[len(obs.stops), "y"] = np.nan
+    with pytest.raises(InputError, match="crossing x, y"):
+        read_trajectory_observations(bad, level.line_names)
+
+
 def test_benchmark_scores_and_confusion():
     from rockpipe.diagnose.benchmark import format_confusion, overlap, summarize
     rows = [{"kind": "null", "predicted": "consistent", "verdict": "consistent", "named": None, "correct": True,

@@ -397,6 +397,14 @@ class Diagnosis:
         level a grain shape led a contact damping of 0.60 by 0.9 nats with a higher deviance.
         Each candidate's entry gets ``loo_vs_chosen`` (elpd difference and SE to the named one).
         """
+        pairs = {}
+
+        def versus(ref, m) -> dict:                 # one pairwise comparison per pair (ties, then the chosen)
+            if (id(ref), id(m)) not in pairs:
+                cmp = fitmod.loo_compare(ref.ll, m.ll, names=("reference", "other"))
+                pairs[id(ref), id(m)] = {"elpd_diff": cmp["elpd_diff"], "dse": cmp["dse"]}
+            return dict(pairs[id(ref), id(m)])
+
         best = max(explaining, key=lambda m: m.loo["elpd_diff"])
         plain = [m for m in explaining if not m.ensemble]
         chosen = best
@@ -412,15 +420,13 @@ class Diagnosis:
         # 6421 re-run in session 6 where the lowest deviance was right in 5
         ties = [m for m in explaining if m is not chosen and m.ensemble == chosen.ensemble]
         for m in ties:
-            cmp = fitmod.loo_compare(chosen.ll, m.ll, names=("leader", "other"))
-            m.entry["loo_vs_leader"] = {"elpd_diff": cmp["elpd_diff"], "dse": cmp["dse"]}
+            m.entry["loo_vs_leader"] = versus(chosen, m)
         tied = [chosen] + [m for m in ties if m.entry["loo_vs_leader"]["elpd_diff"]
                            >= -TIE_SE * m.entry["loo_vs_leader"]["dse"]]
         chosen = min(tied, key=lambda m: m.chi2)
         for m in explaining:
             if m is not chosen:
-                cmp = fitmod.loo_compare(chosen.ll, m.ll, names=("chosen", "other"))
-                m.entry["loo_vs_chosen"] = {"elpd_diff": cmp["elpd_diff"], "dse": cmp["dse"]}
+                m.entry["loo_vs_chosen"] = versus(chosen, m)
         return chosen
 
     def _goodness_of_fit(self, observed, cand, value, fit_f, rv, comps, chi2_obs) -> dict | None:

@@ -2,7 +2,7 @@
 
 Observations (:func:`read_trajectory_observations`): stop points ``x, y``
 [m] and/or evaluation-line records ``line, height`` [m], ``energy`` [kJ],
-optional ``speed`` [m/s]. The scenario is a ``rockpipe trajectory run``
+optional ``speed`` [m/s] and optional crossing point ``x, y`` [m]. The scenario is a ``rockpipe trajectory run``
 TOML file (:func:`rockpipe.trajectory.scenario.load_scenario`).
 
 Quantities (stratum in brackets): runout ``s`` and lateral position ``l``
@@ -14,7 +14,8 @@ realisation makes), the fraction of
 boulders passing beyond distance ``d`` along the slope (five distances:
 the baseline's 10-90 % runout quantiles), the fraction stopping in each
 zone, and per evaluation line: H^max [m], its dispersion ``|H - median H|``,
-Ec^max [kJ], speed [m/s] and the fraction of boulders crossing it.
+Ec^max [kJ], speed [m/s], the fraction of boulders crossing it and, where the
+crossing points are recorded, their lateral position ``l`` and its dispersion.
 
 Mechanisms (:data:`TRAJECTORY_MECHANISMS`): ``zone_dissipation`` (per
 zone), ``forest`` and ``terrain_roughness`` (per band along the slope), and
@@ -122,7 +123,8 @@ class TrajectorySample:
     stops : pandas.DataFrame
         Stop points: x, y [m] (empty when not observed).
     lines : pandas.DataFrame
-        Line records: line (name), height [m], energy [kJ], speed [m/s] (NaN when not measured).
+        Line records: line (name), height [m], energy [kJ], speed [m/s], and x, y [m] of the (first)
+        crossing point (NaN, or no column, when not measured).
     n_released : int
         Boulders released (the number of stop points when observed).
     parts : tuple of TrajectorySample
@@ -143,6 +145,24 @@ class TrajectorySample:
                            rec["speed"].to_numpy(float))
         return cache[name]
 
+    def line_crossings(self, name: str) -> np.ndarray:
+        """(n, 2) recorded crossing points x, y [m] of line ``name`` (the records that have one; cached)."""
+        cache = self.__dict__.setdefault("_crossings", {})
+        if name not in cache:
+            if {"x", "y"} <= set(self.lines.columns):
+                rec = self.lines[self.lines["line"].to_numpy() == name]
+                xy = rec[["x", "y"]].to_numpy(float)
+                cache[name] = xy[np.isfinite(xy).all(1)]
+            else:
+                cache[name] = np.zeros((0, 2))
+        return cache[name]
+
+    @property
+    def has_crossings(self) -> bool:
+        """Are crossing points recorded for the line records?"""
+        return len(self.lines) > 0 and {"x", "y"} <= set(self.lines.columns) and \
+            bool(np.isfinite(self.lines["x"].to_numpy(float)).any())
+
     @property
     def has_stops(self) -> bool:
         return len(self.stops) > 0
@@ -156,7 +176,8 @@ def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
     """Observed field recordings from a CSV path or a DataFrame (schema in docs/diagnose.md).
 
     A row with a ``line`` value is a line record (``height`` [m], ``energy`` [kJ], optional
-    ``speed`` [m/s]); a row without one is a stop point (``x``, ``y`` [m]).
+    ``speed`` [m/s], optional ``x``, ``y`` [m]: where the boulder crossed the line, e.g. from the
+    images of a camera along it); a row without one is a stop point (``x``, ``y`` [m]).
     """
     df = read_observed_table(source)
     if "line" not in df.columns and not {"x", "y"} <= set(df.columns):
@@ -176,7 +197,8 @@ def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
             raise InputError("observed x, y", f"row {int(np.nonzero(bad)[0][0])}", "finite coordinates [m]")
         stops_out = xy.reset_index(drop=True).astype(float)
     recs = df[is_line]
-    lines_out = pd.DataFrame({"line": pd.Series([], dtype=object), "height": [], "energy": [], "speed": []})
+    lines_out = pd.DataFrame({"line": pd.Series([], dtype=object), "height": [], "energy": [], "speed": [],
+                              "x": [], "y": []})
     if len(recs):
         for c in ("height", "energy"):
             if c not in recs:
@@ -189,12 +211,18 @@ def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
             raise InputError("observed height", "a negative or missing value", "heights >= 0 m")
         if not (np.isfinite(e) & (e >= 0)).all():
             raise InputError("observed energy", "a negative or missing value", "energies >= 0 kJ")
+        cross = {c: pd.to_numeric(recs[c], errors="coerce").to_numpy(float) if c in recs else
+                 np.full(len(recs), np.nan) for c in ("x", "y")}
+        half = np.isfinite(cross["x"]) != np.isfinite(cross["y"])
+        if half.any():
+            raise InputError("observed line crossing x, y", f"row {int(np.nonzero(half)[0][0])} of the line records "
+                             "with one of them", "both x and y [m] of the crossing point, or neither")
         names = recs["line"].astype(str).str.strip().to_numpy()
         if line_names is not None:
             unknown = sorted(set(names) - set(line_names))
             if unknown:
                 raise InputError("observed line", unknown, f"names of the scenario's lines {list(line_names)}")
-        lines_out = pd.DataFrame({"line": names, "height": h, "energy": e, "speed": sp})
+        lines_out = pd.DataFrame({"line": names, "height": h, "energy": e, "speed": sp, **cross})
     return TrajectorySample(stops_out, lines_out, n_released=len(stops_out))
 
 
@@ -508,9 +536,10 @@ class TrajectoryLevel:
             e = res.line_ecmax[c, k]
             m = res.mass[c]
             rows.append(pd.DataFrame({"line": name, "height": res.line_hmax[c, k], "energy": e / 1e3,
-                                      "speed": np.sqrt(2 * e / m)}))
+                                      "speed": np.sqrt(2 * e / m), "x": res.line_first_xy[c, k, 0],
+                                      "y": res.line_first_xy[c, k, 1]}))
         lines = pd.concat(rows, ignore_index=True) if rows else \
-            pd.DataFrame({"line": [], "height": [], "energy": [], "speed": []})
+            pd.DataFrame({"line": [], "height": [], "energy": [], "speed": [], "x": [], "y": []})
         return TrajectorySample(stops, lines, n_released=int(stopped.sum()))
 
     # -- components and features --------------------------------------------------------------
@@ -562,6 +591,11 @@ class TrajectoryLevel:
                     comps.append(Component("speed", f"line {name}", position=pos))
                 if observed.has_stops:
                     comps.append(Component("crossed", f"line {name}", binary=True, position=pos))
+                if observed.has_crossings:
+                    # where the cloud crosses each line: a sideways bias grows along the whole slope,
+                    # a rough band deflects and widens the cloud only from the band on
+                    comps += [Component("crossing_lateral", f"line {name}", position=pos),
+                              Component("crossing_dispersion", f"line {name}", position=pos, shape_test=False)]
         return comps
 
     def features(self, sample: TrajectorySample) -> dict:
@@ -605,6 +639,10 @@ class TrajectoryLevel:
             f[("speed", f"line {name}")] = sp
             c = min(len(h), n)
             f[("crossed", f"line {name}")] = np.r_[np.ones(c), np.zeros(n - c)] if len(xy) else np.zeros(0)
+            cx = sample.line_crossings(name)
+            lc = self._sl(cx)[1] if len(cx) else np.zeros(0)
+            f[("crossing_lateral", f"line {name}")] = lc
+            f[("crossing_dispersion", f"line {name}")] = _dispersion(lc)
         cache[id(self)] = f
         return f
 
@@ -619,6 +657,9 @@ class TrajectoryLevel:
             if len(rec):
                 out[f"H_max {name} [m]"] = rec["height"].to_numpy(float)
                 out[f"Ec_max {name} [kJ]"] = rec["energy"].to_numpy(float)
+            cx = sample.line_crossings(name)
+            if len(cx):
+                out[f"crossing l {name} [m]"] = self._sl(cx)[1]
         return out
 
     def log_likelihood(self, observed: TrajectorySample, sample: TrajectorySample, draws: int) -> np.ndarray:
@@ -685,6 +726,8 @@ class TrajectoryLevel:
             lines = s.lines if len(observed.lines) else s.lines.iloc[:0]
             if len(lines) and not observed.has_speed:
                 lines = lines.assign(speed=np.nan)
+            if len(lines) and not observed.has_crossings:
+                lines = lines.assign(x=np.nan, y=np.nan)
             out.append(TrajectorySample(stops.reset_index(drop=True), lines.reset_index(drop=True),
                                         s.n_released if observed.has_stops else 0))
         return out
