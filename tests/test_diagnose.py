@@ -692,6 +692,11 @@ def test_a_psis_loo_tie_of_the_same_kind_is_broken_by_the_deviance():
     assert close.entry["loo_vs_leader"]["elpd_diff"] >= -TIE_SE * close.entry["loo_vs_leader"]["dse"]
     assert d._choose([leader, far]) is leader
     assert far.entry["loo_vs_leader"]["elpd_diff"] < -TIE_SE * far.entry["loo_vs_leader"]["dse"]
+    # a level without ties (the trajectory level): the PSIS-LOO leader, whatever the deviances
+    close.entry.pop("loo_vs_leader")
+    assert Diagnosis(SimpleNamespace(loo_tie_se=0.0), seed=0)._choose([leader, close]) is leader
+    from rockpipe.diagnose.trajectory import TrajectoryLevel
+    assert TrajectoryLevel.loo_tie_se == 0.0
 
 
 def test_benchmark_recordings_drop_records_a_campaign_could_not_make():

@@ -46,7 +46,8 @@ BOOTSTRAP_VALUES = 7
 #: explaining deterministic candidate to be named (:meth:`Diagnosis._choose`).
 ENSEMBLE_MARGIN_SE = 2.0
 #: Standard errors of the pairwise PSIS-LOO difference within which explaining candidates of the same
-#: kind (ensembles, or deterministic ones) are a tie that the lower deviance after the fit breaks.
+#: kind (ensembles, or deterministic ones) are a tie that the lower deviance after the fit breaks
+#: (a level may set its own, ``loo_tie_se``; the trajectory level uses none).
 TIE_SE = 2.0
 #: Goodness-of-fit test of a fitted candidate (levels with ``replicate_observations``): simulated
 #: recording sets at the estimate, and the smallest Monte Carlo p-value of the recordings' deviance.
@@ -421,8 +422,9 @@ class Diagnosis:
         ties = [m for m in explaining if m is not chosen and m.ensemble == chosen.ensemble]
         for m in ties:
             m.entry["loo_vs_leader"] = versus(chosen, m)
+        tie_se = float(getattr(self.level, "loo_tie_se", TIE_SE))
         tied = [chosen] + [m for m in ties if m.entry["loo_vs_leader"]["elpd_diff"]
-                           >= -TIE_SE * m.entry["loo_vs_leader"]["dse"]]
+                           > -tie_se * m.entry["loo_vs_leader"]["dse"]]
         chosen = min(tied, key=lambda m: m.chi2)
         for m in explaining:
             if m is not chosen:
