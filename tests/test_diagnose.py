@@ -263,6 +263,16 @@ def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
     assert "data:image/png;base64," in html and "contact_damping" in html
 
 
+def test_impact_signature_tests_can_be_switched_off_and_are_checked(tmp_path):
+    r = diagnose_impact(_toy_observed(ToySetup()), ToySetup(), tmp_path, simulator=toy_simulator, progress=False,
+                        replicates=2, grid_points=3, signature_tests=False)
+    assert r.setup["signature_tests"] is False
+    assert not any(m["quantity"] == "signature" for m in r.mismatch)
+    with pytest.raises(InputError, match="signature_tests"):
+        diagnose_impact(_toy_observed(ToySetup()), ToySetup(), tmp_path, simulator=toy_simulator, progress=False,
+                        signature_tests="yes")
+
+
 def test_impact_out_of_catalogue_effect_is_unexplained(tmp_path):
     # a fixed loss of normal speed hits slow, grazing impacts hardest: restitution cannot mimic it
     truth = dataclasses.replace(ToySetup(), cohesion=1.2)

@@ -220,6 +220,7 @@ def test_derived_outputs_are_components_only_when_asked():
     df = pd.DataFrame({"vt_out": [3.0, 0.0], "vn_out": [0.0, 2.0], "omega_out": [10.0, 0.0]})
     assert np.allclose(take_off_slip(df, 0.3), [0.0, 0.0]) and np.allclose(outgoing_angle(df), [0.0, 90.0])
     level = ImpactLevel(obs, ImpactSetup(), simulator=BedSimulator())
+    level.signature_tests = False        # the stand-in cannot simulate the DEM set-up's probes
     assert not {c.quantity for c in level.components(obs, obs)} & {"slip", "a_out"}
     level.derived = ("slip", "a_out")
     f = level.features(obs)
@@ -505,3 +506,114 @@ def test_scatter_beds_is_checked_and_set_per_level():
     for bad in (-1, 2.5, True):
         with pytest.raises(InputError, match="scatter_beds"):
             ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), scatter_beds=bad)
+
+
+# -- directional components along the probes' signatures (session 7) -----------------------------------
+class PatternSimulator(BedSimulator):
+    """Stand-in whose bed draw shifts vn_out and vt_out together (one bed pattern); the mechanism lowers
+    vn_out only, a pattern the beds do not make."""
+
+    def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
+        self.calls.append({"seed": seed, "bed_seed": bed_seed, "n": len(conditions),
+                           "restitution": setup.restitution})
+        rng = np.random.default_rng(seed)
+        u = np.random.default_rng(1000 + (seed if bed_seed is None else bed_seed)).normal(0, self.bed_sd)
+        out = conditions.copy()
+        v, a = out["v_in"].to_numpy(), np.radians(out["alpha_in"].to_numpy())
+        out["vn_out"] = (0.4 * setup.restitution + u) * v * np.sin(a) + 0.1 * rng.standard_normal(len(out))
+        out["vt_out"] = (0.7 + 2.0 * u) * v * np.cos(a) + 0.1 * rng.standard_normal(len(out))
+        out["omega_out"] = out["vt_out"] / 0.3 + rng.standard_normal(len(out))
+        out["status"] = "ok"
+        return out
+
+
+#: Bed sd of PatternSimulator's vn_out coefficient in these tests: the vn_out bed term is several sampling SE.
+PATTERN_BED_SD = 0.05
+
+
+def _pattern_observed(k, n=240, restitution=1.0):
+    """Recordings on 3 fresh PatternSimulator beds (every set angle equally on every bed)."""
+    rng = np.random.default_rng(k)
+    table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": np.tile([25.0, 45.0, 65.0, 85.0], n // 4),
+                          "omega_in": np.zeros(n)})
+    bed = (np.arange(n) // 4) % 3
+    sim = PatternSimulator(PATTERN_BED_SD)
+    parts = [sim(_Setup(restitution), table[bed == b], seed=9000 + 10 * k + b, bed_seed=9000 + 10 * k + b)
+             .assign(bed=b) for b in range(3)]
+    return pd.concat(parts).sort_index().drop(columns="status").reset_index(drop=True)
+
+
+def test_signature_score_mean_is_the_weighted_sum_of_component_means():
+    """The per-impact scores average to ``sum_k w_k mean_k`` exactly, and their variance over N is the
+    sampling variance of that sum (the influence covariance of the means)."""
+    from rockpipe.diagnose.impact import SIGNATURE
+    level = ImpactLevel(_pattern_observed(1), _Setup(), simulator=PatternSimulator(PATTERN_BED_SD), replicates=3)
+    base = level.simulate(None, None, 0)
+    weights = level.signature_weights()
+    assert set(weights) == {f"contact_damping {p:.4g}" for p in level.candidates()[0].probes}
+    f = level.features(base)
+    for name, w in weights.items():
+        direct = sum(wk * np.mean(f[key]) for key, wk in w.items())
+        assert np.mean(f[(SIGNATURE, name)]) == pytest.approx(direct, rel=1e-9, abs=1e-12)
+        keys = list(w)
+        wv = np.array([w[k] for k in keys])
+        cov = level._mean_covariance(base, keys)
+        assert np.var(f[(SIGNATURE, name)]) / len(base) == pytest.approx(wv @ cov @ wv, rel=1e-6)
+    comps = level.components(level.observed, base)
+    assert [c.where for c in comps if c.quantity == SIGNATURE] == list(weights)
+    assert not any(c.shape_test for c in comps if c.quantity == SIGNATURE)
+
+
+def test_signature_weights_come_from_simulations_only():
+    """Swapping the recordings (the benchmark's cases) keeps the weights; no recording enters them."""
+    level = ImpactLevel(_pattern_observed(2), _Setup(), simulator=PatternSimulator(PATTERN_BED_SD), replicates=3)
+    first = level.signature_weights()
+    level.observed = _pattern_observed(3, restitution=0.5)
+    assert level.signature_weights() is first
+    # another level on the same incident conditions (the simulated ones) with other recorded outputs
+    other = ImpactLevel(_pattern_observed(2, restitution=0.5), _Setup(), simulator=PatternSimulator(PATTERN_BED_SD),
+                        replicates=3)
+    assert other.signature_weights() == first
+
+
+def _pattern_located(k, restitution, signature_tests, monkeypatch):
+    from rockpipe.diagnose.locate import compare_components
+    monkeypatch.setattr(ImpactLevel, "signature_tests", signature_tests)
+    level = ImpactLevel(_pattern_observed(k, restitution=restitution), _Setup(),
+                        simulator=PatternSimulator(PATTERN_BED_SD), replicates=3)
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    t = compare_components(level.features(level.observed), level.features(base), comps,
+                           realisation_var=level.bed_variance(base, comps))
+    return t[t["significant"]]
+
+
+def test_signature_components_keep_null_recordings_consistent(monkeypatch):
+    alarms = sum(bool(len(_pattern_located(k, 1.0, True, monkeypatch))) for k in range(12))
+    assert alarms <= 1, alarms
+
+
+def test_signature_components_see_a_shift_the_bed_pattern_hides(monkeypatch):
+    """vn_out coefficient 0.35 instead of 0.40 (1 bed sd): the per-component tests, each charged the vn_out
+    bed variance, miss it (0/6 measured); along the signature, where the vt_out part of the bed pattern
+    cancels, it is seen (6/6 measured; with the diagonal sampling metric and the leading bed pattern)."""
+    found = {on: sum(bool(len(_pattern_located(30 + k, 0.875, on, monkeypatch))) for k in range(6))
+             for on in (False, True)}
+    assert found[True] >= 5 and found[False] <= 3, found
+
+
+@pytest.mark.parametrize("beds", [1, 2, 6, 12])
+def test_bed_term_scales_with_the_recordings_bed_count(beds, monkeypatch):
+    """The recordings' mean carries ``v / B_o``, the simulation's ``v / B_s``: any recorded bed count."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    monkeypatch.setattr(ImpactLevel, "bed_model", "diagonal")
+    level = ImpactLevel(_bed_observed(6), _Setup(), simulator=BedSimulator(), replicates=3)
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    at_three = level.bed_variance(base, comps)
+    level.observed = _bed_observed(6, n=240, beds=beds)
+    assert level.observed_beds == beds
+    rv = level.bed_variance(base, comps)
+    for key in (("vn_out", "all"), ("e_n", "alpha_in in [25, 35)")):
+        v = at_three[key] / (1 / 3 + 1 / 3)
+        assert v > 0 and rv[key] == pytest.approx(v * (1 / beds + 1 / 3), rel=1e-9)

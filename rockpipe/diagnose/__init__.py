@@ -15,6 +15,10 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
+
+from rockpipe.errors import InputError
+
 from .core import Diagnosis, DiagnosisResult
 
 log = logging.getLogger(__name__)
@@ -83,7 +87,7 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
 def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool = True, simulator=None,
                     mechanisms=None, replicates: int = 2, cache_dir=None, grid_points: int = 5,
                     bed_seed: int = 0, observed_beds: int | None = None, scatter_beds: int | None = None,
-                    **options) -> DiagnosisResult:
+                    signature_tests: bool | None = None, **options) -> DiagnosisResult:
     """Diagnose recorded impacts against the DEM model of the described soil and boulder; write the report.
 
     Parameters
@@ -119,6 +123,10 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
         Beds of the described set-up simulated once, besides the replicates, to estimate the bed-to-bed
         variance of the component means (default :attr:`rockpipe.diagnose.impact.ImpactLevel.scatter_beds`,
         12; each costs one bed generation, about 2 min for a clump bed on 2 cores; 0: the replicates only).
+    signature_tests : bool, optional
+        One directional component per probe signature (default
+        :attr:`rockpipe.diagnose.impact.ImpactLevel.signature_tests`, on); they cost a second baseline and
+        the probes' simulations at the start of every diagnosis, even a consistent one.
     **options
         ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
     """
@@ -128,6 +136,10 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
     lv = ImpactLevel(obs, setup, simulator=simulator, mechanisms=mechanisms, replicates=replicates,
                      cache_dir=cache_dir, grid_points=grid_points, bed_seed=bed_seed, observed_beds=observed_beds,
                      scatter_beds=scatter_beds)
+    if signature_tests is not None:
+        if not isinstance(signature_tests, (bool, np.bool_)):
+            raise InputError("signature_tests", signature_tests, "true or false")
+        lv.signature_tests = bool(signature_tests)
     step, bar = _progress(progress, "impact")
     try:
         result, samples = Diagnosis(lv, seed=seed, progress=step, **options).run(lv.observed)

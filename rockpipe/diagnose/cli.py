@@ -24,6 +24,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     imp.add_argument("--cache", default=None, help="cache folder of beds and impacts")
     imp.add_argument("--scatter-beds", type=int, default=None,
                      help="extra beds of the bed-to-bed variance, simulated once (default 12; 0: the replicates only)")
+    imp.add_argument("--no-signature-tests", action="store_true",
+                     help="no directional component per probe signature (saves a second baseline and the probes "
+                          "at the start; default: on)")
     imp.add_argument("--quiet", action="store_true", help="no progress bar")
     imp.add_argument("--json", action="store_true", help="print report.json")
     imp.set_defaults(func=_cmd_impact)
@@ -76,7 +79,8 @@ def _cmd_impact(args) -> int:
     _check_seed(args.seed)
     r = diagnose_impact(args.observed, args.setup, args.out, seed=args.seed, progress=not args.quiet,
                         mechanisms=args.mechanisms, replicates=args.replicates, cache_dir=args.cache,
-                        scatter_beds=args.scatter_beds)
+                        scatter_beds=args.scatter_beds,
+                        signature_tests=False if args.no_signature_tests else None)
     return _print(r, args.json)
 
 

@@ -63,6 +63,12 @@ OUTLIER = 0.01
 BED = "bed"
 #: Forms of the bed term (:attr:`ImpactLevel.bed_model`).
 BED_MODELS = ("diagonal", "share", "lowrank")
+#: Quantity name of the directional components (:meth:`ImpactLevel.signature_weights`).
+SIGNATURE = "signature"
+#: Seed of the second baseline the probes' signatures are measured from (same beds, other impact points):
+#: a signature taken against the tested baseline itself would share its sampling error with the test's
+#: ``mean(observed) - mean(baseline)`` and bias the directional z away from 0 under the null.
+SIGNATURE_BASE_SEED = 999
 
 
 def read_impact_observations(source) -> pd.DataFrame:
@@ -276,6 +282,20 @@ class ImpactLevel:
     #: tested by the conditional z of each component given the others; it hides a contact damping,
     #: whose pattern is that of a denser bed, see docs).
     bed_model = "diagonal"
+    #: Add one directional component per probe of every candidate (:meth:`signature_weights`): the
+    #: generalised-least-squares combination of the component means along the probe's signature, with
+    #: the sampling covariance of the means and the bed covariance of the described set-up. The bed
+    #: covariance is nearly rank 1 (session 7, seed-31 conditions, 18 beds: top eigenvalue 51 times a
+    #: component's sampling variance, the next 5.6), so a test along a signature that projects out the
+    #: bed pattern sees what the per-component tests, each charged its full bed variance, cannot: a fresh
+    #: set with rolling friction 0.70 gives z 4.4 along the rolling signature, its largest single component
+    #: z 2.6 (``/tmp/i7/power.py``). The weights come from simulations only (never the recordings).
+    signature_tests = True
+    #: Leading bed patterns (eigenvectors of the bed covariance of the component means) kept in the
+    #: metric of the directional weights besides each component's own bed variance
+    #: (:meth:`signature_weights`). 1 and 2 are calibrated on 40 fresh null sets (0/40 alarms, rms z
+    #: 0.79-1.10 per direction); all 14 are not (rms 1.04-1.54 with the full sampling covariance).
+    signature_bed_directions = 1
     #: Low-rank bed term: beds of the described set-up simulated once, besides the ``replicates`` beds of
     #: every simulation, to estimate the bed covariance of the component means (:meth:`scatter_beds_features`).
     #: Three beds give it 2 degrees of freedom: the standardised mean difference along a bed pattern is
@@ -337,6 +357,9 @@ class ImpactLevel:
         self._bins = self._strata_edges()
         self._cache: dict = {}
         self._scatter = None        # features of the scatter beds (scatter_beds_features)
+        self._scatter_parts = None  # their simulated impacts
+        self._sig = None            # {name: weights} of the directional components (signature_weights)
+        self._computing_sig = False # features without them while the weights are computed
 
     @property
     def observed(self) -> pd.DataFrame:
@@ -383,6 +406,8 @@ class ImpactLevel:
         return {"setup": d, "n_observed": len(self.observed), "replicates": self.replicates,
                 "observed_beds": self.observed_beds, "bed_scatter": bool(self.bed_scatter),
                 "bed_model": self.bed_model if self.bed_scatter else None, "scatter_beds": int(self.scatter_beds),
+                "signature_tests": bool(self.signature_tests),
+                "signature_bed_directions": int(self.signature_bed_directions) if self.signature_tests else None,
                 "beds": ({"bed_seeds": [self.bed_seed + r for r in range(self.replicates)],
                           "point_seeds": f"seed + {REPLICATE_SEED_STEP} r"} if self._per_bed else None),
                 "mechanisms": self.mechanism_names, "strata": {k: v.tolist() for k, v in self._bins.items()}}
@@ -446,13 +471,19 @@ class ImpactLevel:
         diagnosis's root seed 0, the baseline's very impacts), the others only estimate the bed covariance.
         """
         if self._scatter is None:
+            self._scatter = [self.features(p) for p in self._scatter_samples()]
+        return self._scatter
+
+    def _scatter_samples(self) -> list[pd.DataFrame]:
+        """The impacts of :meth:`scatter_beds_features` (simulated once, kept for the directional weights)."""
+        if self._scatter_parts is None:
             n = self.replicates + int(self.scatter_beds)
             parts = [self.simulator(self.setup, self._conditions_once, seed=REPLICATE_SEED_STEP * r,
                                     bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
                      for r in range(n)]
             parts = [p[p["status"] == "ok"] if "status" in p else p for p in parts]
-            self._scatter = [self.features(p.reset_index(drop=True)) for p in parts]
-        return self._scatter
+            self._scatter_parts = [p.reset_index(drop=True) for p in parts]
+        return self._scatter_parts
 
     def bed_variance(self, sample: pd.DataFrame, components: list[Component]) -> dict | None:
         """Bed-to-bed variance of each component's ``mean(observed) - mean(sample)`` [unit^2].
@@ -506,6 +537,14 @@ class ImpactLevel:
         return out
 
     def components(self, observed, baseline) -> list[Component]:
+        """Every (quantity, stratum) component, plus one directional component per probe
+        (:attr:`signature_tests`, :meth:`signature_weights`; mean only, no KS)."""
+        comps = self._base_components()
+        if self.signature_tests:
+            comps += [Component(SIGNATURE, name, shape_test=False) for name in self.signature_weights()]
+        return comps
+
+    def _base_components(self) -> list[Component]:
         qs = [q for q in OUTPUTS if q != "omega_out" or self.has_omega] + list(self._derived_names())
         comps = [Component(q, "all", position=float("nan")) for q in qs]
         for c, e in self._bins.items():
@@ -527,15 +566,140 @@ class ImpactLevel:
             vals["slip"] = take_off_slip(df, radius)
         if "a_out" in names:
             vals["a_out"] = outgoing_angle(df)
-        f = {(q, "all"): v for q, v in vals.items()}
+        masks = {"all": np.ones(len(df), bool)}
         for c, e in self._bins.items():
             x = df[c].to_numpy(float)
             idx = np.clip(np.searchsorted(e, x, side="right") - 1, 0, len(e) - 2)
             for k in range(len(e) - 1):
-                m = idx == k
-                for q, v in vals.items():
-                    f[(q, self._stratum(c, e, k))] = v[m]
+                masks[self._stratum(c, e, k)] = idx == k
+        f = {(q, where): v[m] for where, m in masks.items() for q, v in vals.items()}
+        if self.signature_tests and not self._computing_sig:
+            f.update(self._signature_scores(vals, masks, self.signature_weights()))
         return f
+
+    @staticmethod
+    def _signature_scores(vals: dict, masks: dict, weights: dict) -> dict:
+        """Per-impact values ``u`` whose mean is ``T = sum_k w_k mean_k`` (the directional statistic).
+
+        ``u_i = T + sum_k w_k (x_i - mean_k) N / n_k`` over the components k impact i belongs to (``n_k``
+        impacts of the sample in k's stratum): the influence of impact i on ``T``, which averages to 0,
+        so ``var(u) / N`` is the sampling variance of ``T`` for strata of fixed size (the incident
+        conditions are set), the covariances of the means (an impact is in several strata) included.
+        Uncentred values would add the spread of the strata's levels, which is no sampling error.
+        """
+        n = len(next(iter(masks.values())))
+        out = {}
+        for name, w in weights.items():
+            u = np.zeros(n)
+            total = 0.0
+            for (q, where), wk in w.items():
+                m = masks.get(where)
+                if q not in vals or m is None or not m.any():
+                    continue
+                x = vals[q][m]
+                mean = float(np.nanmean(x)) if np.isfinite(x).any() else 0.0
+                u[m] += wk * np.nan_to_num(x - mean) * (n / m.sum())
+                total += wk * mean
+            out[(SIGNATURE, name)] = u + total
+        return out
+
+    def _mean_covariance(self, sample: pd.DataFrame, keys: list) -> np.ndarray:
+        """Sampling covariance of the component means of ``sample`` (independent impacts), [unit^2].
+
+        From the influence of each impact on each mean, ``(x_i - mean_k) N / n_k`` inside k's stratum:
+        ``cov = Phi^T Phi / N^2`` (exact for the means of fixed strata).
+        """
+        f_vals, masks = self._values_and_masks(sample)
+        n = len(sample)
+        phi = np.zeros((n, len(keys)))
+        for j, (q, where) in enumerate(keys):
+            m = masks.get(where)
+            if q not in f_vals or m is None or m.sum() < 2:
+                continue
+            x = f_vals[q][m]
+            phi[m, j] = (x - np.nanmean(x)) * (n / m.sum())
+        phi = np.nan_to_num(phi)
+        return phi.T @ phi / n ** 2
+
+    def _values_and_masks(self, sample: pd.DataFrame) -> tuple[dict, dict]:
+        """(per-impact values of each quantity, stratum masks) of ``sample``, as :meth:`features` uses them."""
+        feats = self.features(sample)
+        vals = {q: v for (q, where), v in feats.items() if where == "all" and q != SIGNATURE}
+        masks = {"all": np.ones(len(sample), bool)}
+        for c, e in self._bins.items():
+            idx = np.clip(np.searchsorted(e, sample[c].to_numpy(float), side="right") - 1, 0, len(e) - 2)
+            for k in range(len(e) - 1):
+                masks[self._stratum(c, e, k)] = idx == k
+        return vals, masks
+
+    def signature_weights(self) -> dict:
+        """``{probe name: {component key: weight}}`` of the directional components (computed once per level).
+
+        For probe p of a candidate, ``w = Sigma^+ s_p``: ``s_p`` the shift of the component means from a
+        second baseline on the same beds (seed :data:`SIGNATURE_BASE_SEED`) to the probe (seed
+        ``1000 (k + 1) + j``, the seeds of the signatures of ``Diagnosis(seed=0)``, so its simulations are
+        reused), ``Sigma`` the null covariance of ``mean(observed) - mean(baseline)``: the sampling
+        variances ``S (N_s / N_o + 1)`` (``S`` of the baseline's means, :meth:`_mean_covariance`; ``N_o`` the
+        level's recorded conditions) plus, with
+        :attr:`bed_scatter`, the bed covariance of the component means ``V (2 / B_s)`` (nominally ``B_o = B_s``)
+        from the ``replicates + scatter_beds`` beds of the described set-up (cov of their bed means minus
+        their mean sampling covariance), reduced to its diagonal plus its :attr:`signature_bed_directions`
+        leading eigenvectors; the sampling part is diagonal too (see the code for why).
+        The weights use simulations only, never the recordings; the tests charge each directional
+        component its own sampling and bed variance like any other (:meth:`bed_variance`).
+        """
+        if self._sig is not None:
+            return self._sig
+        self._computing_sig = True            # base features only while the weights are computed
+        try:
+            self._sig = self._compute_signature_weights()
+        finally:
+            self._computing_sig = False
+        self._scatter = None                  # recomputed with the directional components
+        return self._sig
+
+    def _compute_signature_weights(self) -> dict:
+        comps = self._base_components()
+        keys = [c.key for c in comps]
+
+        def means(sample):
+            f = self.features(sample)
+            return np.array([np.nanmean(f[k]) if len(f.get(k, [])) else np.nan for k in keys])
+
+        base = self.simulate(None, None, 0)
+        # sampling variances only (diagonal): the full sampling covariance has near-singular directions
+        # (vt_out - R omega_out, the take-off slip, is sharp) that carry bed scatter 15 beds do not
+        # resolve; weighted by its inverse the directional z of 40 fresh null sets had rms 1.8-4.3 and
+        # 27/40 sets alarmed (session 7, /tmp/i7/variants.py fullS:1). The recordings' count is taken as
+        # the level's conditions (fixed when the level is made, not per case).
+        sigma = np.diag(np.diag(self._mean_covariance(base, keys))) * (len(base) / len(self._conditions_once) + 1.0)
+        if self.bed_scatter and BED in base and base[BED].nunique() >= 2:
+            parts = (self._scatter_samples() if self._per_bed and self.scatter_beds > 0
+                     else [base[base[BED] == b].reset_index(drop=True) for b in sorted(base[BED].unique())])
+            bed_means = np.array([means(p) for p in parts])
+            between = np.cov(np.nan_to_num(bed_means), rowvar=False) - np.mean(
+                [self._mean_covariance(p, keys) for p in parts], axis=0)
+            lam, vec = np.linalg.eigh(0.5 * (between + between.T))
+            lam, vec = np.clip(lam[::-1], 0.0, None), vec[:, ::-1]
+            r = int(self.signature_bed_directions)
+            # each component's own bed variance plus the leading bed pattern(s), the part of the bed
+            # covariance that 15 beds estimate well (top eigenvalue 51 sampling variances, the next 5.6)
+            bed_cov = np.diag(np.clip(np.diag(between), 0.0, None)) + (vec[:, :r] * lam[:r]) @ vec[:, :r].T
+            # nominal B_o = B_s: the weights must not depend on the recordings (nor on their bed count,
+            # which the benchmark may change while it keeps the level); any fixed direction is a valid
+            # test, whose variance bed_variance gives with the actual B_o
+            sigma = sigma + bed_cov * (2.0 / base[BED].nunique())
+        sigma_inv = np.linalg.pinv(sigma, rcond=1e-10, hermitian=True)
+        ref = means(self.simulate(None, None, SIGNATURE_BASE_SEED))
+        weights = {}
+        for k, cand in enumerate(self.candidates()):
+            for j, probe in enumerate(cand.probes):
+                shift = np.nan_to_num(means(self.simulate(cand, probe, 1000 * (k + 1) + j)) - ref)
+                w = sigma_inv @ shift
+                norm = float(np.sqrt(max(w @ sigma @ w, 0.0)))
+                if norm > 0:
+                    weights[f"{cand.mechanism} {probe:.4g}"] = {key: float(x / norm) for key, x in zip(keys, w)}
+        return weights
 
     def _derived_names(self) -> tuple:
         out = []
