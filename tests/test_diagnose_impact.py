@@ -34,9 +34,15 @@ class _Setup:
 
 
 class BedSimulator:
-    """Stand-in DEM with beds: each bed has its own offset of vn_out; records its calls."""
+    """Stand-in DEM with beds: each bed has its own offset of vn_out; records its calls.
+
+    ``vt_bed_gain``: the bed draw also shifts the vt_out coefficient by this multiple (one bed pattern
+    across components); ``omega_noise``: sampling noise of omega_out [rad/s] (0: omega_out = vt_out / R).
+    """
 
     mechanisms = ("contact_damping",)
+    vt_bed_gain = 0.0
+    omega_noise = 0.0
 
     def __init__(self, bed_sd=0.2):
         self.calls = []
@@ -50,8 +56,10 @@ class BedSimulator:
         out = conditions.copy()
         v, a = out["v_in"].to_numpy(), np.radians(out["alpha_in"].to_numpy())
         out["vn_out"] = (0.4 * setup.restitution + bed) * v * np.sin(a) + 0.1 * rng.standard_normal(len(out))
-        out["vt_out"] = 0.7 * v * np.cos(a) + 0.1 * rng.standard_normal(len(out))
+        out["vt_out"] = (0.7 + self.vt_bed_gain * bed) * v * np.cos(a) + 0.1 * rng.standard_normal(len(out))
         out["omega_out"] = out["vt_out"] / 0.3
+        if self.omega_noise:
+            out["omega_out"] += self.omega_noise * rng.standard_normal(len(out))
         out["status"] = "ok"
         return out
 
@@ -513,18 +521,8 @@ class PatternSimulator(BedSimulator):
     """Stand-in whose bed draw shifts vn_out and vt_out together (one bed pattern); the mechanism lowers
     vn_out only, a pattern the beds do not make."""
 
-    def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
-        self.calls.append({"seed": seed, "bed_seed": bed_seed, "n": len(conditions),
-                           "restitution": setup.restitution})
-        rng = np.random.default_rng(seed)
-        u = np.random.default_rng(1000 + (seed if bed_seed is None else bed_seed)).normal(0, self.bed_sd)
-        out = conditions.copy()
-        v, a = out["v_in"].to_numpy(), np.radians(out["alpha_in"].to_numpy())
-        out["vn_out"] = (0.4 * setup.restitution + u) * v * np.sin(a) + 0.1 * rng.standard_normal(len(out))
-        out["vt_out"] = (0.7 + 2.0 * u) * v * np.cos(a) + 0.1 * rng.standard_normal(len(out))
-        out["omega_out"] = out["vt_out"] / 0.3 + rng.standard_normal(len(out))
-        out["status"] = "ok"
-        return out
+    vt_bed_gain = 2.0
+    omega_noise = 1.0
 
 
 #: Bed sd of PatternSimulator's vn_out coefficient in these tests: the vn_out bed term is several sampling SE.
