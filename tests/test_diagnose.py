@@ -380,6 +380,72 @@ def test_line_crossing_points_are_read_checked_and_become_components(slope):
         read_trajectory_observations(bad, level.line_names)
 
 
+def test_recordings_that_name_their_release_get_a_cloud_per_release(tmp_path):
+    """With two release points each boulder's release is recorded, read back, checked against the
+    scenario's count, and gives per-release components; recordings without it get none."""
+    from rockpipe.diagnose.synthetic import write_synthetic_scenario
+    from rockpipe.diagnose.trajectory import TrajectoryLevel, read_trajectory_observations
+    path = write_synthetic_scenario(tmp_path, n_releases=2, width=100, release_spacing=20)
+    level = TrajectoryLevel(path, n_boulders=400, mechanisms=["zone_dissipation"])
+    assert level.n_releases == 2
+    np.testing.assert_array_equal(level.release_numbers([[4.0, 40.0], [4.0, 60.0], [5.0, 58.0]]), [1, 2, 2])
+    base = level.simulate(None, None, 0)
+    obs = level.simulate(None, None, 4250)
+    assert obs.releases == [1, 2] and obs.has_releases
+    # boulders from the first point (y = 40) stop on the y < 50 side of the slope, those from the second beyond it
+    y, rel = obs.stops["y"].to_numpy(), obs.release_of("stops")
+    assert np.median(y[rel == 1]) < 50.0 < np.median(y[rel == 2])
+    df = pd.concat([obs.stops.assign(line=""), obs.lines[["line", "height", "energy", "x", "y", "release"]]],
+                   ignore_index=True)
+    back = read_trajectory_observations(df, level.line_names, level.n_releases)
+    assert back.releases == [1, 2]
+    keys = {c.key for c in level.components(back, base)}
+    assert {("lateral", "release 1"), ("runout", "release 2"), ("lateral_dispersion", "release 2"),
+            ("crossing_lateral", "line L60, release 1")} <= keys
+    f = level.features(back)
+    np.testing.assert_allclose(f[("lateral", "release 2")], level.sl(back.stops[["x", "y"]].to_numpy()[rel == 2])[1])
+    # the stop density given the release: one log-likelihood column per recording, as without releases
+    assert level.log_likelihood(back, base, 3).shape == (3, len(back.stops) + len(back.lines))
+    plain = read_trajectory_observations(df.drop(columns="release"), level.line_names, level.n_releases)
+    assert not plain.has_releases
+    assert not any("release" in c.where for c in level.components(plain, base))
+    with pytest.raises(InputError, match=r"observed release.*1 to 2"):
+        read_trajectory_observations(df.assign(release=3), level.line_names, level.n_releases)
+    with pytest.raises(InputError, match="observed release"):
+        read_trajectory_observations(df.assign(release=df["release"].where(df.index != 4, 1.5)), level.line_names, 2)
+    # a row may leave its release empty: it stays out of the per-release strata, not out of the likelihood
+    part = read_trajectory_observations(df.assign(release=df["release"].where(df.index >= 10)), level.line_names, 2)
+    assert part.has_releases and len(level.features(part)[("lateral", "release 1")]) < len(f[("lateral", "release 1")])
+    assert level.log_likelihood(part, base, 2).shape == (2, len(back.stops) + len(back.lines))
+    # replicate recording sets keep the releases only when the recordings have them
+    assert level.replicate_observations(back, None, None, 1, 9)[0].has_releases
+    assert "release" not in level.replicate_observations(plain, None, None, 1, 9)[0].stops.columns
+
+
+def test_the_decorrelated_statistic_counts_a_duplicated_component_once_and_is_calibrated():
+    """The plain sum of squared z counts a component given twice twice; the Mahalanobis distance with
+    the reference sets' shrunk correlation adds well under its own term (measured 36-52 % over 5
+    seeds: the shrinkage towards independence keeps part of it). Under the null its p-value is
+    uniform enough."""
+    from rockpipe.diagnose.locate import decorrelated_statistic
+    rng = np.random.default_rng(3)
+    ref = rng.normal(size=(39, 6))
+    obs = np.array([2.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+    once = decorrelated_statistic(obs, ref)
+    twice = decorrelated_statistic(np.r_[obs, 2.5], np.column_stack([ref, ref[:, 0]]))
+    own_term = ((2.5 - ref[:, 0].mean()) / ref[:, 0].std(ddof=1)) ** 2      # what the plain sum would add
+    assert 0.0 < twice["statistic"] - once["statistic"] < 0.6 * own_term
+    assert twice["components"] == 7 and 0.0 <= twice["shrinkage"] <= 1.0
+    # a shift of every component far beyond the sets is found; null recordings are not
+    assert decorrelated_statistic(np.full(6, 4.0), ref)["p"] <= 1 / 40
+    p = np.array([decorrelated_statistic(rng.normal(size=6), rng.normal(size=(39, 6)))["p"] for _ in range(300)])
+    assert 0.01 <= np.mean(p <= 0.05) <= 0.11, np.mean(p <= 0.05)
+    # a stratum the fitted model never reaches is a 5-sigma miss; a component undefined in the recordings drops out
+    miss = decorrelated_statistic(np.r_[obs, np.inf], np.column_stack([ref, ref[:, 0]]))
+    assert miss["statistic"] >= once["statistic"] + 24 and miss["components"] == 6
+    assert decorrelated_statistic(np.r_[obs, np.nan], np.column_stack([ref, ref[:, 0]]))["components"] == 6
+
+
 def test_benchmark_scores_and_confusion():
     from rockpipe.diagnose.benchmark import format_confusion, overlap, summarize
     rows = [{"kind": "null", "predicted": "consistent", "verdict": "consistent", "named": None, "correct": True,

@@ -74,7 +74,7 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
     from .report import write_report
     from .trajectory import TrajectoryLevel, read_trajectory_observations
     lv = level or TrajectoryLevel(scenario, n_boulders=n_boulders, mechanisms=mechanisms)
-    obs = observed if hasattr(observed, "stops") else read_trajectory_observations(observed, lv.line_names)
+    obs = observed if hasattr(observed, "stops") else read_trajectory_observations(observed, lv.line_names, lv.n_releases)
     step, bar = _progress(progress, "trajectory")
     try:
         result, samples = Diagnosis(lv, seed=seed, progress=step, **options).run(obs)

@@ -18,7 +18,8 @@ from typing import Protocol
 import numpy as np
 
 from . import fit as fitmod
-from .locate import (FDR, Component, Realisations, chi2_discrepancy, compare_components, mismatch_list,
+from .locate import (FDR, Component, Realisations, chi2_discrepancy, compare_components, component_z,
+                     decorrelated_statistic, mismatch_list,
                      realisation_check, realisations)
 from .name import Candidate, component_moments, rank_candidates
 
@@ -441,19 +442,41 @@ class Diagnosis:
         a model score about 18). The level simulates :data:`GOF_SETS` recording sets like the
         observed ones at the estimate (an ensemble candidate: each on a new random-field
         realisation), each is scored against the same fitted sample, and
-        ``p = (1 + #{chi2_j >= chi2_obs}) / (GOF_SETS + 1)``. The recordings' deviance is that of a
-        fit to them, so the test is conservative for the right mechanism. Levels without
+        ``p = (1 + #{s_j >= s_obs}) / (GOF_SETS + 1)``. The recordings' statistic is that of a fit to
+        them, so the test is conservative for the right mechanism. Levels without
         ``replicate_observations`` (the impact level: a recording set is a DEM campaign) skip it.
+
+        The statistic ``s`` of a deterministic candidate is the decorrelated distance of the
+        component z from the reference sets' (:func:`locate.decorrelated_statistic`: Mahalanobis
+        with their shrunk correlation, their own distances left out one at a time). Until session 8
+        it was the deviance, the sum of squared z, which counts a direction as often as there are
+        correlated components along it: the right zone of seed 6007 case 6 failed at p 0.025 on a
+        narrow lateral spread counted four times (the stops' spread and dispersion, the crossing
+        dispersion at two lines; 0.05 decorrelated). An ensemble keeps the deviance (with its
+        realisation variance ``rv``): its reference sets differ mostly by their random field, whose
+        effect on the components is far from Gaussian (a field deflects the whole cloud or it does
+        not), and 39 sets do not estimate that covariance; measured on the stored fits of seed 6007,
+        the decorrelated distance failed the right band of roughness case 11 (p 0.025, 0.125 with
+        the deviance) and did not stop the side slope of case 10 either (0.25).
         """
         make = getattr(self.level, "replicate_observations", None)
         if not callable(make) or GOF_SETS < 1:
             return None
         sets = make(observed, cand, value, GOF_SETS, self.seed + 50_000)
-        ref = np.array([chi2_discrepancy(self.level.features(s), fit_f, comps, rv) for s in sets])
-        p = (1 + int(np.sum(ref >= chi2_obs))) / (len(ref) + 1)
-        return {"chi2": round(float(chi2_obs), 3), "p": float(p), "sets": int(len(ref)),
-                "chi2_reference": {"median": round(float(np.median(ref)), 3),
-                                   "q95": round(float(np.percentile(ref, 95)), 3)}}
+        feats = [self.level.features(s) for s in sets]
+        out = {"chi2": round(float(chi2_obs), 3), "sets": int(len(sets))}
+        if isinstance(rv, Realisations):
+            ref = np.array([chi2_discrepancy(f, fit_f, comps, rv) for f in feats])
+            out.update(statistic="deviance", value=round(float(chi2_obs), 3),
+                       p=(1 + int(np.sum(ref >= chi2_obs))) / (len(ref) + 1))
+        else:
+            d = decorrelated_statistic(component_z(self.level.features(observed), fit_f, comps),
+                                       np.array([component_z(f, fit_f, comps) for f in feats]))
+            ref = d["reference"]
+            out.update(statistic="decorrelated", value=round(d["statistic"], 3), p=d["p"],
+                       components=d["components"], shrinkage=round(d["shrinkage"], 3))
+        out["reference"] = {"median": round(float(np.median(ref)), 3), "q95": round(float(np.percentile(ref, 95)), 3)}
+        return out
 
     def _search_location(self, observed, modelled, cands, obs_f, comps, chi2_0, ll_base) -> list:
         """When no deterministic modelled candidate explains the mismatch, move the locations of the closest ones.

@@ -521,3 +521,122 @@ def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
         quad, logdet = lowrank_deviance(np.array(lr_r), np.array(lr_var), V)
         total += min(quad, 1e4 * len(lr_keys)) + logdet
     return total
+
+
+def component_z(obs: dict, sim: dict, components: list[Component]) -> np.ndarray:
+    """Signed Welch z of ``mean(obs) - mean(sim)`` per component [-].
+
+    NaN where the observed side has fewer than :data:`MIN_COUNT` values; ``+inf`` where the
+    observations have them and the simulation has fewer than 2 (the model never reaches the stratum);
+    ``+-inf`` where the means differ and neither side varies.
+    """
+    out = np.full(len(components), np.nan)
+    for k, c in enumerate(components):
+        a = np.asarray(obs.get(c.key, []), float)
+        b = np.asarray(sim.get(c.key, []), float)
+        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+        if len(a) < MIN_COUNT:
+            continue
+        out[k] = welch_z(a, b)[0] if len(b) >= 2 else np.inf
+    return out
+
+
+def shrunk_covariance(X: np.ndarray) -> tuple[np.ndarray, float]:
+    """Ledoit-Wolf covariance of the rows of ``X`` (n x p), shrunk towards ``mu I``.
+
+    Ledoit & Wolf (2004), J. Multivariate Anal. 88, 365-411, eq. 14: the weight of the target is
+    ``min(b^2, d^2) / d^2`` with ``d^2 = ||S - mu I||^2`` and ``b^2`` the sampling variability of
+    ``S``. Returns the covariance and the shrinkage weight [-].
+
+    >>> import numpy as np
+    >>> C, w = shrunk_covariance(np.random.default_rng(0).normal(size=(40, 5)))
+    >>> C.shape, bool(0.0 <= w <= 1.0)
+    ((5, 5), True)
+    """
+    n, p = X.shape
+    Xc = X - X.mean(0)
+    S = Xc.T @ Xc / n
+    mu = float(np.trace(S)) / p
+    d2 = float(np.sum((S - mu * np.eye(p)) ** 2))
+    b2 = float(sum(np.sum((np.outer(x, x) - S) ** 2) for x in Xc)) / n ** 2
+    w = min(1.0, min(b2, d2) / d2) if d2 > 0 else 1.0
+    return w * mu * np.eye(p) + (1.0 - w) * S, w
+
+
+#: Fewest reference sets in which a component must be defined to enter the decorrelated statistic [-].
+MIN_REFERENCE_SHARE = 0.8
+#: Deviance a never-reached stratum adds to the decorrelated statistic (a 5-sigma miss), as in chi2_discrepancy.
+UNREACHED = 25.0
+
+
+def decorrelated_statistic(z_obs: np.ndarray, z_ref: np.ndarray) -> dict:
+    """Mahalanobis distance of the recordings' component z from those of reference recording sets.
+
+    The plain sum of squared z counts one direction as often as there are correlated components
+    along it (the lateral spread of the stop points, their lateral dispersion and the dispersion
+    of the crossing points at each line are one spread). Here the z of the recordings is compared
+    with the ``n`` reference sets (rows of ``z_ref``, recordings simulated from the fitted model):
+    each component is standardized by the reference sets' mean and standard deviation, and the
+    distance uses their Ledoit-Wolf correlation (:func:`shrunk_covariance`), so correlated
+    components count less (a component given twice adds 36-52 % of its own term again, not 100 %:
+    the shrinkage towards independence keeps part of it), and the realisation effect of a random-field ensemble (each
+    reference set on its own realisation) is in the covariance. Each reference set's own distance
+    is computed leaving it out (its mean and covariance from the other ``n - 1``), as the
+    recordings are not among the reference sets.
+
+    Parameters
+    ----------
+    z_obs : ndarray (p,)
+        Component z of the recordings (:func:`component_z`) [-].
+    z_ref : ndarray (n, p)
+        Component z of each reference set against the same simulated sample [-].
+
+    Returns
+    -------
+    dict
+        ``statistic`` (the recordings' distance [-]), ``reference`` (ndarray (n,), leave-one-out
+        distances), ``p`` (``(1 + #{reference >= statistic}) / (n + 1)``), ``components`` (used),
+        ``shrinkage`` [-].
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(1)
+    >>> ref = rng.normal(size=(39, 4))
+    >>> decorrelated_statistic(np.array([0.2, -0.5, 1.0, 0.3]), ref)["p"] > 0.05
+    True
+    >>> decorrelated_statistic(np.array([4.0, 4.0, 4.0, 4.0]), ref)["p"]
+    0.025
+    """
+    z_obs = np.asarray(z_obs, float)
+    z_ref = np.asarray(z_ref, float)
+    n = len(z_ref)
+    unreached = np.isinf(z_obs)          # the model never reaches the stratum, or never varies where it differs
+    ref_unreached = np.isinf(z_ref)
+    defined = np.isfinite(z_ref)
+    use = np.isfinite(z_obs) & (defined.mean(0) >= MIN_REFERENCE_SHARE)
+    X = np.where(defined, z_ref, np.nan)[:, use]
+    X = np.where(np.isfinite(X), X, np.nanmean(X, 0))     # a set that misses a stratum: its mean
+    varies = X.std(0) > 1e-12                              # a component constant in every set adds nothing
+    use[np.flatnonzero(use)[~varies]] = False
+    X = X[:, varies]
+    x = z_obs[use]
+    pen_obs = UNREACHED * int(unreached.sum())
+    pen_ref = UNREACHED * ref_unreached[:, ~np.isnan(z_obs)].sum(1)
+
+    def distance(v, R):
+        if R.shape[1] == 0:
+            return 0.0, 1.0
+        m, sd = R.mean(0), R.std(0, ddof=1)
+        sd = np.where(sd > 1e-12, sd, 1.0)
+        C, w = shrunk_covariance((R - m) / sd)
+        y = (v - m) / sd
+        return float(y @ np.linalg.solve(C, y)), w
+
+    stat, w = distance(x, X)
+    stat += pen_obs
+    ref = np.array([distance(X[j], np.delete(X, j, 0))[0] for j in range(n)]) + pen_ref if n > 2 \
+        else np.full(n, np.inf)
+    p = (1 + int(np.sum(ref >= stat))) / (n + 1)
+    return {"statistic": float(stat), "reference": ref, "p": float(p), "components": int(use.sum()),
+            "shrinkage": float(w)}

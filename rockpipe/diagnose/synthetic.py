@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rockpipe.errors import InputError
+
 #: Slope breaks along x [m] and slope angles [deg] of the synthetic profile.
 PROFILE = ((0.0, 38.0), (70.0, 25.0), (140.0, 10.0), (200.0, 3.0))
 #: Zone bands along x [m]: (x_start, zone id).
@@ -31,7 +33,8 @@ def profile_height(x: np.ndarray) -> np.ndarray:
 
 
 def write_synthetic_scenario(folder, *, length: float = 260.0, width: float = 80.0, cell: float = 2.0,
-                             n_boulders: int = 2000, seed: int = 1, roughness: float = 0.1) -> Path:
+                             n_boulders: int = 2000, seed: int = 1, roughness: float = 0.1,
+                             n_releases: int = 1, release_spacing: float = 20.0) -> Path:
     """Write the synthetic scenario into ``folder``; returns the path of ``scenario.toml``.
 
     Parameters
@@ -44,7 +47,16 @@ def write_synthetic_scenario(folder, *, length: float = 260.0, width: float = 80
         ``[simulation]`` values.
     roughness : float
         Standard deviation of a fixed small white-noise roughness of the DEM [m] (seed 0).
+    n_releases : int
+        Release points, 4 m down from the top, across the slope ``release_spacing`` [m] apart and
+        centred on its middle (1 to 5, inside the slope).
     """
+    from rockpipe.checks import check_range
+    n_releases = int(check_range("n_releases", n_releases, 1, 5, integer=True))
+    half = 0.5 * release_spacing * (n_releases - 1)
+    if not 0.0 <= half < width / 2:
+        raise InputError("release_spacing", release_spacing,
+                         f"0 to {width / max(n_releases - 1, 1):g} m for {n_releases} release points on a {width:g} m wide slope")
     from rockpipe.trajectory.grid import GridSpec, Raster, write_esri_ascii
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -76,7 +88,7 @@ R_m = 0.3
 grain_shape = "disc"
 
 [release]
-points = [[4.0, {y_mid:g}]]
+points = [{", ".join(f"[4.0, {y_mid - half + k * release_spacing:g}]" for k in range(n_releases))}]
 volume = {{ distribution = "normal", mean = 0.8, sd = 0.2 }}
 density = 2650
 fall_height = 3.0

@@ -121,10 +121,11 @@ class TrajectorySample:
     Attributes
     ----------
     stops : pandas.DataFrame
-        Stop points: x, y [m] (empty when not observed).
+        Stop points: x, y [m] (empty when not observed), and the boulder's release (number of the
+        scenario's release point or polygon, from 1; no column when not recorded).
     lines : pandas.DataFrame
-        Line records: line (name), height [m], energy [kJ], speed [m/s], and x, y [m] of the (first)
-        crossing point (NaN, or no column, when not measured).
+        Line records: line (name), height [m], energy [kJ], speed [m/s], x, y [m] of the (first)
+        crossing point (NaN, or no column, when not measured), and release as for the stops.
     n_released : int
         Boulders released (the number of stop points when observed).
     parts : tuple of TrajectorySample
@@ -145,17 +146,20 @@ class TrajectorySample:
                            rec["speed"].to_numpy(float))
         return cache[name]
 
-    def line_crossings(self, name: str) -> np.ndarray:
-        """(n, 2) recorded crossing points x, y [m] of line ``name`` (the records that have one; cached)."""
+    def line_crossings(self, name: str, release: int | None = None) -> np.ndarray:
+        """(n, 2) recorded crossing points x, y [m] of line ``name`` (the records that have one; cached),
+        of the boulders from release ``release`` only when given."""
         cache = self.__dict__.setdefault("_crossings", {})
-        if name not in cache:
+        if (name, release) not in cache:
             if {"x", "y"} <= set(self.lines.columns):
-                rec = self.lines[self.lines["line"].to_numpy() == name]
-                xy = rec[["x", "y"]].to_numpy(float)
-                cache[name] = xy[np.isfinite(xy).all(1)]
+                here = self.lines["line"].to_numpy() == name
+                if release is not None:
+                    here &= self.release_of("lines") == release
+                xy = self.lines.loc[here, ["x", "y"]].to_numpy(float)
+                cache[(name, release)] = xy[np.isfinite(xy).all(1)]
             else:
-                cache[name] = np.zeros((0, 2))
-        return cache[name]
+                cache[(name, release)] = np.zeros((0, 2))
+        return cache[(name, release)]
 
     @property
     def has_crossings(self) -> bool:
@@ -168,18 +172,54 @@ class TrajectorySample:
         return len(self.stops) > 0
 
     @property
+    def releases(self) -> list[int]:
+        """Release numbers the records carry (sorted; empty when they do not say where a boulder started)."""
+        cache = self.__dict__.setdefault("_releases", [])
+        if not cache:
+            vals = [df["release"].to_numpy(float) for df in (self.stops, self.lines) if "release" in df.columns]
+            v = np.concatenate(vals) if vals else np.zeros(0)
+            cache.extend(int(r) for r in np.unique(v[np.isfinite(v)]))
+        return list(cache)
+
+    @property
+    def has_releases(self) -> bool:
+        """Do the records say which of several release points each boulder started from?"""
+        return len(self.releases) > 1
+
+    def release_of(self, table: str) -> np.ndarray:
+        """Release number per row of ``stops`` or ``lines`` (NaN where not recorded)."""
+        df = getattr(self, table)
+        return df["release"].to_numpy(float) if "release" in df.columns else np.full(len(df), np.nan)
+
+    @property
     def has_speed(self) -> bool:
         return len(self.lines) > 0 and bool(np.isfinite(self.lines["speed"]).any())
 
 
-def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
+def read_trajectory_observations(source, line_names=None, n_releases=None) -> TrajectorySample:
     """Observed field recordings from a CSV path or a DataFrame (schema in docs/diagnose.md).
 
     A row with a ``line`` value is a line record (``height`` [m], ``energy`` [kJ], optional
     ``speed`` [m/s], optional ``x``, ``y`` [m]: where the boulder crossed the line, e.g. from the
-    images of a camera along it); a row without one is a stop point (``x``, ``y`` [m]).
+    images of a camera along it); a row without one is a stop point (``x``, ``y`` [m]). An optional
+    ``release`` column says where each boulder started: the number of the scenario's release point
+    (or polygon), from 1 to ``n_releases``; a row may leave it empty (not known).
     """
     df = read_observed_table(source)
+    release = None
+    if "release" in df.columns:
+        raw = df["release"]
+        empty = raw.isna() | (raw.astype(str).str.strip() == "")
+        release = pd.to_numeric(raw.where(~empty), errors="coerce").to_numpy(float)
+        top = int(n_releases) if n_releases is not None else None
+        ok = empty.to_numpy() | (np.isfinite(release) & (release == np.round(release)) & (release >= 1)
+                                 & (release <= (top if top is not None else np.inf)))
+        if not ok.all():
+            row = int(np.nonzero(~ok)[0][0])
+            allowed = f"an integer 1 to {top} (the scenario's release points, in order)" if top is not None \
+                else "an integer from 1 (the scenario's release points, in order)"
+            raise InputError("observed release", f"{raw.iloc[row]!r} (row {row})", allowed + ", or empty")
+        df = df.assign(release=release)
     if "line" not in df.columns and not {"x", "y"} <= set(df.columns):
         raise InputError("observed columns", list(df.columns), "stop points (x, y [m]) and/or line records "
                                                                "(line, height [m], energy [kJ])")
@@ -196,6 +236,8 @@ def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
         if bad.any():
             raise InputError("observed x, y", f"row {int(np.nonzero(bad)[0][0])}", "finite coordinates [m]")
         stops_out = xy.reset_index(drop=True).astype(float)
+        if release is not None:
+            stops_out["release"] = stops["release"].to_numpy(float)
     recs = df[is_line]
     lines_out = pd.DataFrame({"line": pd.Series([], dtype=object), "height": [], "energy": [], "speed": [],
                               "x": [], "y": []})
@@ -223,6 +265,8 @@ def read_trajectory_observations(source, line_names=None) -> TrajectorySample:
             if unknown:
                 raise InputError("observed line", unknown, f"names of the scenario's lines {list(line_names)}")
         lines_out = pd.DataFrame({"line": names, "height": h, "energy": e, "speed": sp, **cross})
+        if release is not None:
+            lines_out["release"] = recs["release"].to_numpy(float)
     return TrajectorySample(stops_out, lines_out, n_released=len(stops_out))
 
 
@@ -536,7 +580,9 @@ class TrajectoryLevel:
 
     def _sample(self, res) -> TrajectorySample:
         stopped = res.reason == 1
-        stops = pd.DataFrame({"x": res.stop_position[stopped, 0], "y": res.stop_position[stopped, 1]})
+        release = self.release_numbers(res.release_position[:, :2])
+        stops = pd.DataFrame({"x": res.stop_position[stopped, 0], "y": res.stop_position[stopped, 1],
+                              "release": release[stopped]})
         rows = []
         for k, name in enumerate(self.line_names):
             c = res.line_crossed[:, k]
@@ -544,10 +590,29 @@ class TrajectoryLevel:
             m = res.mass[c]
             rows.append(pd.DataFrame({"line": name, "height": res.line_hmax[c, k], "energy": e / 1e3,
                                       "speed": np.sqrt(2 * e / m), "x": res.line_first_xy[c, k, 0],
-                                      "y": res.line_first_xy[c, k, 1]}))
+                                      "y": res.line_first_xy[c, k, 1], "release": release[c]}))
         lines = pd.concat(rows, ignore_index=True) if rows else \
-            pd.DataFrame({"line": [], "height": [], "energy": [], "speed": [], "x": [], "y": []})
+            pd.DataFrame({"line": [], "height": [], "energy": [], "speed": [], "x": [], "y": [], "release": []})
         return TrajectorySample(stops, lines, n_released=int(stopped.sum()))
+
+    @property
+    def n_releases(self) -> int:
+        """Release points (or polygons) of the scenario."""
+        r = self.release
+        return len(r.polygons) if r.polygons else len(np.atleast_2d(np.asarray(r.points, float)))
+
+    def release_numbers(self, xy) -> np.ndarray:
+        """Number (from 1) of the release point nearest to, or the release polygon holding, each start point ``xy`` [m]."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        r = self.release
+        if r.polygons:
+            from matplotlib.path import Path as MPath
+            out = np.zeros(len(xy))
+            for k, poly in reversed(list(enumerate(r.polygons))):   # the first polygon holding it wins
+                out[MPath(np.asarray(poly, float)).contains_points(xy, radius=1e-9)] = k + 1
+            return out
+        pts = np.atleast_2d(np.asarray(r.points, float))
+        return 1.0 + np.argmin(((xy[:, None, :] - pts[None]) ** 2).sum(-1), axis=1)
 
     # -- components and features --------------------------------------------------------------
     def _ensure_axis(self):
@@ -579,6 +644,9 @@ class TrajectoryLevel:
     def components(self, observed: TrajectorySample, baseline: TrajectorySample) -> list[Component]:
         self._ensure_axis()
         comps = []
+        # recordings that say where each boulder started get the cloud of each release as well: a
+        # sideways tilt moves every release's cloud alike, a rough field under each its own way
+        releases = observed.releases if observed.has_releases else []
         if observed.has_stops:
             comps += [Component("runout", "all", position=0.0), Component("lateral", "all", position=0.0),
                       Component("lateral_spread", "all", position=0.0),
@@ -588,6 +656,10 @@ class TrajectoryLevel:
             if len(self.zones.ids) > 1:
                 comps += [Component("stops_in_zone", f"zone {z}", binary=True, position=float(z))
                           for z in self.zones.ids.tolist()]
+            for r in releases:
+                comps += [Component("runout", f"release {r}", position=0.0),
+                          Component("lateral", f"release {r}", position=0.0),
+                          Component("lateral_dispersion", f"release {r}", position=0.0, shape_test=False)]
         if len(observed.lines):
             for k, name in enumerate(self.line_names):
                 pos = float(self._sl(np.asarray(self.line_points[k], float).mean(0)[None])[0][0])
@@ -603,6 +675,8 @@ class TrajectoryLevel:
                     # a rough band deflects and widens the cloud only from the band on
                     comps += [Component("crossing_lateral", f"line {name}", position=pos),
                               Component("crossing_dispersion", f"line {name}", position=pos, shape_test=False)]
+                    comps += [Component("crossing_lateral", f"line {name}, release {r}", position=pos)
+                              for r in releases]
         return comps
 
     def features(self, sample: TrajectorySample) -> dict:
@@ -637,6 +711,13 @@ class TrajectoryLevel:
                 z = self.zones.ids[self.zones.zone_index(xy[:, 0], xy[:, 1])]
                 for zid in self.zones.ids.tolist():
                     f[("stops_in_zone", f"zone {zid}")] = (z == zid).astype(float)
+            if "release" in sample.stops.columns and self.n_releases > 1:
+                rel = sample.release_of("stops")
+                for r in range(1, self.n_releases + 1):
+                    here = rel == r
+                    f[("runout", f"release {r}")] = s[here]
+                    f[("lateral", f"release {r}")] = l[here]
+                    f[("lateral_dispersion", f"release {r}")] = _dispersion(l[here])
         n = max(sample.n_released, 1)
         for name in self.line_names:
             h, e, sp = sample.line_arrays(name)
@@ -650,6 +731,10 @@ class TrajectoryLevel:
             lc = self._sl(cx)[1] if len(cx) else np.zeros(0)
             f[("crossing_lateral", f"line {name}")] = lc
             f[("crossing_dispersion", f"line {name}")] = _dispersion(lc)
+            if "release" in sample.lines.columns and self.n_releases > 1:
+                for r in range(1, self.n_releases + 1):
+                    cr = sample.line_crossings(name, r)
+                    f[("crossing_lateral", f"line {name}, release {r}")] = self._sl(cr)[1] if len(cr) else np.zeros(0)
         cache[id(self)] = f
         return f
 
@@ -692,9 +777,23 @@ class TrajectoryLevel:
         ensemble = len(sample.parts) >= 2
         blocks = []
         if observed.has_stops:
-            blocks.append((np.column_stack(self._sl(observed.stops[["x", "y"]].to_numpy())),
-                           [np.column_stack(self._sl(p.stops[["x", "y"]].to_numpy()))
-                            for p in (sample.parts if ensemble else (sample,))], STOP_RESOLUTION))
+            # recordings that say where each boulder started: the density of its stop point given its
+            # release (several release points make a multi-modal cloud whose modes the release labels)
+            # (a recording without its release: against the whole cloud)
+            groups = observed.releases if observed.has_releases else [None]
+            unlabelled = ~np.isfinite(observed.release_of("stops"))
+            if observed.has_releases and unlabelled.any():
+                groups = groups + [0]
+            for r in groups:
+                def sl(df, recordings=False):
+                    xy = df[["x", "y"]].to_numpy()
+                    if r == 0 and recordings:
+                        xy = xy[unlabelled]
+                    elif r:
+                        xy = xy[df["release"].to_numpy(float) == r] if "release" in df.columns else xy[:0]
+                    return np.column_stack(self._sl(xy))
+                blocks.append((sl(observed.stops, True), [sl(p.stops) for p in (sample.parts if ensemble else (sample,))],
+                               STOP_RESOLUTION))
         for name in self.line_names:
             ro = observed.lines[observed.lines["line"] == name]
             if not len(ro):
@@ -735,6 +834,8 @@ class TrajectoryLevel:
                 lines = lines.assign(speed=np.nan)
             if len(lines) and not observed.has_crossings:
                 lines = lines.assign(x=np.nan, y=np.nan)
+            if not observed.has_releases:
+                stops, lines = stops.drop(columns="release", errors="ignore"), lines.drop(columns="release", errors="ignore")
             out.append(TrajectorySample(stops.reset_index(drop=True), lines.reset_index(drop=True),
                                         s.n_released if observed.has_stops else 0))
         return out
