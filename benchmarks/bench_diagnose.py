@@ -23,8 +23,8 @@ from pathlib import Path
 def _baseline_seconds(out: Path) -> float:
     from rockpipe.diagnose.synthetic import write_synthetic_scenario
     from rockpipe.diagnose.trajectory import TrajectoryLevel
-    from rockpipe.diagnose.benchmark import N_SIMULATED
-    lv = TrajectoryLevel(write_synthetic_scenario(out / "timing"), n_boulders=N_SIMULATED)
+    from rockpipe.diagnose.benchmark import N_SIMULATED, SLOPE
+    lv = TrajectoryLevel(write_synthetic_scenario(out / "timing", **SLOPE), n_boulders=N_SIMULATED)
     lv.simulate(None, None, 123)               # compile / warm up
     t = time.perf_counter()
     lv.simulate(None, None, 124)

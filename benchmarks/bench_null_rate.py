@@ -25,7 +25,7 @@ def main() -> int:
     import numpy as np
     from scipy.stats import beta
 
-    from rockpipe.diagnose.benchmark import N_OBSERVED, N_SIMULATED
+    from rockpipe.diagnose.benchmark import N_OBSERVED, N_SIMULATED, SLOPE
     from rockpipe.diagnose.locate import compare_components
     from rockpipe.diagnose.synthetic import write_synthetic_scenario
     from rockpipe.diagnose.trajectory import TrajectoryLevel
@@ -36,7 +36,7 @@ def main() -> int:
     ap.add_argument("--out", default="runs/bench_null_rate")
     args = ap.parse_args()
     print("load before:", os.getloadavg())
-    path = write_synthetic_scenario(Path(args.out) / "scenario")
+    path = write_synthetic_scenario(Path(args.out) / "scenario", **SLOPE)
     level = TrajectoryLevel(path, n_boulders=N_SIMULATED)
     gen = TrajectoryLevel(path, n_boulders=N_OBSERVED)
     base = level.simulate(None, None, 0)

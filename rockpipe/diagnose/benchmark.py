@@ -42,6 +42,11 @@ log = logging.getLogger(__name__)
 N_OBSERVED = 300
 #: Simulated boulders per diagnosis simulation.
 N_SIMULATED = 3000
+#: The benchmark's synthetic slope (:func:`rockpipe.diagnose.synthetic.write_synthetic_scenario`): four
+#: release points 15 m apart across a 110 m wide slope, and recordings that say which one each boulder
+#: started from. With one release a rough band near it can deflect the whole cloud as a sideways tilt
+#: does; a tilt moves every release's cloud alike, a field each its own way (docs/diagnose.md, session 8).
+SLOPE = {"n_releases": 4, "release_spacing": 15.0, "width": 110.0}
 #: Case kinds and their draw weights at the trajectory level.
 TRAJECTORY_KINDS = {"null": 0.25, "zone_dissipation": 0.25, "forest": 0.15, "terrain_roughness": 0.2,
                     "side_slope": 0.15}
@@ -209,7 +214,7 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
     from .report import write_report
     from .synthetic import write_synthetic_scenario
     from .trajectory import TrajectoryLevel
-    path = scenario or write_synthetic_scenario(out / "scenario")
+    path = scenario or write_synthetic_scenario(out / "scenario", **SLOPE)
     lv = TrajectoryLevel(path, n_boulders=N_SIMULATED)
     gen = TrajectoryLevel(path, n_boulders=N_OBSERVED)
     lv.simulate(None, None, 0)
