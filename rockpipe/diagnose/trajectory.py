@@ -174,12 +174,11 @@ class TrajectorySample:
     @property
     def releases(self) -> list[int]:
         """Release numbers the records carry (sorted; empty when they do not say where a boulder started)."""
-        cache = self.__dict__.setdefault("_releases", [])
-        if not cache:
+        if "_releases" not in self.__dict__:
             vals = [df["release"].to_numpy(float) for df in (self.stops, self.lines) if "release" in df.columns]
             v = np.concatenate(vals) if vals else np.zeros(0)
-            cache.extend(int(r) for r in np.unique(v[np.isfinite(v)]))
-        return list(cache)
+            self.__dict__["_releases"] = [int(r) for r in np.unique(v[np.isfinite(v)])]
+        return list(self.__dict__["_releases"])
 
     @property
     def has_releases(self) -> bool:
@@ -738,6 +737,17 @@ class TrajectoryLevel:
         cache[id(self)] = f
         return f
 
+    def _stop_points(self, sample: TrajectorySample, release=None, recordings: bool = False) -> np.ndarray:
+        """(n, 2) stop points in (s, l) [m]: all (``release`` None), those of release ``release``, or
+        for ``release`` 0 the recordings without one (``recordings``) against every simulated point."""
+        xy = sample.stops[["x", "y"]].to_numpy()
+        if release == 0:
+            if recordings:
+                xy = xy[~np.isfinite(sample.release_of("stops"))]
+        elif release is not None:
+            xy = xy[sample.release_of("stops") == release]
+        return np.column_stack(self._sl(xy))
+
     def marginals(self, sample: TrajectorySample) -> dict:
         f = self.features(sample)
         out = {}
@@ -778,22 +788,15 @@ class TrajectoryLevel:
         blocks = []
         if observed.has_stops:
             # recordings that say where each boulder started: the density of its stop point given its
-            # release (several release points make a multi-modal cloud whose modes the release labels)
-            # (a recording without its release: against the whole cloud)
-            groups = observed.releases if observed.has_releases else [None]
-            unlabelled = ~np.isfinite(observed.release_of("stops"))
-            if observed.has_releases and unlabelled.any():
-                groups = groups + [0]
+            # release (several release points make a multi-modal cloud whose modes the release labels);
+            # group 0 holds the recordings without a release, scored against the whole cloud
+            groups = [None]
+            if observed.has_releases:
+                groups = observed.releases + ([0] if (~np.isfinite(observed.release_of("stops"))).any() else [])
+            sims = sample.parts if ensemble else (sample,)
             for r in groups:
-                def sl(df, recordings=False):
-                    xy = df[["x", "y"]].to_numpy()
-                    if r == 0 and recordings:
-                        xy = xy[unlabelled]
-                    elif r:
-                        xy = xy[df["release"].to_numpy(float) == r] if "release" in df.columns else xy[:0]
-                    return np.column_stack(self._sl(xy))
-                blocks.append((sl(observed.stops, True), [sl(p.stops) for p in (sample.parts if ensemble else (sample,))],
-                               STOP_RESOLUTION))
+                blocks.append((self._stop_points(observed, r, recordings=True),
+                               [self._stop_points(p, r) for p in sims], STOP_RESOLUTION))
         for name in self.line_names:
             ro = observed.lines[observed.lines["line"] == name]
             if not len(ro):
