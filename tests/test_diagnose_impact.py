@@ -615,3 +615,97 @@ def test_bed_term_scales_with_the_recordings_bed_count(beds, monkeypatch):
     for key in (("vn_out", "all"), ("e_n", "alpha_in in [25, 35)")):
         v = at_three[key] / (1 / 3 + 1 / 3)
         assert v > 0 and rv[key] == pytest.approx(v * (1 / beds + 1 / 3), rel=1e-9)
+
+
+# -- one simulated impact per recorded condition (session 8) ------------------------------------------
+def test_one_impact_per_condition_spreads_the_conditions_over_the_common_beds():
+    """``impacts_per_condition=1``: condition i runs once, on bed i mod R, for the baseline and every
+    candidate alike (common beds and conditions); the scatter beds all get bed 0's conditions."""
+    sim = BedSimulator()
+    obs = _bed_observed(2, n=90)
+    level = ImpactLevel(obs, _Setup(), simulator=sim, replicates=3, bed_seed=5, impacts_per_condition=1,
+                        scatter_beds=2)
+    base = level.simulate(None, None, 0)
+    cand = level.simulate(level.candidates()[0], 0.5, 1000)
+    assert len(base) == len(obs) and len(cand) == len(obs)
+    assert [c["bed_seed"] for c in sim.calls] == [5, 6, 7, 5, 6, 7] and [c["n"] for c in sim.calls] == [30] * 6
+    for sample in (base, cand):
+        for r in range(3):
+            on_bed = sample[sample["bed"] == r]
+            np.testing.assert_array_equal(on_bed["v_in"].to_numpy(), obs["v_in"].to_numpy()[r::3])
+    # the whole set of conditions once: stratum compositions equal the recordings'
+    np.testing.assert_array_equal(np.sort(base["v_in"].to_numpy()), np.sort(obs["v_in"].to_numpy()))
+    scatter = level._scatter_samples()
+    assert len(scatter) == 5
+    for part in scatter:
+        np.testing.assert_array_equal(part["v_in"].to_numpy(), obs["v_in"].to_numpy()[0::3])
+    assert level.describe()["impacts_per_condition"] == 1
+    # the default keeps every condition on every bed
+    full = ImpactLevel(obs, _Setup(), simulator=BedSimulator(), replicates=3)
+    assert full.impacts_per_condition == 3 and len(full.simulate(None, None, 0)) == 3 * len(obs)
+
+
+def test_two_impacts_per_condition_use_two_consecutive_beds():
+    sim = BedSimulator()
+    obs = _bed_observed(3, n=60)
+    level = ImpactLevel(obs, _Setup(), simulator=sim, replicates=3, impacts_per_condition=2)
+    base = level.simulate(None, None, 0)
+    assert len(base) == 2 * len(obs)
+    counts = base.groupby("v_in").size()
+    assert (counts == 2).all()
+    i = np.arange(len(obs))
+    for r in range(3):
+        expect = obs["v_in"].to_numpy()[((r - i) % 3) < 2]
+        np.testing.assert_array_equal(base[base["bed"] == r]["v_in"].to_numpy(), expect)
+
+
+def test_impacts_per_condition_is_checked():
+    for bad in (0, 4, 1.5, True):
+        with pytest.raises(InputError, match="impacts_per_condition"):
+            ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), replicates=3, impacts_per_condition=bad)
+
+
+def _spread_located(k, n, per_condition, shift=0.0):
+    """Located components of stand-in recordings on 3 fresh beds (vt_out scaled by ``1 - shift``)."""
+    from rockpipe.diagnose.locate import compare_components
+    obs = _bed_observed(k, n=n)
+    obs["vt_out"] *= 1.0 - shift
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator(), replicates=3, impacts_per_condition=per_condition,
+                        scatter_beds=6)
+    level.signature_tests = False
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    t = compare_components(level.features(level.observed), level.features(base), comps,
+                           realisation_var=level.bed_variance(base, comps))
+    return t
+
+
+def test_one_impact_per_condition_keeps_nulls_consistent_and_finds_a_shift(bed_scatter_on):
+    """With one simulated impact per recording the bed term (B_s = 3) and the sampling term (the
+    simulation's own n) stay right: null recordings on other beds raise no alarm, a 20 % loss of
+    tangential speed is located, and its z is that of the recordings' and simulation's counts."""
+    alarms = sum(bool(_spread_located(k, 240, 1)["significant"].any()) for k in range(10))
+    assert alarms <= 1, alarms
+    t1 = _spread_located(20, 600, 1, shift=0.2)
+    t3 = _spread_located(20, 600, 3, shift=0.2)
+    z1 = float(t1.set_index(["quantity", "where"]).loc[("vt_out", "all"), "z"])
+    z3 = float(t3.set_index(["quantity", "where"]).loc[("vt_out", "all"), "z"])
+    assert t1["significant"].any() and z1 < 0
+    # the stand-in's vt_out has no bed scatter: z^2 ~ 1 / (1/N_o + 1/N_s), 1/(2/600) against 1/(4/1800)
+    assert (z1 / z3) ** 2 == pytest.approx((1 / 600 + 1 / 1800) / (2 / 600), rel=0.15)
+
+
+def test_benchmark_spreads_recordings_and_simulations_alike(tmp_path):
+    """The impact benchmark's design: ``n_obs`` recordings on IMPACT_OBS_BEDS beds, every simulation one
+    impact per condition on IMPACT_REPLICATES common beds, the bed variance from IMPACT_SCATTER_BEDS more."""
+    from rockpipe.diagnose import benchmark as bm
+    sim = BedSimulator()
+    rows = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=60)
+    assert len(rows) == 2
+    n_bed = 60 // bm.IMPACT_OBS_BEDS
+    recorded = [c for c in sim.calls if c["bed_seed"] >= 1_000_000]
+    assert len(recorded) == 2 * bm.IMPACT_OBS_BEDS and all(c["n"] == n_bed for c in recorded)
+    common = [c for c in sim.calls if c["bed_seed"] < bm.IMPACT_REPLICATES]
+    assert common and all(c["n"] == 60 * bm.IMPACT_SIM_PER_CONDITION // bm.IMPACT_REPLICATES for c in common)
+    scatter = sorted({c["bed_seed"] for c in sim.calls if bm.IMPACT_REPLICATES <= c["bed_seed"] < 1_000_000})
+    assert scatter == list(range(bm.IMPACT_REPLICATES, bm.IMPACT_REPLICATES + bm.IMPACT_SCATTER_BEDS))

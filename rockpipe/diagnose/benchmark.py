@@ -56,7 +56,17 @@ OUT_OF_CATALOGUE = ("side_slope", "dense_boulder")
 #: Impact level: recorded conditions per case, beds they are spread over, simulated beds
 #: (replicates) per diagnosis simulation, bisection steps of the fit, bed width / R_m and impact
 #: points per bed of the benchmark's set-up (small beds: a clump bed settles in about 2 min).
-IMPACT_N_OBSERVED, IMPACT_OBS_BEDS, IMPACT_REPLICATES, IMPACT_REFINE = 192, 3, 3, 2
+#: Session 8: 576 recordings (192 drops on each of 3 beds; drops are cheap, beds are not), each
+#: condition simulated once (``IMPACT_SIM_PER_CONDITION``, spread over the 3 simulated beds as the
+#: recordings are over theirs): the sampling variance of a component's mean difference is that of 384
+#: recordings simulated 3 times each, at the DEM cost of 192 x 3 (offline power, /tmp/i8/power.py).
+IMPACT_N_OBSERVED, IMPACT_OBS_BEDS, IMPACT_REPLICATES, IMPACT_REFINE = 576, 3, 3, 2
+IMPACT_SIM_PER_CONDITION = 1
+#: Scatter beds of the bed variance (``ImpactLevel.scatter_beds``; 3 + 27 = 30 beds of the described
+#: set-up, simulated once per level on 192 conditions each, about 2 min). With 576 recordings the bed term
+#: dominates the tests, so its estimate decides their calibration: on 20 fresh null sets (session 8, dev
+#: conditions) 15 beds gave 1 false alarm and mean z^2 1.26, 30 beds none and 1.04.
+IMPACT_SCATTER_BEDS = 27
 IMPACT_WIDTH_RATIO, IMPACT_POINTS = 20.0, 30
 
 
@@ -370,7 +380,8 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
         t = time.perf_counter()
         obs = impact_observations(c, impact_truth(c, setup), conds, simulator, cache)
         if level is None:
-            level = ImpactLevel(obs, setup, simulator=simulator, cache_dir=cache, replicates=IMPACT_REPLICATES)
+            level = ImpactLevel(obs, setup, simulator=simulator, cache_dir=cache, replicates=IMPACT_REPLICATES,
+                                impacts_per_condition=IMPACT_SIM_PER_CONDITION, scatter_beds=IMPACT_SCATTER_BEDS)
         else:  # same conditions: keep the level (and its cached simulations), swap the recordings
             level.observed = obs
         result, samples = Diagnosis(level, seed=0, refine=IMPACT_REFINE).run(level.observed)

@@ -226,7 +226,8 @@ class ImpactLevel:
     mechanisms : sequence of str, optional
         Catalogue subset (default: every key of ``IMPACT_MECHANISMS``).
     replicates : int
-        Simulated impacts per observed condition.
+        Beds every simulation is spread over (``B_s``; with :attr:`impacts_per_condition` left at its
+        default, each observed condition is simulated once on each of them).
     cache_dir : path, optional
         Passed to the simulator.
     grid_points : int
@@ -238,6 +239,13 @@ class ImpactLevel:
         Beds (independent impact sites) the recordings are spread over; default: the number of
         distinct values of the recordings' ``bed`` column, else 1 (every recording on one bed: the
         most cautious).
+    impacts_per_condition : int, optional
+        Simulated impacts per observed condition, 1 to ``replicates`` (default ``replicates``: every
+        condition on every bed). With ``m < replicates``, condition i runs on the ``m`` beds
+        ``(i + j) mod replicates``, ``j < m``: the simulation keeps ``B_s = replicates`` beds (its bed
+        term) at ``m / replicates`` of the impacts. With many recordings the bed term, not the
+        simulation's sampling error, limits the tests (session 8: 576 recordings simulated once each give
+        the power of 384 recordings simulated 3 times, at half the DEM cost; docs/diagnose.md).
     """
 
     name = "impact"
@@ -310,7 +318,8 @@ class ImpactLevel:
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
                  cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0,
-                 observed_beds: int | None = None, scatter_beds: int | None = None):
+                 observed_beds: int | None = None, scatter_beds: int | None = None,
+                 impacts_per_condition: int | None = None):
         from .impact_sim import IMPACT_MECHANISMS, ImpactSetup, simulate_impacts
         if simulator is None or simulator is simulate_impacts:  # the DEM, also when passed explicitly
             simulator = simulate_impacts
@@ -329,6 +338,13 @@ class ImpactLevel:
         if not isinstance(bed_seed, int) or isinstance(bed_seed, bool) or bed_seed < 0:
             raise InputError("bed_seed", bed_seed, "an integer >= 0")
         self.bed_seed = bed_seed
+        if impacts_per_condition is None:
+            impacts_per_condition = replicates
+        if (not isinstance(impacts_per_condition, (int, np.integer)) or isinstance(impacts_per_condition, bool)
+                or not 1 <= impacts_per_condition <= replicates):
+            raise InputError("impacts_per_condition", impacts_per_condition,
+                             f"an integer from 1 to replicates ({replicates})")
+        self.impacts_per_condition = int(impacts_per_condition)
         if observed_beds is not None and (not isinstance(observed_beds, (int, np.integer))
                                           or isinstance(observed_beds, bool) or observed_beds < 1):
             raise InputError("observed_beds", observed_beds, "an integer >= 1")
@@ -346,7 +362,7 @@ class ImpactLevel:
         self.grid_points = int(grid_points)
         self.progress = progress
         cols = ["v_in", "alpha_in", "omega_in"] + (["boulder_radius"] if "boulder_radius" in self.observed else [])
-        self.conditions = pd.concat([self.observed[cols]] * replicates, ignore_index=True)
+        self.conditions = pd.concat([self.observed[cols]] * self.impacts_per_condition, ignore_index=True)
         self._conditions_once = self.observed[cols].reset_index(drop=True)  # fixed: the cache key ignores them
         try:
             self._per_bed = "bed_seed" in inspect.signature(simulator).parameters
@@ -404,7 +420,8 @@ class ImpactLevel:
     def describe(self) -> dict:
         d = self.setup.to_dict() if hasattr(self.setup, "to_dict") else {"setup": repr(self.setup)}
         return {"setup": d, "n_observed": len(self.observed), "replicates": self.replicates,
-                "observed_beds": self.observed_beds, "bed_scatter": bool(self.bed_scatter),
+                "observed_beds": self.observed_beds, "impacts_per_condition": self.impacts_per_condition,
+                "bed_scatter": bool(self.bed_scatter),
                 "bed_model": self.bed_model if self.bed_scatter else None, "scatter_beds": int(self.scatter_beds),
                 "signature_tests": bool(self.signature_tests),
                 "signature_bed_directions": int(self.signature_bed_directions) if self.signature_tests else None,
@@ -449,7 +466,7 @@ class ImpactLevel:
             return self._cache[key]
         setup = self.setup if candidate is None else self.setup.with_mechanism(candidate.mechanism, value)
         if self._per_bed:
-            parts = [self.simulator(setup, self._conditions_once, seed=int(seed) + REPLICATE_SEED_STEP * r,
+            parts = [self.simulator(setup, self._bed_conditions(r), seed=int(seed) + REPLICATE_SEED_STEP * r,
                                     bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
                      for r in range(self.replicates)]
             out = pd.concat([p.assign(**{BED: r}) for r, p in enumerate(parts)], ignore_index=True)
@@ -463,12 +480,35 @@ class ImpactLevel:
         self._cache[key] = out
         return out
 
+    def _bed_conditions(self, r: int) -> pd.DataFrame:
+        """The observed conditions simulated on bed ``r`` (:attr:`impacts_per_condition`).
+
+        Condition i runs on bed r when ``(r - i) mod replicates < impacts_per_condition``: every
+        condition on every bed by default; with 1 impact per condition, bed r gets rows r::replicates,
+        as the benchmark spreads its recordings over their beds.
+        """
+        m, n_r = self.impacts_per_condition, self.replicates
+        if m >= n_r:
+            return self._conditions_once
+        i = np.arange(len(self._conditions_once))
+        return self._conditions_once[(r - i) % n_r < m]
+
+    def _scatter_conditions(self) -> pd.DataFrame:
+        """The conditions of every scatter bed: the same on each bed (bed 0's share of the conditions).
+
+        The bed means of the scatter beds must differ by the bed and the impact points only: beds
+        simulated on different subsets of the conditions would add the subsets' differences (their
+        speeds within a stratum) to the bed variance.
+        """
+        return self._bed_conditions(0)
+
     def scatter_beds_features(self) -> list[dict]:
         """Features of the described set-up on each of ``replicates + scatter_beds`` beds (simulated once).
 
-        Bed r (bed seed ``bed_seed + r``) gets every recorded condition at the impact points of seed
-        ``REPLICATE_SEED_STEP r``: the first ``replicates`` are the beds of every simulation (with the
-        diagnosis's root seed 0, the baseline's very impacts), the others only estimate the bed covariance.
+        Bed r (bed seed ``bed_seed + r``) gets the conditions of bed 0 of every simulation
+        (:meth:`_scatter_conditions`: all recorded conditions unless :attr:`impacts_per_condition` <
+        ``replicates``) at the impact points of seed ``REPLICATE_SEED_STEP r``: the first ``replicates``
+        are the beds of every simulation, the others only estimate the bed covariance.
         """
         if self._scatter is None:
             self._scatter = [self.features(p) for p in self._scatter_samples()]
@@ -478,7 +518,8 @@ class ImpactLevel:
         """The impacts of :meth:`scatter_beds_features` (simulated once, kept for the directional weights)."""
         if self._scatter_parts is None:
             n = self.replicates + int(self.scatter_beds)
-            parts = [self.simulator(self.setup, self._conditions_once, seed=REPLICATE_SEED_STEP * r,
+            conds = self._scatter_conditions()
+            parts = [self.simulator(self.setup, conds, seed=REPLICATE_SEED_STEP * r,
                                     bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
                      for r in range(n)]
             parts = [p[p["status"] == "ok"] if "status" in p else p for p in parts]
