@@ -402,6 +402,9 @@ def test_recordings_that_name_their_release_get_a_cloud_per_release(tmp_path):
     keys = {c.key for c in level.components(back, base)}
     assert {("lateral", "release 1"), ("runout", "release 2"), ("lateral_dispersion", "release 2"),
             ("crossing_lateral", "line L60, release 1")} <= keys
+    comps = level.components(back, base)
+    groups = level.common_shift_groups(comps)
+    assert [comps[k].key for k in groups["lateral by release"]] == [("lateral", "release 1"), ("lateral", "release 2")]
     f = level.features(back)
     np.testing.assert_allclose(f[("lateral", "release 2")], level.sl(back.stops[["x", "y"]].to_numpy()[rel == 2])[1])
     # the stop density given the release: one log-likelihood column per recording, as without releases
@@ -420,6 +423,64 @@ def test_recordings_that_name_their_release_get_a_cloud_per_release(tmp_path):
     # replicate recording sets keep the releases only when the recordings have them
     assert level.replicate_observations(back, None, None, 1, 9)[0].has_releases
     assert "release" not in level.replicate_observations(plain, None, None, 1, 9)[0].stops.columns
+
+
+def test_the_common_shift_test_finds_clouds_moved_together_not_each_its_own_way():
+    """Four release clouds shifted alike (a tilt) are found; the same shifts with mixed signs (a field
+    moving each cloud its own way) are not; under the null the p-value is calibrated."""
+    from rockpipe.diagnose.locate import common_shift_test
+    rng = np.random.default_rng(5)
+    ref = rng.normal(size=(79, 6))
+    groups = {"lateral by release": [0, 1, 2, 3], "single": [5]}
+    together = common_shift_test(np.r_[np.full(4, -1.8), 0.0, 0.0], ref, groups)
+    apart = common_shift_test(np.r_[-1.8, 1.8, -1.8, 1.8, 0.0, 0.0], ref, groups)
+    assert together["p"] <= 0.05 and together["group"] == "lateral by release"
+    assert apart["p"] > 0.3
+    p = np.array([common_shift_test(rng.normal(size=6), rng.normal(size=(79, 6)), groups)["p"] for _ in range(300)])
+    assert 0.01 <= np.mean(p <= 0.05) <= 0.1, np.mean(p <= 0.05)
+    # a group of one component is no family; nothing to test gives p = 1
+    assert common_shift_test(np.zeros(6), ref, {"single": [5]})["p"] == 1.0
+
+
+def test_an_ensemble_goodness_of_fit_adds_the_common_shift_test_only_when_the_level_asks():
+    """With ``common_shift_gof`` an ensemble's test runs on ENSEMBLE_GOF_SETS sets and combines the
+    deviance and the common shift by Bonferroni: recordings whose four clouds moved together fail it;
+    without the switch the test is the deviance alone on GOF_SETS sets."""
+    from rockpipe.diagnose import core
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.locate import Component, chi2_discrepancy, realisations
+
+    comps = [Component("lateral", f"release {r}") for r in range(1, 5)]
+    rng = np.random.default_rng(11)
+
+    def draw(shift, n=60):
+        # each cloud its own realisation offset (sd 1) plus sampling scatter; ``shift`` moves all alike
+        return {c.key: rng.normal(rng.normal() + shift, 1.0, n) for c in comps}
+
+    class Level:
+        common_shift_gof = True
+
+        def features(self, s):
+            return s
+
+        def common_shift_groups(self, components):
+            return {"lateral by release": list(range(len(components)))}
+
+        def replicate_observations(self, observed, cand, value, n_sets, seed):
+            return [draw(0.0) for _ in range(n_sets)]
+
+    parts = [draw(0.0, 200) for _ in range(16)]
+    fit_f = {c.key: np.concatenate([p[c.key] for p in parts]) for c in comps}
+    rv = realisations(parts, comps)
+    level = Level()
+    moved = draw(4.0)
+    gof = Diagnosis(level)._goodness_of_fit(moved, None, 1.0, fit_f, rv, comps,
+                                           chi2_discrepancy(moved, fit_f, comps, rv))
+    assert gof["sets"] == core.ENSEMBLE_GOF_SETS and gof["common_shift"]["p"] == 1 / (core.ENSEMBLE_GOF_SETS + 1)
+    assert gof["p"] == min(1.0, 2 * min(gof["common_shift"]["p"], gof["common_shift"]["p_deviance"])) < core.MIN_GOF_P
+    level.common_shift_gof = False
+    plain = Diagnosis(level)._goodness_of_fit(moved, None, 1.0, fit_f, rv, comps, gof["chi2"])
+    assert plain["sets"] == core.GOF_SETS and "common_shift" not in plain
 
 
 def test_the_decorrelated_statistic_counts_a_duplicated_component_once_and_is_calibrated():

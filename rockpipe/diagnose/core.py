@@ -18,8 +18,8 @@ from typing import Protocol
 import numpy as np
 
 from . import fit as fitmod
-from .locate import (FDR, Component, Realisations, chi2_discrepancy, compare_components, component_z,
-                     decorrelated_statistic, mismatch_list,
+from .locate import (FDR, Component, Realisations, chi2_discrepancy, common_shift_test, compare_components,
+                     component_z, decorrelated_statistic, mismatch_list,
                      realisation_check, realisations)
 from .name import Candidate, component_moments, rank_candidates
 
@@ -59,6 +59,9 @@ TIE_SE = 2.0
 #: recording sets at the estimate, and the smallest Monte Carlo p-value of the recordings' deviance.
 GOF_SETS = 39
 MIN_GOF_P = 0.05
+#: Recording sets of the goodness-of-fit test of an ensemble, whose p-value is the Bonferroni combination
+#: of two tests (the deviance and the common shift of parallel strata): 79 sets let it fall below 0.05.
+ENSEMBLE_GOF_SETS = 79
 #: Location search when nothing explains (levels with ``neighbours``): modelled candidates searched
 #: (lowest deviance first) and moves per step size.
 LOCATION_SEARCHED = 2
@@ -462,18 +465,34 @@ class Diagnosis:
         effect on the components is far from Gaussian (a field deflects the whole cloud or it does
         not), and 39 sets do not estimate that covariance; measured on the stored fits of seed 6007,
         the decorrelated distance failed the right band of roughness case 11 (p 0.025, 0.125 with
-        the deviance) and did not stop the side slope of case 10 either (0.25).
+        the deviance) and did not stop the side slope of case 10 either (0.25). Where the level
+        declares families of parallel strata (``common_shift_groups``: the lateral position of each
+        release's cloud) and switches the test on (``common_shift_gof``; off by default, not yet
+        recorded in a blind run: docs/diagnose.md, session 8), an ensemble also gets the common-shift
+        test (:func:`locate.common_shift_test`), on :data:`ENSEMBLE_GOF_SETS` sets, and its p-value
+        is twice the smaller of the two (Bonferroni).
         """
         make = getattr(self.level, "replicate_observations", None)
         if not callable(make) or GOF_SETS < 1:
             return None
-        sets = make(observed, cand, value, GOF_SETS, self.seed + 50_000)
+        ensemble = isinstance(rv, Realisations)
+        groups = getattr(self.level, "common_shift_groups", None)
+        groups = groups(comps) if ensemble and callable(groups) and getattr(self.level, "common_shift_gof", False) \
+            else {}
+        sets = make(observed, cand, value, ENSEMBLE_GOF_SETS if groups else GOF_SETS, self.seed + 50_000)
         feats = [self.level.features(s) for s in sets]
         out = {"chi2": round(float(chi2_obs), 3), "sets": int(len(sets))}
-        if isinstance(rv, Realisations):
+        if ensemble:
             ref = np.array([chi2_discrepancy(f, fit_f, comps, rv) for f in feats])
-            out.update(statistic="deviance", value=round(float(chi2_obs), 3),
-                       p=(1 + int(np.sum(ref >= chi2_obs))) / (len(ref) + 1))
+            p_dev = (1 + int(np.sum(ref >= chi2_obs))) / (len(ref) + 1)
+            out.update(statistic="deviance", value=round(float(chi2_obs), 3), p=p_dev)
+            if groups:
+                # a field moves each release's cloud its own way, a global effect all of them alike
+                shift = common_shift_test(component_z(self.level.features(observed), fit_f, comps),
+                                          np.array([component_z(f, fit_f, comps) for f in feats]), groups)
+                out["common_shift"] = {"statistic": round(shift["statistic"], 3), "p": shift["p"],
+                                       "group": shift["group"], "p_deviance": p_dev}
+                out["p"] = min(1.0, 2.0 * min(p_dev, shift["p"]))     # Bonferroni over the two tests
         else:
             d = decorrelated_statistic(component_z(self.level.features(observed), fit_f, comps),
                                        np.array([component_z(f, fit_f, comps) for f in feats]))

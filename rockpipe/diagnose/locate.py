@@ -640,3 +640,64 @@ def decorrelated_statistic(z_obs: np.ndarray, z_ref: np.ndarray) -> dict:
     p = (1 + int(np.sum(ref >= stat))) / (n + 1)
     return {"statistic": float(stat), "reference": ref, "p": float(p), "components": int(use.sum()),
             "shrinkage": float(w)}
+
+
+def common_shift_test(z_obs: np.ndarray, z_ref: np.ndarray, groups: dict) -> dict:
+    """Do the recordings shift a family of parallel strata together, beyond what reference sets do?
+
+    A random field moves each of several separate clouds (one per release point) its own way; a
+    global effect outside the model (a sideways tilt of the terrain) moves them all alike. For each
+    group of component indices the statistic is the mean z of its components, standardized by the
+    reference sets' mean and standard deviation of the same mean; the test statistic is the largest
+    absolute standardized mean over the groups, and each reference set's own value uses the other
+    sets (leave one out). ``p = (1 + #{t_j >= t_obs}) / (n + 1)``.
+
+    Parameters
+    ----------
+    z_obs : ndarray (p,)
+        Component z of the recordings against the fitted sample (:func:`component_z`) [-].
+    z_ref : ndarray (n, p)
+        Component z of each reference recording set against the same sample [-].
+    groups : dict
+        ``{name: [component indices]}``: strata of one quantity in separate clouds.
+
+    Returns
+    -------
+    dict
+        ``statistic`` [-], ``p``, ``group`` (the name of the most shifted group), ``reference`` (ndarray).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ref = np.random.default_rng(2).normal(size=(79, 4))
+    >>> common_shift_test(np.full(4, 3.0), ref, {"lateral": [0, 1, 2, 3]})["p"]
+    0.0125
+    """
+    z_obs = np.asarray(z_obs, float)
+    z_ref = np.asarray(z_ref, float)
+    n = len(z_ref)
+    names, c_obs, c_ref = [], [], []
+    for name, idx in groups.items():
+        idx = [i for i in idx if np.isfinite(z_obs[i]) and np.isfinite(z_ref[:, i]).mean() >= MIN_REFERENCE_SHARE]
+        if len(idx) < 2:
+            continue
+        names.append(name)
+        c_obs.append(float(np.mean(z_obs[idx])))
+        with np.errstate(invalid="ignore"):
+            block = np.where(np.isfinite(z_ref[:, idx]), z_ref[:, idx], np.nan)
+            col = np.nanmean(block, 0)
+            c_ref.append(np.nanmean(np.where(np.isfinite(block), block, col), 1))
+    if not names or n < 3:
+        return {"statistic": 0.0, "p": 1.0, "group": None, "reference": np.zeros(n)}
+    c_obs, C = np.array(c_obs), np.column_stack(c_ref)
+
+    def t(v, R):
+        sd = R.std(0, ddof=1)
+        sd = np.where(sd > 1e-12, sd, np.inf)
+        return np.abs(v - R.mean(0)) / sd
+
+    per_group = t(c_obs, C)
+    stat = float(per_group.max())
+    ref = np.array([float(t(C[j], np.delete(C, j, 0)).max()) for j in range(n)])
+    return {"statistic": stat, "p": (1 + int(np.sum(ref >= stat))) / (n + 1),
+            "group": names[int(np.argmax(per_group))], "reference": ref}

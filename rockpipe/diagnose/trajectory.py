@@ -678,6 +678,28 @@ class TrajectoryLevel:
                               for r in releases]
         return comps
 
+    #: Add the common-shift test of the per-release clouds to an ensemble's goodness of fit
+    #: (:meth:`rockpipe.diagnose.core.Diagnosis._goodness_of_fit`). Off by default: on development seeds it
+    #: made two side slopes unexplained but rejected the right band of one roughness case whose amplitude
+    #: was fitted low (docs/diagnose.md, session 8); not yet run blind.
+    common_shift_gof = False
+
+    def common_shift_groups(self, components: list[Component]) -> dict:
+        """``{name: [indices]}`` of the per-release lateral strata of the stop points.
+
+        The goodness-of-fit test of an ensemble checks whether the recordings move these clouds
+        together (:func:`rockpipe.diagnose.locate.common_shift_test`): one roughness field under the
+        releases moves each its own way, a sideways tilt all of them alike (session 8: on development
+        seeds two side slopes fitted as roughness shifted them by 3.6 and 6.3 reference sd, two right
+        roughness fits by 1.6 and 1.8).
+        """
+        groups = {}
+        for k, c in enumerate(components):
+            if ", release " in c.where or c.where.startswith("release "):
+                if c.quantity == "lateral":
+                    groups.setdefault("lateral by release", []).append(k)
+        return {g: idx for g, idx in groups.items() if len(idx) >= 2}
+
     def features(self, sample: TrajectorySample) -> dict:
         """``{component key: per-boulder values}`` of a sample (cached on the sample, which is never mutated).
 
