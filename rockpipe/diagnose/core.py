@@ -43,7 +43,7 @@ REFINE = 5
 #: Its 16 stored realisations give 17 ranks, so a level of 0.2 rejects about one right band in five by
 #: construction (seed 6007, one release: right bands at p 0.176 in cases 11 and 12; four releases: the
 #: right band of case 2 at 0.118 with goodness-of-fit p 0.1). Since session 8 (0.2 before) it rejects only
-#: recordings beyond all but one of the stored realisations; the goodness-of-fit test, on 39 new
+#: recordings beyond every stored realisation; the goodness-of-fit test, on 39 new
 #: realisations, is the finer test of the same question.
 MIN_REALISATION_P = 0.1
 #: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate.
