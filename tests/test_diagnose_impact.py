@@ -344,15 +344,16 @@ def lowrank_on(monkeypatch):
 LOWRANK_BED_SD = 0.02
 
 
-def _even_observed(k, n=240, restitution=1.0, shift_at=None, de_n=0.0):
-    """Recordings on 3 fresh stand-in beds, every set angle equally on every bed; optionally e_n raised by
-    ``de_n`` at the set angle ``shift_at`` only (a pattern no bed makes)."""
+def _even_observed(k, n=240, restitution=1.0, shift_at=None, de_n=0.0, sim=None, seed_base=8000):
+    """Recordings on 3 fresh stand-in beds (``sim``, default a BedSimulator of LOWRANK_BED_SD), every set
+    angle equally on every bed; optionally e_n raised by ``de_n`` at the set angle ``shift_at`` only (a
+    pattern no bed makes)."""
     rng = np.random.default_rng(k)
     table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": np.tile([25.0, 45.0, 65.0, 85.0], n // 4),
                           "omega_in": np.zeros(n)})
     bed = (np.arange(n) // 4) % 3
-    sim = BedSimulator(LOWRANK_BED_SD)
-    parts = [sim(_Setup(restitution), table[bed == b], seed=8000 + 10 * k + b, bed_seed=8000 + 10 * k + b)
+    sim = BedSimulator(LOWRANK_BED_SD) if sim is None else sim
+    parts = [sim(_Setup(restitution), table[bed == b], seed=seed_base + 10 * k + b, bed_seed=seed_base + 10 * k + b)
              .assign(bed=b) for b in range(3)]
     out = pd.concat(parts).sort_index().drop(columns="status").reset_index(drop=True)
     if shift_at is not None:
@@ -531,14 +532,7 @@ PATTERN_BED_SD = 0.05
 
 def _pattern_observed(k, n=240, restitution=1.0):
     """Recordings on 3 fresh PatternSimulator beds (every set angle equally on every bed)."""
-    rng = np.random.default_rng(k)
-    table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": np.tile([25.0, 45.0, 65.0, 85.0], n // 4),
-                          "omega_in": np.zeros(n)})
-    bed = (np.arange(n) // 4) % 3
-    sim = PatternSimulator(PATTERN_BED_SD)
-    parts = [sim(_Setup(restitution), table[bed == b], seed=9000 + 10 * k + b, bed_seed=9000 + 10 * k + b)
-             .assign(bed=b) for b in range(3)]
-    return pd.concat(parts).sort_index().drop(columns="status").reset_index(drop=True)
+    return _even_observed(k, n, restitution, sim=PatternSimulator(PATTERN_BED_SD), seed_base=9000)
 
 
 def test_signature_score_mean_is_the_weighted_sum_of_component_means():

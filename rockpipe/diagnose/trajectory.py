@@ -693,12 +693,8 @@ class TrajectoryLevel:
         seeds two side slopes fitted as roughness shifted them by 3.6 and 6.3 reference sd, two right
         roughness fits by 1.6 and 1.8).
         """
-        groups = {}
-        for k, c in enumerate(components):
-            if ", release " in c.where or c.where.startswith("release "):
-                if c.quantity == "lateral":
-                    groups.setdefault("lateral by release", []).append(k)
-        return {g: idx for g, idx in groups.items() if len(idx) >= 2}
+        lateral = [k for k, c in enumerate(components) if c.quantity == "lateral" and c.where.startswith("release ")]
+        return {"lateral by release": lateral} if len(lateral) >= 2 else {}
 
     def features(self, sample: TrajectorySample) -> dict:
         """``{component key: per-boulder values}`` of a sample (cached on the sample, which is never mutated).
