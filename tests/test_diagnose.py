@@ -436,6 +436,9 @@ def test_the_common_shift_test_finds_clouds_moved_together_not_each_its_own_way(
     apart = common_shift_test(np.r_[-1.8, 1.8, -1.8, 1.8, 0.0, 0.0], ref, groups)
     assert together["p"] <= 0.05 and together["group"] == "lateral by release"
     assert apart["p"] > 0.3
+    # scale-free: a field fitted at too small an amplitude (reference z three times narrower, the
+    # recordings' own field moving each cloud three times further, its own way) is not rejected
+    assert common_shift_test(np.r_[-5.4, 5.4, -5.4, 5.4, 0.0, 0.0], ref / 3, groups)["p"] > 0.3
     p = np.array([common_shift_test(rng.normal(size=6), rng.normal(size=(79, 6)), groups)["p"] for _ in range(300)])
     assert 0.01 <= np.mean(p <= 0.05) <= 0.1, np.mean(p <= 0.05)
     # a group of one component is no family; nothing to test gives p = 1

@@ -467,10 +467,12 @@ class Diagnosis:
         the decorrelated distance failed the right band of roughness case 11 (p 0.025, 0.125 with
         the deviance) and did not stop the side slope of case 10 either (0.25). Where the level
         declares families of parallel strata (``common_shift_groups``: the lateral position of each
-        release's cloud) and switches the test on (``common_shift_gof``; off by default, not yet
-        recorded in a blind run: docs/diagnose.md, session 8), an ensemble also gets the common-shift
-        test (:func:`locate.common_shift_test`), on :data:`ENSEMBLE_GOF_SETS` sets, and its p-value
-        is twice the smaller of the two (Bonferroni).
+        release's cloud) and switches the test on (``common_shift_gof``, on for the trajectory level
+        since session 9), an ensemble also gets the common-shift test (:func:`locate.common_shift_test`,
+        a scale-free t-ratio: do the clouds move alike?), on :data:`ENSEMBLE_GOF_SETS` sets, and its
+        p-value is twice the smaller of the two (Bonferroni). The deviance alone passed three side
+        slopes fitted as roughness at 0.57-1.22 m in the blind run of seed 4447: at those amplitudes
+        new fields spread the deviance so widely (median 957, 95 % 2025) that a tilt hides in it.
         """
         make = getattr(self.level, "replicate_observations", None)
         if not callable(make) or GOF_SETS < 1:

@@ -647,10 +647,13 @@ def common_shift_test(z_obs: np.ndarray, z_ref: np.ndarray, groups: dict) -> dic
 
     A random field moves each of several separate clouds (one per release point) its own way; a
     global effect outside the model (a sideways tilt of the terrain) moves them all alike. For each
-    group of component indices the statistic is the mean z of its components, standardized by the
-    reference sets' mean and standard deviation of the same mean; the test statistic is the largest
-    absolute standardized mean over the groups, and each reference set's own value uses the other
-    sets (leave one out). ``p = (1 + #{t_j >= t_obs}) / (n + 1)``.
+    group of component indices the statistic is the t-ratio of its components' z,
+    ``|mean(z)| / (sd(z) / sqrt(k))``: large when the clouds moved alike, whatever the size of the
+    moves. It is scale-free on purpose: a field fitted at too small an amplitude makes every z larger
+    but not more alike, so the test does not reject a right band fitted low (session 8's version
+    standardized the mean z by the reference sets' and failed seed 6007 case 2 that way). The test
+    statistic is the largest ratio over the groups; each reference set's own value is computed
+    alike, and ``p = (1 + #{t_j >= t_obs}) / (n + 1)``.
 
     Parameters
     ----------
@@ -670,34 +673,34 @@ def common_shift_test(z_obs: np.ndarray, z_ref: np.ndarray, groups: dict) -> dic
     --------
     >>> import numpy as np
     >>> ref = np.random.default_rng(2).normal(size=(79, 4))
-    >>> common_shift_test(np.full(4, 3.0), ref, {"lateral": [0, 1, 2, 3]})["p"]
+    >>> common_shift_test(np.array([3.1, 2.9, 3.3, 2.8]), ref, {"lateral": [0, 1, 2, 3]})["p"]
     0.0125
+    >>> common_shift_test(np.array([3.1, -2.9, 3.3, -2.8]), ref, {"lateral": [0, 1, 2, 3]})["p"] > 0.5
+    True
     """
     z_obs = np.asarray(z_obs, float)
     z_ref = np.asarray(z_ref, float)
     n = len(z_ref)
-    names, c_obs, c_ref = [], [], []
+    families = {}
     for name, idx in groups.items():
         idx = [i for i in idx if np.isfinite(z_obs[i]) and np.isfinite(z_ref[:, i]).mean() >= MIN_REFERENCE_SHARE]
-        if len(idx) < 2:
-            continue
-        names.append(name)
-        c_obs.append(float(np.mean(z_obs[idx])))
-        with np.errstate(invalid="ignore"):
-            block = np.where(np.isfinite(z_ref[:, idx]), z_ref[:, idx], np.nan)
-            col = np.nanmean(block, 0)
-            c_ref.append(np.nanmean(np.where(np.isfinite(block), block, col), 1))
-    if not names or n < 3:
+        if len(idx) >= 2:
+            families[name] = idx
+    if not families or n < 3:
         return {"statistic": 0.0, "p": 1.0, "group": None, "reference": np.zeros(n)}
-    c_obs, C = np.array(c_obs), np.column_stack(c_ref)
 
-    def t(v, R):
-        sd = R.std(0, ddof=1)
-        sd = np.where(sd > 1e-12, sd, np.inf)
-        return np.abs(v - R.mean(0)) / sd
+    def ratio(z) -> float:
+        z = z[np.isfinite(z)]
+        if len(z) < 2:
+            return 0.0
+        m, sd = abs(float(z.mean())), float(z.std(ddof=1))
+        if sd <= 1e-12 * max(m, 1.0):
+            return np.inf if m > 0 else 0.0
+        return m / (sd / np.sqrt(len(z)))
 
-    per_group = t(c_obs, C)
-    stat = float(per_group.max())
-    ref = np.array([float(t(C[j], np.delete(C, j, 0)).max()) for j in range(n)])
-    return {"statistic": stat, "p": (1 + int(np.sum(ref >= stat))) / (n + 1),
-            "group": names[int(np.argmax(per_group))], "reference": ref}
+    per_group = {name: ratio(z_obs[idx]) for name, idx in families.items()}
+    group = max(per_group, key=per_group.get)
+    stat = per_group[group]
+    ref = np.array([max(ratio(row[idx]) for idx in families.values()) for row in z_ref])
+    return {"statistic": float(stat), "p": (1 + int(np.sum(ref >= stat))) / (n + 1), "group": group,
+            "reference": ref}
