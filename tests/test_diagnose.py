@@ -477,12 +477,13 @@ def test_an_ensemble_goodness_of_fit_adds_the_common_shift_test_only_when_the_le
     rv = realisations(parts, comps)
     level = Level()
     moved = draw(4.0)
-    gof = Diagnosis(level)._goodness_of_fit(moved, None, 1.0, fit_f, rv, comps,
-                                           chi2_discrepancy(moved, fit_f, comps, rv))
+    gof, sets = Diagnosis(level)._goodness_of_fit(moved, None, 1.0, fit_f, rv, comps,
+                                                 chi2_discrepancy(moved, fit_f, comps, rv))
+    assert len(sets) == core.ENSEMBLE_GOF_SETS
     assert gof["sets"] == core.ENSEMBLE_GOF_SETS and gof["common_shift"]["p"] == 1 / (core.ENSEMBLE_GOF_SETS + 1)
     assert gof["p"] == min(1.0, 2 * min(gof["common_shift"]["p"], gof["common_shift"]["p_deviance"])) < core.MIN_GOF_P
     level.common_shift_gof = False
-    plain = Diagnosis(level)._goodness_of_fit(moved, None, 1.0, fit_f, rv, comps, gof["chi2"])
+    plain, _ = Diagnosis(level)._goodness_of_fit(moved, None, 1.0, fit_f, rv, comps, gof["chi2"])
     assert plain["sets"] == core.GOF_SETS and "common_shift" not in plain
 
 
@@ -682,7 +683,7 @@ def test_goodness_of_fit_accepts_the_generating_model_and_rejects_a_mimic(slope)
     def p_value(obs):
         comps = level.components(obs, fitted)
         chi2 = chi2_discrepancy(level.features(obs), fit_f, comps)
-        gof = d._goodness_of_fit(obs, cand, 0.35, fit_f, None, comps, chi2)
+        gof, _ = d._goodness_of_fit(obs, cand, 0.35, fit_f, None, comps, chi2)
         assert gof["sets"] >= 19 and gof["chi2"] == round(chi2, 3)
         return gof["p"]
 
@@ -917,3 +918,35 @@ def test_the_broad_component_is_never_sharper_than_a_kernel():
     height_factor = -0.5 * np.log(2 * np.pi * 0.1 ** 2)
     energy = kde_log_likelihood(obs[:, 1:], sim[:, 1:], 1, bootstrap=False, resolution=(0.05,))[0]
     assert np.max(ll - energy) < height_factor + 0.5
+
+
+def test_the_parametric_interval_re_fits_recording_sets_simulated_at_the_estimate():
+    """A mean shift ``theta`` recorded by 60 values: each of the 39 sets simulated at the estimate
+    is re-fitted on the same evaluated values, and the basic interval ``[2e - q97.5, 2e - q2.5]``
+    is about +-1.96 / sqrt(60) wide and holds the truth about 95 % of the time; fewer than 19 sets
+    give none."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.core import Diagnosis, Modelled
+
+    comps = [Component("x", "all")]
+    level = SimpleNamespace(features=lambda s: s)
+    grid = np.linspace(-1.0, 1.0, 21)
+    base = np.random.default_rng(0).normal(0.0, 1.0, 4000)
+    grid_s = [{("x", "all"): base + g} for g in grid]          # common random numbers along the grid
+    rng = np.random.default_rng(3)
+    truth, held, widths = 0.2, 0, []
+    for _ in range(40):
+        obs = {("x", "all"): rng.normal(truth, 1.0, 60)}
+        chi2 = [chi2_discrepancy(obs, s, comps) for s in grid_s]
+        est = profile_estimate(grid, chi2, (-1.0, 1.0))
+        sets = [{("x", "all"): rng.normal(est["estimate"], 1.0, 60)} for _ in range(39)]
+        m = Modelled({"estimate": est}, None, None, None, est["chi2_min"], grid, grid_s, {}, None, sets)
+        iv = Diagnosis(level)._parametric_interval(m, comps, (-1.0, 1.0))
+        assert iv["sets"] == 39 and iv["low"] < est["estimate"] < iv["high"]
+        held += iv["low"] <= truth <= iv["high"]
+        widths.append(iv["high"] - iv["low"])
+    assert held >= 34, held
+    assert 0.3 < np.median(widths) < 0.7, np.median(widths)       # 2 x 1.96 / sqrt(60) = 0.51
+    m.replicates = sets[:10]
+    assert Diagnosis(level)._parametric_interval(m, comps, (-1.0, 1.0)) is None

@@ -81,6 +81,7 @@ class Modelled:
     grid_samples: list       # the level's samples at ``grid``
     loo: dict                # PSIS-LOO comparison with the baseline (fit.loo_compare)
     ll: np.ndarray = None    # pointwise log-likelihood (draws, observations) of the recordings under ``fitted``
+    replicates: list = None  # features of the recording sets simulated at the estimate (goodness of fit)
 
     @property
     def ensemble(self) -> bool:
@@ -260,6 +261,16 @@ class Diagnosis:
             # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
             est = chosen.entry["estimate"]
             est.update(self._bootstrap_interval(observed, chosen.grid, chosen.grid_samples, comps, cand.allowed))
+            parametric = self._parametric_interval(chosen, comps, cand.allowed)
+            if parametric is not None:
+                # the union: the resampling interval holds the recordings' sampling error, the
+                # parametric one also the unknown realisation and the estimator's own bias
+                est["resampling"] = {"low": est["low"], "high": est["high"]}
+                est["parametric"] = parametric
+                est["low"], est["high"] = min(est["low"], parametric["low"]), max(est["high"], parametric["high"])
+                est["interval"] = ("union of the " + est["interval"] + " and the basic parametric bootstrap "
+                                   f"({parametric['sets']} recording sets simulated at the estimate, each re-fitted "
+                                   "on the evaluated values)")
             self._floor_interval(est, cand)
 
         fit_after = dict(fit_before)
@@ -351,7 +362,7 @@ class Diagnosis:
             check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts], [c.key for c in comps])
             entry["realisation_check"] = check
             entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
-        gof = self._goodness_of_fit(observed, cand, est["estimate"], fit_f, rv, comps, chi2_1)
+        gof, replicates = self._goodness_of_fit(observed, cand, est["estimate"], fit_f, rv, comps, chi2_1)
         if gof is not None:
             entry["goodness_of_fit"] = gof
             if isinstance(rv, Realisations):
@@ -382,7 +393,7 @@ class Diagnosis:
             # at the loosest bed, seed 31 cases 0 and 7), which is not an estimate
             entry["explains"] = False
             entry["edge_estimate"] = True
-        return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo, ll)
+        return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo, ll, replicates)
 
     def _choose(self, explaining: list) -> Modelled:
         """The named candidate among those that explain: the highest PSIS-LOO, unless an ensemble.
@@ -440,8 +451,12 @@ class Diagnosis:
                 m.entry["loo_vs_chosen"] = versus(chosen, m)
         return chosen
 
-    def _goodness_of_fit(self, observed, cand, value, fit_f, rv, comps, chi2_obs) -> dict | None:
+    def _goodness_of_fit(self, observed, cand, value, fit_f, rv, comps, chi2_obs) -> tuple[dict | None, list]:
         """Could the recordings have come from the fitted model? A parametric-bootstrap test.
+
+        Returns the test's report entry (None when the level cannot replicate recordings) and the
+        features of the simulated recording sets, which also give the parameter's parametric
+        bootstrap interval (:meth:`_parametric_interval`).
 
         The "explains" rule is relative (most of the baseline's deviance removed, small residual
         effects): a strong mismatch that a wrong mechanism only half mimics passes it with a
@@ -476,7 +491,7 @@ class Diagnosis:
         """
         make = getattr(self.level, "replicate_observations", None)
         if not callable(make) or GOF_SETS < 1:
-            return None
+            return None, []
         ensemble = isinstance(rv, Realisations)
         groups = getattr(self.level, "common_shift_groups", None)
         groups = groups(comps) if ensemble and callable(groups) and getattr(self.level, "common_shift_gof", False) \
@@ -502,7 +517,7 @@ class Diagnosis:
             out.update(statistic="decorrelated", value=round(d["statistic"], 3), p=d["p"],
                        components=d["components"], shrinkage=round(d["shrinkage"], 3))
         out["reference"] = {"median": round(float(np.median(ref)), 3), "q95": round(float(np.percentile(ref, 95)), 3)}
-        return out
+        return out, feats
 
     def _search_location(self, observed, modelled, cands, obs_f, comps, chi2_0, ll_base) -> list:
         """When no deterministic modelled candidate explains the mismatch, move the locations of the closest ones.
@@ -639,6 +654,35 @@ class Diagnosis:
         return {"low": float(max(lo, allowed[0])), "high": float(min(hi, allowed[1])),
                 "interval": f"bootstrap percentile ({self.bootstrap} resamples over the {len(grid)} evaluated values "
                             f"nearest the minimum), at least +/- half the local grid step"}
+
+    def _parametric_interval(self, m: Modelled, comps, allowed) -> dict | None:
+        """Basic parametric-bootstrap 95 % interval of ``m``'s estimate, or None without recording sets.
+
+        The recording sets of the goodness-of-fit test were simulated at the estimate (an ensemble
+        candidate: each on a new random field); each is re-fitted like the recordings, on the same
+        evaluated values, and the interval is ``[2 e - q97.5, 2 e - q2.5]`` of the re-fits. Why: the
+        resampling bootstrap (:meth:`_bootstrap_interval`) keeps the recordings' own random field,
+        which is the largest uncertainty of a roughness amplitude; and the deviance of an ensemble is
+        noisy along the parameter (trajectories are chaotic in the field's amplitude), so the
+        bisection steps crowd around a lucky minimum. Measured before this was added (session 9, six
+        development fits): resampling intervals 0.32-0.38 m and 0.858-0.886 m for roughness of 0.63
+        and 0.668 m; the basic parametric interval held the truth in 5 of 6 roughness and forest fits
+        ([0.579, 1.249] m for 0.668 m), the percentile interval in 4.
+        """
+        feats = m.replicates or []
+        if len(feats) < 19 or m.grid is None or len(m.grid) < 3:
+            return None
+        lv = self.level
+        grid_f = [lv.features(gs) for gs in m.grid_samples]
+        grid_rv = [self._realisation_var(gs, comps) for gs in m.grid_samples]
+        refits = np.array([fitmod.profile_estimate(m.grid, [chi2_discrepancy(f, gf, comps, rv)
+                                                            for gf, rv in zip(grid_f, grid_rv)], allowed)["estimate"]
+                           for f in feats])
+        e = float(m.entry["estimate"]["estimate"])
+        q_lo, q_mid, q_hi = np.percentile(refits, [2.5, 50, 97.5])
+        return {"low": float(max(allowed[0], 2 * e - q_hi)), "high": float(min(allowed[1], 2 * e - q_lo)),
+                "refit_median": float(q_mid), "refit_q2.5": float(q_lo), "refit_q97.5": float(q_hi),
+                "sets": int(len(refits))}
 
     def _resolution(self, cand) -> float:
         """The level's parameter resolution for ``cand`` [units of the parameter] (0 when it has none).
