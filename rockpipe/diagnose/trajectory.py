@@ -682,7 +682,7 @@ class TrajectoryLevel:
     #: (:meth:`rockpipe.diagnose.core.Diagnosis._goodness_of_fit`). On since session 9, when the test became
     #: scale-free (a t-ratio of the per-release lateral z): offline on nine development fits it gave
     #: the five side slopes fitted as roughness p 0.0125 (the smallest of 79 sets) and the four right
-    #: roughness bands p 0.34-0.65, including the one fitted low that session 8's version rejected.
+    #: roughness bands p 0.34-0.45, including the one fitted low that session 8's version rejected.
     common_shift_gof = True
 
     def common_shift_groups(self, components: list[Component]) -> dict:
@@ -691,8 +691,8 @@ class TrajectoryLevel:
         The goodness-of-fit test of an ensemble checks whether the recordings move these clouds
         together (:func:`rockpipe.diagnose.locate.common_shift_test`): one roughness field under the
         releases moves each its own way, a sideways tilt all of them alike (session 9, development
-        fits of the four release clouds: side slopes fitted as roughness moved them by z 24-50 all of
-        one sign, t-ratio 9-16; right roughness bands by mixed signs, t-ratio 0.6-0.9).
+        fits of the four release clouds: side slopes fitted as roughness moved them by |z| 20-50 all of
+        one sign, t-ratio 9-16; right roughness bands by mixed signs, t-ratio 0.7-0.9).
         """
         lateral = [k for k, c in enumerate(components) if c.quantity == "lateral" and c.where.startswith("release ")]
         return {"lateral by release": lateral} if len(lateral) >= 2 else {}
