@@ -210,6 +210,28 @@ def normal_restitution(df: pd.DataFrame) -> np.ndarray:
     return df["vn_out"].to_numpy(float) / (df["v_in"].to_numpy(float) * np.sin(np.radians(df["alpha_in"])))
 
 
+def mean_influence(x: np.ndarray, n_total: int) -> tuple[np.ndarray, float]:
+    """Each impact's influence on its stratum's mean, ``(x_i - mean) N / n``, and the mean.
+
+    ``x`` holds the ``n`` values of one stratum of a sample of ``N = n_total`` impacts; a NaN value
+    (an impact without that output) has influence 0, and a stratum without a finite value has mean
+    0. Both the directional components (:meth:`ImpactLevel._signature_scores`) and the sampling
+    covariance of the component means (:meth:`ImpactLevel._mean_covariance`) are built from it
+    (a stratum of one impact has influence 0: its value is its mean).
+
+    >>> import numpy as np
+    >>> infl, mean = mean_influence(np.array([1.0, 3.0, np.nan]), 6)
+    >>> infl.tolist(), mean
+    ([-2.0, 2.0, 0.0], 2.0)
+    """
+    x = np.asarray(x, float)
+    finite = np.isfinite(x)
+    if not finite.any():
+        return np.zeros(len(x)), 0.0
+    mean = float(x[finite].mean())
+    return np.nan_to_num(x - mean) * (n_total / len(x)), mean
+
+
 class ImpactLevel:
     """Simulator of the impact level for :class:`rockpipe.diagnose.core.Diagnosis`.
 
@@ -637,9 +659,8 @@ class ImpactLevel:
                 m = masks.get(where)
                 if q not in vals or m is None or not m.any():
                     continue
-                x = vals[q][m]
-                mean = float(np.nanmean(x)) if np.isfinite(x).any() else 0.0
-                u[m] += wk * np.nan_to_num(x - mean) * (n / m.sum())
+                influence, mean = mean_influence(vals[q][m], n)
+                u[m] += wk * influence
                 total += wk * mean
             out[(SIGNATURE, name)] = u + total
         return out
@@ -655,11 +676,9 @@ class ImpactLevel:
         phi = np.zeros((n, len(keys)))
         for j, (q, where) in enumerate(keys):
             m = masks.get(where)
-            if q not in f_vals or m is None or m.sum() < 2:
+            if q not in f_vals or m is None or not m.any():
                 continue
-            x = f_vals[q][m]
-            phi[m, j] = (x - np.nanmean(x)) * (n / m.sum())
-        phi = np.nan_to_num(phi)
+            phi[m, j] = mean_influence(f_vals[q][m], n)[0]
         return phi.T @ phi / n ** 2
 
     def _values_and_masks(self, sample: pd.DataFrame) -> tuple[dict, dict]:
