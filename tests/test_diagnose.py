@@ -950,3 +950,22 @@ def test_the_parametric_interval_re_fits_recording_sets_simulated_at_the_estimat
     assert 0.3 < np.median(widths) < 0.7, np.median(widths)       # 2 x 1.96 / sqrt(60) = 0.51
     m.replicates = sets[:10]
     assert Diagnosis(level)._parametric_interval(m, comps, (-1.0, 1.0)) is None
+
+
+def test_components_with_a_recording_resolution_are_checked_at_it():
+    """Stops 2 cm off the simulated spike (a point release on a smooth slope) are a mismatch only
+    below the recording resolution; at 0.5 m they are consistent, and a 2 m shift is still found.
+    The reported means stay the raw ones."""
+    rng = np.random.default_rng(4)
+    sim = {("runout", "release 3"): 138.19 + rng.normal(0.0, 0.05, 800)}
+    near = {("runout", "release 3"): 138.17 + rng.normal(0.0, 0.02, 80)}
+    far = {("runout", "release 3"): 136.19 + rng.normal(0.0, 0.05, 80)}
+    raw = [Component("runout", "release 3")]
+    at = [Component("runout", "release 3", resolution=0.5)]
+    assert compare_components(near, sim, raw)["significant"].all()
+    checked = compare_components(near, sim, at)
+    assert not checked["significant"].any()
+    assert checked["mean_obs"].iloc[0] == pytest.approx(near[("runout", "release 3")].mean())
+    assert compare_components(far, sim, at)["significant"].all()
+    # the recording error is drawn from a fixed seed: the same check gives the same answer
+    assert compare_components(near, sim, at)["p"].iloc[0] == checked["p"].iloc[0]

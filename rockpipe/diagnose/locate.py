@@ -51,6 +51,10 @@ class Component:
     one distribution, e.g. deviations from the sample's own median, whose distribution depends on
     the sample size through the median's error (KS then flags a 300-value sample against a
     3000-value one even when both come from the same model).
+
+    ``resolution``: the recording resolution of the quantity [its units], the standard deviation of
+    a Gaussian recording error. The stratified check compares the two samples as they would be
+    recorded (:func:`at_resolution`), so differences far below it are not located.
     """
 
     quantity: str
@@ -59,6 +63,7 @@ class Component:
     #: Numeric position of the stratum along its covariate (for residual plots), e.g. distance [m].
     position: float = float("nan")
     shape_test: bool = True
+    resolution: float = 0.0
 
     @property
     def key(self) -> tuple[str, str]:
@@ -400,6 +405,30 @@ def realisation_check(obs: dict, parts: list[dict], keys=None) -> dict:
             "n_components": len(keys)}
 
 
+def at_resolution(values: np.ndarray, resolution: float, key, side: int) -> np.ndarray:
+    """``values`` with a Gaussian recording error of sd ``resolution`` added [units of the values].
+
+    The error is drawn from a seed fixed by the component ``key`` and the ``side`` (0 recordings,
+    1 simulation), so a check gives the same answer every time it is made. Why: a point release on
+    a smooth slope stops its boulders within centimetres of each other, and the KS test then flagged
+    a right dissipative zone for stops 1-2 cm off the simulated ones (seed 8419 case 17: 13 checks
+    left after the fit, KS 0.3-0.8, while the deviance was 42 and the goodness-of-fit p 0.275;
+    seed 4447 case 19 alike), which no field survey resolves.
+
+    >>> import numpy as np
+    >>> a = at_resolution(np.full(1000, 138.17), 0.5, ("runout", "release 3"), 0)
+    >>> round(float(a.std()), 1), bool(np.array_equal(a, at_resolution(np.full(1000, 138.17), 0.5,
+    ...                                                           ("runout", "release 3"), 0)))
+    (0.5, True)
+    """
+    values = np.asarray(values, float)
+    if resolution <= 0:
+        return values
+    import zlib
+    rng = np.random.default_rng([zlib.crc32(repr(tuple(key)).encode()), int(side)])
+    return values + rng.normal(0.0, float(resolution), len(values))
+
+
 def compare_components(obs: dict, sim: dict, components: list[Component], fdr: float = FDR,
                        realisation_var: dict | None = None, min_effect: float = MIN_EFFECT) -> pd.DataFrame:
     """Stratified predictive check of every component.
@@ -416,6 +445,8 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         ``{component key: variance [unit^2]}`` added to the variance of the simulated mean (an
         ensemble over random-field realisations, :func:`realisation_variance`), or a
         :class:`Realisations`: then the components it holds are tested by :func:`conditional_z`.
+        A component with a ``resolution`` is tested at it (:func:`at_resolution`: z, KS and effect
+        size on both samples with a recording error added; the reported means are the raw ones).
     min_effect : float
         A component is significant when ``q <= fdr`` and its absolute effect size or KS distance is at
         least this [-] (:data:`MIN_EFFECT`).
@@ -436,6 +467,9 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
         a, b = a[np.isfinite(a)], b[np.isfinite(b)]
         if len(a) < MIN_COUNT or len(b) < 2:   # an observed stratum the model hardly reaches is still tested
             continue
+        mean_a, mean_b = float(a.mean()), float(b.mean())
+        if c.resolution > 0 and not c.binary:
+            a, b = at_resolution(a, c.resolution, c.key, 0), at_resolution(b, c.resolution, c.key, 1)
         ev = diagonal.get(c.key, 0.0)
         z = null_z(a, b, ev)
         mean_only = c.binary or not c.shape_test
@@ -445,7 +479,7 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
             z, ks = cond[c.key], 0.0
             p = float(2 * stats.norm.sf(abs(z)))
         rows.append({"quantity": c.quantity, "where": c.where, "binary": c.binary, "position": c.position,
-                     "n_obs": len(a), "n_sim": len(b), "mean_obs": float(a.mean()), "mean_sim": float(b.mean()),
+                     "n_obs": len(a), "n_sim": len(b), "mean_obs": mean_a, "mean_sim": mean_b,
                      "effect_size": standardized_mean_difference(a, b, c.binary), "ks": ks, "z": float(z),
                      "p": p})
     table = pd.DataFrame(rows, columns=["quantity", "where", "binary", "position", "n_obs", "n_sim", "mean_obs",

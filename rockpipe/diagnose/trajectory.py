@@ -64,9 +64,10 @@ ROUGHNESS_REALISATIONS = 16
 GOF_ROUGHNESS_SEED = 777_000
 #: Seed of the bootstrap weights of the PSIS-LOO draws (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
 LOO_SEED = 0
-#: Recording resolution added to the predictive kernels of the PSIS-LOO scores (standard deviation of a
-#: Gaussian recording error): stop points (s, l) [m], and passing height [m] and log(1 + E / 1 kJ) [-]
-#: at a line (:func:`rockpipe.diagnose.fit.kde_log_likelihood`).
+#: Recording resolution (standard deviation of a Gaussian recording error) added to the predictive kernels
+#: of the PSIS-LOO scores (:func:`rockpipe.diagnose.fit.kde_log_likelihood`): stop points (s, l) [m], and
+#: passing height [m] and log(1 + E / 1 kJ) [-] at a line. The stratified checks of positions on the ground
+#: and of passing heights use the first of each (:func:`rockpipe.diagnose.locate.at_resolution`).
 STOP_RESOLUTION = (0.5, 0.5)
 LINE_RESOLUTION = (0.1, 0.05)
 #: Distances along the slope at which the pass-beyond fractions are tested, besides the quantiles
@@ -646,24 +647,31 @@ class TrajectoryLevel:
         # recordings that say where each boulder started get the cloud of each release as well: a
         # sideways tilt moves every release's cloud alike, a rough field under each its own way
         releases = observed.releases if observed.has_releases else []
+        # positions on the ground and passing heights are checked at their recording resolution
+        # (locate.at_resolution): a point release stops its boulders within centimetres
+        at = STOP_RESOLUTION[0]
+        at_h = LINE_RESOLUTION[0]
         if observed.has_stops:
-            comps += [Component("runout", "all", position=0.0), Component("lateral", "all", position=0.0),
-                      Component("lateral_spread", "all", position=0.0),
-                      Component("runout_dispersion", "all", position=0.0, shape_test=False),
-                      Component("lateral_dispersion", "all", position=0.0, shape_test=False)]
+            comps += [Component("runout", "all", position=0.0, resolution=at),
+                      Component("lateral", "all", position=0.0, resolution=at),
+                      Component("lateral_spread", "all", position=0.0, resolution=at),
+                      Component("runout_dispersion", "all", position=0.0, shape_test=False, resolution=at),
+                      Component("lateral_dispersion", "all", position=0.0, shape_test=False, resolution=at)]
             comps += [Component("pass_beyond", f"s > {d:g} m", binary=True, position=d) for d in self.pass_distances]
             if len(self.zones.ids) > 1:
                 comps += [Component("stops_in_zone", f"zone {z}", binary=True, position=float(z))
                           for z in self.zones.ids.tolist()]
             for r in releases:
-                comps += [Component("runout", f"release {r}", position=0.0),
-                          Component("lateral", f"release {r}", position=0.0),
-                          Component("lateral_dispersion", f"release {r}", position=0.0, shape_test=False)]
+                comps += [Component("runout", f"release {r}", position=0.0, resolution=at),
+                          Component("lateral", f"release {r}", position=0.0, resolution=at),
+                          Component("lateral_dispersion", f"release {r}", position=0.0, shape_test=False,
+                                    resolution=at)]
         if len(observed.lines):
             for k, name in enumerate(self.line_names):
                 pos = float(self._sl(np.asarray(self.line_points[k], float).mean(0)[None])[0][0])
-                comps += [Component("H_max", f"line {name}", position=pos),
-                          Component("H_dispersion", f"line {name}", position=pos, shape_test=False),
+                comps += [Component("H_max", f"line {name}", position=pos, resolution=at_h),
+                          Component("H_dispersion", f"line {name}", position=pos, shape_test=False,
+                                    resolution=at_h),
                           Component("Ec_max", f"line {name}", position=pos)]
                 if observed.has_speed:
                     comps.append(Component("speed", f"line {name}", position=pos))
@@ -672,10 +680,11 @@ class TrajectoryLevel:
                 if observed.has_crossings:
                     # where the cloud crosses each line: a sideways bias grows along the whole slope,
                     # a rough band deflects and widens the cloud only from the band on
-                    comps += [Component("crossing_lateral", f"line {name}", position=pos),
-                              Component("crossing_dispersion", f"line {name}", position=pos, shape_test=False)]
-                    comps += [Component("crossing_lateral", f"line {name}, release {r}", position=pos)
-                              for r in releases]
+                    comps += [Component("crossing_lateral", f"line {name}", position=pos, resolution=at),
+                              Component("crossing_dispersion", f"line {name}", position=pos, shape_test=False,
+                                        resolution=at)]
+                    comps += [Component("crossing_lateral", f"line {name}, release {r}", position=pos,
+                                        resolution=at) for r in releases]
         return comps
 
     #: Add the common-shift test of the per-release clouds to an ensemble's goodness of fit
