@@ -44,7 +44,8 @@ REFINE = 5
 #: construction (seed 6007, one release: right bands at p 0.176 in cases 11 and 12; four releases: the
 #: right band of case 2 at 0.118 with goodness-of-fit p 0.1). Since session 8 (0.2 before) it rejects only
 #: recordings beyond every stored realisation; the goodness-of-fit test, on 39 new
-#: realisations, is the finer test of the same question.
+#: realisations, is the finer test of the same question, and since session 9 it alone decides where
+#: the level has one (the trajectory level; the check is still reported, ``realisation_rule``).
 MIN_REALISATION_P = 0.1
 #: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate.
 BOOTSTRAP_VALUES = 7
@@ -371,11 +372,17 @@ class Diagnosis:
                 # cannot represent one, so with sharp simulated means a right fit kept significant
                 # components (seed 5555 case 2: lateral mean and spread at 0.43 / 0.21 effect). The
                 # goodness-of-fit test scores new realisations against the same ensemble: it asks
-                # exactly whether the recordings look like one, and replaces the residual rule.
+                # exactly whether the recordings look like one, and replaces the residual rule. It also
+                # replaces the realisation check (since session 9), which asks the same question of the
+                # 16 stored realisations: at its floor (p = 1/17) it rejects about one right band in 17
+                # by construction; in the recorded runs of seeds 4447, 6733 and 8419 it alone rejected
+                # six fits whose goodness of fit passed, four of them right bands (seed 8419 case 11:
+                # p 0.059 against goodness of fit 0.725, reported unexplained), and no wrong one of the
+                # six would have been named without it.
                 entry["residual_rule"] = entry["explains"]
-                entry["explains"] = bool(chi2_1 < chi2_0
-                                         and entry.get("realisation_check", {"p": 1.0})["p"] >= MIN_REALISATION_P
-                                         and gof["p"] >= MIN_GOF_P)
+                if "realisation_check" in entry:
+                    entry["realisation_rule"] = bool(entry["realisation_check"]["p"] >= MIN_REALISATION_P)
+                entry["explains"] = bool(chi2_1 < chi2_0 and gof["p"] >= MIN_GOF_P)
             else:
                 entry["explains"] = bool(entry["explains"] and gof["p"] >= MIN_GOF_P)
         ll = lv.log_likelihood(observed, predictive, LOO_DRAWS)
