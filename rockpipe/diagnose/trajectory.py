@@ -701,8 +701,8 @@ class TrajectoryLevel:
         The goodness-of-fit test of an ensemble checks whether the recordings move these clouds
         together (:func:`rockpipe.diagnose.locate.common_shift_test`): one roughness field under the
         releases moves each its own way, a sideways tilt all of them alike (session 9, development
-        fits of the four release clouds: side slopes fitted as roughness moved them by |z| 20-50 all of
-        one sign, t-ratio 9-16; right roughness bands by mixed signs, t-ratio 0.7-0.9).
+        fits of the four release clouds: side slopes fitted as roughness moved them by z of 20 to 50
+        in size, all of one sign, t-ratio 9-16; right roughness bands by mixed signs, t-ratio 0.7-0.9).
         """
         lateral = [k for k, c in enumerate(components) if c.quantity == "lateral" and c.where.startswith("release ")]
         return {"lateral by release": lateral} if len(lateral) >= 2 else {}
