@@ -22,6 +22,7 @@ See docs/diagnose.md ("Locate").
 from __future__ import annotations
 
 import logging
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -412,8 +413,8 @@ def at_resolution(values: np.ndarray, resolution: float, key, side: int) -> np.n
     1 simulation), so a check gives the same answer every time it is made. Why: a point release on
     a smooth slope stops its boulders within centimetres of each other, and the KS test then flagged
     a right dissipative zone for stops 1-2 cm off the simulated ones (seed 8419 case 17: 13 checks
-    left after the fit, KS 0.3-0.8, while the deviance was 42 and the goodness-of-fit p 0.275;
-    seed 4447 case 19 alike), which no field survey resolves.
+    left after the fit, KS 0.3-0.8, while the deviance was 42 and the goodness-of-fit p 0.275),
+    which no field survey resolves.
 
     >>> import numpy as np
     >>> a = at_resolution(np.full(1000, 138.17), 0.5, ("runout", "release 3"), 0)
@@ -424,7 +425,6 @@ def at_resolution(values: np.ndarray, resolution: float, key, side: int) -> np.n
     values = np.asarray(values, float)
     if resolution <= 0:
         return values
-    import zlib
     rng = np.random.default_rng([zlib.crc32(repr(tuple(key)).encode()), int(side)])
     return values + rng.normal(0.0, float(resolution), len(values))
 
