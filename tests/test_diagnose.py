@@ -702,7 +702,7 @@ def _modelled(base_ll, ll, *, ensemble=True, chi2=0.0, **entry):
 
     from rockpipe.diagnose.core import Modelled
     m = Modelled(dict(entry), None, SimpleNamespace(parts=(1, 2, 3) if ensemble else ()), None, chi2, None,
-                 None, {}, ll)
+                 {}, ll)
     m.loo = loo_compare(base_ll, ll)
     return m
 
@@ -927,7 +927,7 @@ def test_the_parametric_interval_re_fits_recording_sets_simulated_at_the_estimat
     give none."""
     from types import SimpleNamespace
 
-    from rockpipe.diagnose.core import Diagnosis, Modelled
+    from rockpipe.diagnose.core import Diagnosis, GridFit, Modelled
 
     comps = [Component("x", "all")]
     level = SimpleNamespace(features=lambda s: s)
@@ -941,7 +941,8 @@ def test_the_parametric_interval_re_fits_recording_sets_simulated_at_the_estimat
         chi2 = [chi2_discrepancy(obs, s, comps) for s in grid_s]
         est = profile_estimate(grid, chi2, (-1.0, 1.0))
         sets = [{("x", "all"): rng.normal(est["estimate"], 1.0, 60)} for _ in range(39)]
-        m = Modelled({"estimate": est}, None, None, None, est["chi2_min"], grid, grid_s, {}, None, sets)
+        fit = GridFit(values=grid, chi2=chi2, samples=grid_s, realisation=[None] * len(grid))
+        m = Modelled({"estimate": est}, None, None, None, est["chi2_min"], fit, {}, None, sets)
         iv = Diagnosis(level)._parametric_interval(m, comps, (-1.0, 1.0))
         assert iv["sets"] == 39 and iv["low"] < est["estimate"] < iv["high"]
         held += iv["low"] <= truth <= iv["high"]

@@ -70,6 +70,17 @@ LOCATION_MOVES = 2
 
 
 @dataclass
+class GridFit:
+    """One candidate's deviance on its evaluated parameter values (:meth:`Diagnosis._grid_fit`)."""
+
+    values: np.ndarray       # evaluated parameter values, increasing
+    chi2: list               # deviance of the recordings at each value [-]
+    samples: list            # the level's samples at ``values``
+    realisation: list        # their realisation variances (:meth:`Diagnosis._realisation_var`), reused
+                             # by both intervals rather than recomputed per interval
+
+
+@dataclass
 class Modelled:
     """One candidate simulated on its grid and at its estimate (:meth:`Diagnosis._model`)."""
 
@@ -78,8 +89,7 @@ class Modelled:
     fitted: object           # the level's sample simulated at the estimate
     table: object            # component checks of the recordings against ``fitted``
     chi2: float              # deviance of the recordings against ``fitted`` [-]
-    grid: np.ndarray         # evaluated parameter values, increasing
-    grid_samples: list       # the level's samples at ``grid``
+    grid: GridFit            # its grid fit
     loo: dict                # PSIS-LOO comparison with the baseline (fit.loo_compare)
     ll: np.ndarray = None    # pointwise log-likelihood (draws, observations) of the recordings under ``fitted``
     replicates: list = None  # features of the recording sets simulated at the estimate (goodness of fit)
@@ -236,8 +246,8 @@ class Diagnosis:
         modelled = []
         for entry in self._to_model(ranked):
             cand = by_label[f"{entry['mechanism']} @ {entry['location']}"]
-            grid, chi2, grid_s = self._grid_fit(cand, cands, obs_f, comps)
-            modelled.append(self._model(observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry))
+            fit = self._grid_fit(cand, cands, obs_f, comps)
+            modelled.append(self._model(observed, cand, fit, obs_f, comps, chi2_0, ll_base, entry))
 
         explaining = [m for m in modelled if m.entry["explains"]]
         if modelled and all(m.ensemble for m in explaining):
@@ -261,7 +271,7 @@ class Diagnosis:
         if chosen is not None and self.bootstrap > 0:
             # the interval of the chosen candidate only (the bootstrap is the costly part of a diagnosis)
             est = chosen.entry["estimate"]
-            est.update(self._bootstrap_interval(observed, chosen.grid, chosen.grid_samples, comps, cand.allowed))
+            est.update(self._bootstrap_interval(observed, chosen.grid, comps, cand.allowed))
             parametric = self._parametric_interval(chosen, comps, cand.allowed)
             if parametric is not None:
                 # the union: the resampling interval holds the recordings' sampling error, the
@@ -334,11 +344,11 @@ class Diagnosis:
                     count[e["mechanism"]] += 1
         return out
 
-    def _model(self, observed, cand, grid, chi2, grid_s, obs_f, comps, chi2_0, ll_base, entry=None):
+    def _model(self, observed, cand, fit: GridFit, obs_f, comps, chi2_0, ll_base, entry=None):
         """Estimate, fitted simulation, checks and PSIS-LOO of one candidate from its grid fit."""
         lv = self.level
         entry = {} if entry is None else entry
-        est = self._floor_interval(fitmod.profile_estimate(grid, chi2, cand.allowed), cand)
+        est = self._floor_interval(fitmod.profile_estimate(fit.values, fit.chi2, cand.allowed), cand)
         est["interval"] = "profile (chi2_min + 3.84; not bootstrapped: only the chosen candidate is)"
         # the checks, the deviance and the goodness-of-fit test use a simulation like the grid's (the
         # deviance of the fit is on the scale of the grid's and the baseline's: a roughness ensemble
@@ -352,7 +362,7 @@ class Diagnosis:
         fit_f, rv = lv.features(fitted), self._realisation_var(fitted, comps)
         table1 = compare_components(obs_f, fit_f, comps, realisation_var=rv)
         chi2_1 = chi2_discrepancy(obs_f, fit_f, comps, rv)
-        entry["grid"] = {"values": [float(v) for v in grid], "chi2": [round(float(c), 3) for c in chi2]}
+        entry["grid"] = {"values": [float(v) for v in fit.values], "chi2": [round(float(c), 3) for c in fit.chi2]}
         entry["estimate"] = est
         entry["chi2_fitted"] = round(chi2_1, 3)
         entry["n_significant_after"] = int(table1["significant"].sum())
@@ -400,7 +410,7 @@ class Diagnosis:
             # at the loosest bed, seed 31 cases 0 and 7), which is not an estimate
             entry["explains"] = False
             entry["edge_estimate"] = True
-        return Modelled(entry, cand, fitted, table1, chi2_1, grid, grid_s, loo, ll, replicates)
+        return Modelled(entry, cand, fitted, table1, chi2_1, fit, loo, ll, replicates)
 
     def _choose(self, explaining: list) -> Modelled:
         """The named candidate among those that explain: the highest PSIS-LOO, unless an ensemble.
@@ -561,8 +571,8 @@ class Diagnosis:
                     fits = []
                     for c in trial:
                         seen.add(c.label)
-                        g, ch, gs = self._grid_fit(c, cands, obs_f, comps, seed_of=start)
-                        fits.append((float(np.min(ch)), c, g, ch, gs))
+                        f = self._grid_fit(c, cands, obs_f, comps, seed_of=start)
+                        fits.append((float(np.min(f.chi2)), c, f))
                     top = min(fits, key=lambda f: f[0])
                     if not top[0] < best_d:
                         break
@@ -572,20 +582,20 @@ class Diagnosis:
             m.entry["location_search"] = search
             if best is None:
                 continue
-            _, c, g, ch, gs = best
+            _, c, fit = best
             # the signature scores (share explained, AIC) are the starting location's
             model_keys = ("grid", "estimate", "chi2_fitted", "n_significant_after", "explains", "loo",
                           "loo_improves", "realisation_check", "location_search")
             entry = {**{k: v for k, v in m.entry.items() if k not in model_keys}, "location": c.location,
                      "rank": None, "location_search": {**search, "moved_from": start.location}}
-            moved = self._model(observed, c, g, ch, gs, obs_f, comps, chi2_0, ll_base, entry)
+            moved = self._model(observed, c, fit, obs_f, comps, chi2_0, ll_base, entry)
             modelled.append(moved)
             search["to"], search["explains"] = c.location, moved.entry["explains"]
             if moved.entry["explains"]:
                 found.append(moved)
         return found
 
-    def _grid_fit(self, cand, cands, obs_f, comps, seed_of=None):
+    def _grid_fit(self, cand, cands, obs_f, comps, seed_of=None) -> GridFit:
         """Deviance on the level's grid, then :data:`REFINE` bisection steps around the minimum.
 
         Every simulation of one candidate uses the same seed (common random numbers), so the deviance
@@ -622,11 +632,11 @@ class Diagnosis:
                                                                               0.5 * res):
                     add(v)
         order = np.argsort(values)
-        grid = np.asarray(values)[order]
-        chi2 = [chi2_discrepancy(obs_f, feats[k], comps, rvs[k]) for k in order]
-        return grid, chi2, [sims[k] for k in order]
+        return GridFit(values=np.asarray(values)[order],
+                       chi2=[chi2_discrepancy(obs_f, feats[k], comps, rvs[k]) for k in order],
+                       samples=[sims[k] for k in order], realisation=[rvs[k] for k in order])
 
-    def _bootstrap_interval(self, observed, grid, grid_s, comps, allowed) -> dict:
+    def _bootstrap_interval(self, observed, fit: GridFit, comps, allowed) -> dict:
         """95 % percentile interval of the estimate over bootstrap resamples.
 
         The components overlap (every observation is in the "all" stratum and in one stratum of each
@@ -638,9 +648,7 @@ class Diagnosis:
         """
         lv = self.level
         rng = np.random.default_rng(self.seed + 99)
-        obs_f = lv.features(observed)
-        rvs = [self._realisation_var(gs, comps) for gs in grid_s]
-        dev = [chi2_discrepancy(obs_f, lv.features(gs), comps, rv) for gs, rv in zip(grid_s, rvs)]
+        grid, grid_s, rvs, dev = fit.values, fit.samples, fit.realisation, fit.chi2
         # the re-fit of a replicate only sees the evaluated values nearest the minimum (the bisection
         # steps crowd them there): the far grid values cost a re-featurisation each and never win
         i0 = int(np.argmin(dev))
@@ -677,13 +685,12 @@ class Diagnosis:
         ([0.579, 1.249] m for 0.668 m), the percentile interval in 4.
         """
         feats = m.replicates or []
-        if len(feats) < 19 or m.grid is None or len(m.grid) < 3:
+        if len(feats) < 19 or m.grid is None or len(m.grid.values) < 3:
             return None
-        lv = self.level
-        grid_f = [lv.features(gs) for gs in m.grid_samples]
-        grid_rv = [self._realisation_var(gs, comps) for gs in m.grid_samples]
-        refits = np.array([fitmod.profile_estimate(m.grid, [chi2_discrepancy(f, gf, comps, rv)
-                                                            for gf, rv in zip(grid_f, grid_rv)], allowed)["estimate"]
+        grid_f = [self.level.features(gs) for gs in m.grid.samples]
+        refits = np.array([fitmod.profile_estimate(m.grid.values, [chi2_discrepancy(f, gf, comps, rv)
+                                                                   for gf, rv in zip(grid_f, m.grid.realisation)],
+                                                   allowed)["estimate"]
                            for f in feats])
         e = float(m.entry["estimate"]["estimate"])
         q_lo, q_mid, q_hi = np.percentile(refits, [2.5, 50, 97.5])

@@ -142,9 +142,9 @@ class TrajectorySample:
         """(height [m], energy [kJ], speed [m/s]) of the records of line ``name`` (cached)."""
         cache = self.__dict__.setdefault("_by_line", {})
         if name not in cache:
-            rec = self.lines[self.lines["line"].to_numpy() == name]
-            cache[name] = (rec["height"].to_numpy(float), rec["energy"].to_numpy(float),
-                           rec["speed"].to_numpy(float))
+            here = self.lines["line"].to_numpy() == name
+            # column arrays, not a row-masked DataFrame copy (as in line_crossings)
+            cache[name] = tuple(self.lines[col].to_numpy(float)[here] for col in ("height", "energy", "speed"))
         return cache[name]
 
     def line_crossings(self, name: str, release: int | None = None) -> np.ndarray:
