@@ -703,3 +703,24 @@ def test_benchmark_spreads_recordings_and_simulations_alike(tmp_path):
     assert common and all(c["n"] == 60 * bm.IMPACT_SIM_PER_CONDITION // bm.IMPACT_REPLICATES for c in common)
     scatter = sorted({c["bed_seed"] for c in sim.calls if bm.IMPACT_REPLICATES <= c["bed_seed"] < 1_000_000})
     assert scatter == list(range(bm.IMPACT_REPLICATES, bm.IMPACT_REPLICATES + bm.IMPACT_SCATTER_BEDS))
+
+
+def test_an_interrupted_impact_benchmark_resumes_after_its_finished_cases(tmp_path):
+    """The rows of the finished cases are kept in ``cases_so_far.json``; a re-run of the same cases
+    diagnoses only the rest, and a different seed starts again."""
+    import json
+
+    from rockpipe.diagnose import benchmark as bm
+    first = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=BedSimulator(), n_obs=60)
+    saved = json.loads((tmp_path / "cases_so_far.json").read_text())
+    (tmp_path / "cases_so_far.json").write_text(json.dumps(saved[:1]))       # interrupted after case 0
+    sim = BedSimulator()
+    again = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=60)
+    assert [r["case"] for r in again] == [0, 1]
+    assert again[0] == saved[0]                                  # the finished case is kept, not re-run
+    assert again[1]["verdict"] == first[1]["verdict"] and again[1]["chi2_before"] == first[1]["chi2_before"]
+    recorded = {c["bed_seed"] for c in sim.calls if c["bed_seed"] >= 1_000_000}
+    # only case 1's recordings were simulated again
+    assert recorded == {again[1]["obs_seed"] + 100_000 * k for k in range(bm.IMPACT_OBS_BEDS)}, recorded
+    other = bm._run_impact(1, 6, tmp_path, False, False, setup=_Setup(), simulator=BedSimulator(), n_obs=60)
+    assert [r["obs_seed"] for r in other] != [saved[0]["obs_seed"]]

@@ -252,7 +252,7 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
 
 def _save_finished(out: Path, rows: list[dict]) -> None:
     """Write the finished cases to ``out/cases_so_far.json`` (an interrupted run keeps them and resumes
-    after them at the trajectory level, :func:`_finished_cases`)."""
+    after them, :func:`_finished_cases`; the impact level's DEM results are also cached in ``out/cache``)."""
     (out / "cases_so_far.json").write_text(json.dumps(rows, indent=1, default=str))
 
 
@@ -373,10 +373,12 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
     specs = impact_cases(n, seed, setup, names)
     conds = impact_conditions(np.random.default_rng(seed + 1), n_obs)
     cache = out / "cache"
-    rows = []
+    rows = _finished_cases(out, specs)
     bar = _bar(n, progress, "benchmark impact")
+    if bar is not None and rows:
+        bar.update(len(rows))
     level = None
-    for c in specs:
+    for c in specs[len(rows):]:
         t = time.perf_counter()
         obs = impact_observations(c, impact_truth(c, setup), conds, simulator, cache)
         if level is None:
