@@ -45,7 +45,7 @@ N_SIMULATED = 3000
 #: The benchmark's synthetic slope (:func:`rockpipe.diagnose.synthetic.write_synthetic_scenario`): four
 #: release points 15 m apart across a 110 m wide slope, and recordings that say which one each boulder
 #: started from. With one release a rough band near it can deflect the whole cloud as a sideways tilt
-#: does; a tilt moves every release's cloud alike, a field each its own way (docs/diagnose.md, session 8).
+#: does; a tilt moves every release's cloud alike, a field each its own way (docs/diagnose_runs.md, session 8).
 SLOPE = {"n_releases": 4, "release_spacing": 15.0, "width": 110.0}
 #: Case kinds and their draw weights at the trajectory level.
 TRAJECTORY_KINDS = {"null": 0.25, "zone_dissipation": 0.25, "forest": 0.15, "terrain_roughness": 0.2,

@@ -319,7 +319,7 @@ class Diagnosis:
         effect is far from linear in its parameter (a dissipative zone near the release, whose
         pass fractions saturate) can rank below several locations of another mechanism although,
         simulated at its fitted value, it is the one that makes the recordings consistent (seed
-        5113, cases 5 and 6 of docs/diagnose.md). One grid fit per mechanism costs about 16
+        5113, cases 5 and 6 of docs/diagnose_runs.md). One grid fit per mechanism costs about 16
         simulations and lets the fit, not the linear ranking, decide. A level's
         ``locations_per_mechanism`` (an int or None for all, or ``{mechanism: n, "*": default}``;
         default 1) models

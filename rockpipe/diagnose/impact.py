@@ -267,7 +267,7 @@ class ImpactLevel:
         ``(i + j) mod replicates``, ``j < m``: the simulation keeps ``B_s = replicates`` beds (its bed
         term) at ``m / replicates`` of the impacts. With many recordings the bed term, not the
         simulation's sampling error, limits the tests (session 8: 576 recordings simulated once each give
-        the power of 384 recordings simulated 3 times, at half the DEM cost; docs/diagnose.md).
+        the power of 384 recordings simulated 3 times, at half the DEM cost; docs/diagnose_runs.md).
     """
 
     name = "impact"
@@ -790,7 +790,7 @@ class ImpactLevel:
         has ``omega_out R ~ vt_out``. Scored as independent normals, the tangential motion counted twice
         and the slip ``vt_out - omega_out R`` not at all, so a fitted bed that corrects how the boulder
         leaves scored worse than the baseline while lowering the deviance a lot (seed 17: grain shape
-        -26.6, SE 25.6, and porosity -5.7, SE 11.6; jointly +244, SE 29, and +35, SE 18, docs/diagnose.md).
+        -26.6, SE 25.6, and porosity -5.7, SE 11.6; jointly +244, SE 29, and +35, SE 18, docs/diagnose_runs.md).
         """
         comps = ["vt_out", "vn_out"] + (["omega_out"] if self.has_omega and "omega_out" in sample else [])
         res2 = np.diag([RESOLUTION[c] ** 2 for c in comps])

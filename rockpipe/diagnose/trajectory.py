@@ -379,14 +379,14 @@ class TrajectoryLevel:
     model_each_mechanism = True
     #: ... its two best-ranked bands (a band offset from the hidden area ranks above the one overlapping
     #: it most often enough to matter) and every zone (few, and a zone's pass fractions saturate, so
-    #: the linear ranking can put the right one last; docs/diagnose.md).
+    #: the linear ranking can put the right one last; docs/diagnose_runs.md).
     locations_per_mechanism = {"zone_dissipation": None, "*": 2}
     #: No PSIS-LOO ties here (:data:`rockpipe.diagnose.core.TIE_SE` for the impact level): the deviance
     #: tie-break came in while the line-record predictive had its broad-component spike (fixed in
     #: 477dcc0); with the fix, on the re-run cases of seeds 7717 and 8861 (development), the PSIS-LOO
     #: leader was right where the tie-break named a wrong candidate 3 times (a forest 13.9 nats ahead,
     #: SE 7.5, lost to zone 2 on deviance 18.4 against 19.8; a band 210 nats ahead lost on 144.5
-    #: against 150.2; a forest 3.7 ahead lost to zone 1) and wrong where it was right once (docs/diagnose.md)
+    #: against 150.2; a forest 3.7 ahead lost to zone 1) and wrong where it was right once (docs/diagnose_runs.md)
     loo_tie_se = 0.0
 
     def __init__(self, scenario, n_boulders: int | None = None, mechanisms=None, workers: int | None = 1):
