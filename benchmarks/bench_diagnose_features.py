@@ -60,7 +60,7 @@ def _features_of(level, resamples) -> tuple[float, list]:
 def _drop_caches(samples) -> None:
     for s in samples:
         for p in (s, *getattr(s, "parts", ())):
-            for key in ("_by_line", "_crossings", "_features"):
+            for key in ("_by_line", "_crossings", "_features", "_columns", "_on_line_masks"):
                 p.__dict__.pop(key, None)
 
 

@@ -138,13 +138,33 @@ class TrajectorySample:
     n_released: int
     parts: tuple = ()
 
+    def column(self, table: str, col: str) -> np.ndarray:
+        """Column ``col`` of ``stops`` or ``lines`` as an array (cached: a sample is never mutated).
+
+        The line readers below take a few columns of every sample up to 15 times each (3 lines, each
+        for all boulders and per release); a DataFrame column lookup and conversion per call was
+        about 6 % of a roughness diagnosis (py-spy, session 10).
+        """
+        cache = self.__dict__.setdefault("_columns", {})
+        if (table, col) not in cache:
+            values = getattr(self, table)[col]
+            cache[(table, col)] = values.to_numpy() if col == "line" else values.to_numpy(float)
+        return cache[(table, col)]
+
+    def _on_line(self, name: str) -> np.ndarray:
+        """Mask of the records of line ``name`` in ``lines`` (cached)."""
+        cache = self.__dict__.setdefault("_on_line_masks", {})
+        if name not in cache:
+            cache[name] = self.column("lines", "line") == name
+        return cache[name]
+
     def line_arrays(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(height [m], energy [kJ], speed [m/s]) of the records of line ``name`` (cached)."""
         cache = self.__dict__.setdefault("_by_line", {})
         if name not in cache:
-            here = self.lines["line"].to_numpy() == name
+            here = self._on_line(name)
             # column arrays, not a row-masked DataFrame copy (as in line_crossings)
-            cache[name] = tuple(self.lines[col].to_numpy(float)[here] for col in ("height", "energy", "speed"))
+            cache[name] = tuple(self.column("lines", col)[here] for col in ("height", "energy", "speed"))
         return cache[name]
 
     def line_crossings(self, name: str, release: int | None = None) -> np.ndarray:
@@ -153,11 +173,11 @@ class TrajectorySample:
         cache = self.__dict__.setdefault("_crossings", {})
         if (name, release) not in cache:
             if {"x", "y"} <= set(self.lines.columns):
-                here = self.lines["line"].to_numpy() == name
+                here = self._on_line(name)
                 if release is not None:
-                    here &= self.release_of("lines") == release
+                    here = here & (self.release_of("lines") == release)
                 # column arrays, not ``.loc[mask, cols]``: that copy was 80 % of the features' time
-                xy = np.column_stack([self.lines["x"].to_numpy(float)[here], self.lines["y"].to_numpy(float)[here]])
+                xy = np.column_stack([self.column("lines", "x")[here], self.column("lines", "y")[here]])
                 cache[(name, release)] = xy[np.isfinite(xy).all(1)]
             else:
                 cache[(name, release)] = np.zeros((0, 2))
@@ -190,7 +210,7 @@ class TrajectorySample:
     def release_of(self, table: str) -> np.ndarray:
         """Release number per row of ``stops`` or ``lines`` (NaN where not recorded)."""
         df = getattr(self, table)
-        return df["release"].to_numpy(float) if "release" in df.columns else np.full(len(df), np.nan)
+        return self.column(table, "release") if "release" in df.columns else np.full(len(df), np.nan)
 
     @property
     def has_speed(self) -> bool:
