@@ -219,6 +219,23 @@ def _bar(total, enabled, desc):
     return tqdm(total=total, desc=desc, unit="case")
 
 
+def _run_cases(out: Path, specs: list[dict], progress: bool, desc: str, diagnose_case) -> list[dict]:
+    """Rows of every case of ``specs``: those an interrupted run finished (:func:`_finished_cases`), then
+    ``diagnose_case(case)`` of the others in order, each saved as soon as it is done (:func:`_save_finished`)."""
+    rows = _finished_cases(out, specs)
+    bar = _bar(len(specs), progress, desc)
+    if bar is not None and rows:
+        bar.update(len(rows))
+    for c in specs[len(rows):]:
+        rows.append(diagnose_case(c))
+        _save_finished(out, rows)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return rows
+
+
 def _run_trajectory(n, seed, out, reports, progress, scenario):
     from .core import Diagnosis
     from .report import write_report
@@ -230,24 +247,16 @@ def _run_trajectory(n, seed, out, reports, progress, scenario):
     lv.simulate(None, None, 0)
     # the generator shares the geometry of the slope (axis, bands) to place hidden areas, nothing else
     gen._axis, gen.l_ref, gen.pass_distances, gen.bands = lv._axis, lv.l_ref, lv.pass_distances, lv.bands
-    specs = trajectory_cases(n, seed, lv)
-    rows = _finished_cases(out, specs)
-    bar = _bar(n, progress, "benchmark trajectory")
-    if bar is not None and rows:
-        bar.update(len(rows))
-    for c in specs[len(rows):]:
+
+    def one(c):
         t = time.perf_counter()
         obs = trajectory_observations(c, gen)
         result, samples = Diagnosis(lv, seed=0).run(obs)
         if reports:
             write_report(result, samples, lv, out / f"case_{c['case']:03d}")
-        rows.append(_row(c, result, _trajectory_correct(c, result, lv.bands), time.perf_counter() - t))
-        _save_finished(out, rows)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    return rows
+        return _row(c, result, _trajectory_correct(c, result, lv.bands), time.perf_counter() - t)
+
+    return _run_cases(out, trajectory_cases(n, seed, lv), progress, "benchmark trajectory", one)
 
 
 def _save_finished(out: Path, rows: list[dict]) -> None:
@@ -373,12 +382,10 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
     specs = impact_cases(n, seed, setup, names)
     conds = impact_conditions(np.random.default_rng(seed + 1), n_obs)
     cache = out / "cache"
-    rows = _finished_cases(out, specs)
-    bar = _bar(n, progress, "benchmark impact")
-    if bar is not None and rows:
-        bar.update(len(rows))
     level = None
-    for c in specs[len(rows):]:
+
+    def one(c):
+        nonlocal level
         t = time.perf_counter()
         obs = impact_observations(c, impact_truth(c, setup), conds, simulator, cache)
         if level is None:
@@ -395,15 +402,12 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
             correct = result.verdict in ("unexplained", "consistent")
         else:
             correct = result.verdict == "missing_physics" and result.mechanism["name"] == c["kind"]
-        rows.append(_row(c, result, correct, time.perf_counter() - t))
-        log.info("impact case %d (%s %s): %s, %.0f s", c["case"], c["kind"], c["value"], rows[-1]["predicted"],
-                 rows[-1]["seconds"])
-        _save_finished(out, rows)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    return rows
+        row = _row(c, result, correct, time.perf_counter() - t)
+        log.info("impact case %d (%s %s): %s, %.0f s", c["case"], c["kind"], c["value"], row["predicted"],
+                 row["seconds"])
+        return row
+
+    return _run_cases(out, specs, progress, "benchmark impact", one)
 
 
 def summarize(rows: list[dict], level: str, seed: int) -> dict:
