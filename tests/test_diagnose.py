@@ -970,3 +970,31 @@ def test_components_with_a_recording_resolution_are_checked_at_it():
     assert compare_components(far, sim, at)["significant"].all()
     # the recording error is drawn from a fixed seed: the same check gives the same answer
     assert compare_components(near, sim, at)["p"].iloc[0] == checked["p"].iloc[0]
+
+
+def test_the_report_text_has_no_artefacts():
+    """A dimensionless parameter is written without a '-' unit (it read as a minus), a Pareto k that
+    arviz cannot estimate from 20 draws is said to be so (not 'inf'), and the set-up is a table of
+    dotted keys with seeds written as identifiers."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.report import _pareto_text, setup_items, summary_text
+
+    def result(units, estimate):
+        top = {"quantity": "speed", "where": "line L60", "mean_observed": 6.0, "mean_simulated": 9.8,
+               "effect_size": -1.7, "evidence": {"q": 1e-9}}
+        return SimpleNamespace(
+            verdict="missing_physics", mismatch=[top], mechanism={"name": "zone_dissipation", "location": "zone 1"},
+            parameters={"name": "factor", "units": units, "estimate": estimate, "low": 0.9 * estimate,
+                        "high": 1.1 * estimate, "baseline": 0.0},
+            fit_before={"n_components": 53, "chi2": 3622.6}, fit_after={"n_significant": 0, "chi2": 42.6,
+                                                                          "loo": {"elpd_diff": 571.9, "dse": 27.8}})
+    assert "factor = 0.351 (95 % interval" in summary_text(result("-", 0.351))
+    assert "factor = 672 stems/ha (95 % interval" in summary_text(result("stems/ha", 672.0))
+    assert "not estimable" in _pareto_text({"pareto_k_max_baseline": None, "pareto_k_max_fitted": float("inf")})
+    assert _pareto_text({"pareto_k_max_baseline": 0.31, "pareto_k_max_fitted": 0.52}) == \
+        "max Pareto k 0.31 (baseline) / 0.52 (fitted)"
+    rows = dict(setup_items({"scenario": "s.toml", "bands": [[0.0, 53.0], [27.0, 80.0]], "mechanisms_unavailable": {},
+                             "soil": {"porosity": 0.165}, "goodness_of_fit_roughness_seed": 777000}))
+    assert rows == {"scenario": "s.toml", "bands": "[0.0, 53.0], [27.0, 80.0]", "mechanisms_unavailable": "-",
+                    "soil.porosity": 0.165, "goodness_of_fit_roughness_seed": "777000"}

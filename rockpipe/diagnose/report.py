@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..report.html import Figure, HtmlReport, Note, Paragraph, Section, Table, figure_png
+from ..report.html import Figure, HtmlReport, KeyValues, Note, Paragraph, Section, Table, figure_png
 from .core import DiagnosisResult, write_json
 
 log = logging.getLogger(__name__)
@@ -37,7 +37,7 @@ def summary_text(r: DiagnosisResult) -> str:
         p = r.parameters
         loo = r.fit_after.get("loo", {})
         return (lead + f" The mismatch is explained by {r.mechanism['name']} at {r.mechanism['location']}: "
-                f"{p['name']} = {p['estimate']:.3g} {p['units']} (95 % interval {p['low']:.3g} to {p['high']:.3g}; "
+                f"{p['name']} = {p['estimate']:.3g}{_unit(p)} (95 % interval {p['low']:.3g} to {p['high']:.3g}; "
                 f"absent = {p['baseline']:.3g}). With it, {r.fit_after.get('n_significant', 0)} checks disagree, "
                 f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f}; the PSIS-LOO "
                 f"elpd difference (fitted - baseline) is {loo.get('elpd_diff', float('nan')):+.1f} "
@@ -169,6 +169,7 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
               "estimate": (c.get("estimate") or {}).get("estimate"), "deviance fitted": c.get("chi2_fitted"),
               "checks failing after": c.get("n_significant_after"),
               "elpd_diff (PSIS-LOO)": (c.get("loo") or {}).get("elpd_diff"),
+              "goodness of fit p": (c.get("goodness_of_fit") or {}).get("p"),
               "realisation check p": (c.get("realisation_check") or {}).get("p"), "explains": c.get("explains")}
              for c in result.candidates]
     fit_rows = []
@@ -181,13 +182,12 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
                            f"{result.mechanism['doc']}") if result.mechanism else Paragraph("none named")]
     if p:
         mechanism.append(Paragraph(
-            f"{p['name']} = {p['estimate']:.4g} {p['units']} (95 % interval {p['low']:.4g} to {p['high']:.4g}; "
+            f"{p['name']} = {p['estimate']:.4g}{_unit(p)} (95 % interval {p['low']:.4g} to {p['high']:.4g}; "
             f"absent = {p['baseline']:.4g}{'; the estimate is at the edge of the grid' if p.get('at_edge') else ''})"))
     fit = [Table.from_records(fit_rows, digits=4)]
     if loo:
         fit.append(Paragraph(f"PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE "
-                             f"{loo['dse']:.2f}; max Pareto k {loo['pareto_k_max_baseline']:.2f} / "
-                             f"{loo['pareto_k_max_fitted']:.2f}."))
+                             f"{loo['dse']:.2f}; {_pareto_text(loo)}."))
     sections = [
         Section("Located mismatch", [Table.from_records(mism, ["quantity", "where", "effect size", "observed",
                                                                "simulated", "q"], digits=4)]
@@ -200,6 +200,47 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
     report = HtmlReport(f"Mismatch diagnosis ({result.level} level)",
                         summary=[Note(f"Verdict: {result.verdict}. {summary_text(result)}",
                                       bad=result.verdict != "consistent")],
-                        sections=sections, footer=[Paragraph(f"seed {result.seed}; set-up: {result.setup}")])
+                        sections=sections,
+                        footer=[Paragraph(f"Root seed {result.seed} (every simulation's seed derives from it: "
+                                          "the same seed gives the same report)."),
+                                KeyValues(setup_items(result.setup), caption="Set-up")])
     report.write(result.report_html)
     return result
+
+
+def _pareto_text(loo: dict) -> str:
+    """The Pareto-k diagnostic of a PSIS-LOO comparison, or why there is none.
+
+    The pointwise log-likelihoods have :data:`rockpipe.diagnose.core.LOO_DRAWS` draws (bootstrap
+    weightings of the simulation); arviz cannot fit the Pareto tail of so few (its k is infinite,
+    null in ``report.json``), which says nothing about the comparison.
+    """
+    ks = [loo.get("pareto_k_max_baseline"), loo.get("pareto_k_max_fitted")]
+    if all(k is not None and np.isfinite(k) for k in ks):
+        return f"max Pareto k {ks[0]:.2f} (baseline) / {ks[1]:.2f} (fitted)"
+    return "Pareto k not estimable from this few draws of the predictive (not a diagnostic here; docs/diagnose.md)"
+
+
+def setup_items(setup: dict, prefix: str = "") -> list:
+    """``[(key, value)]`` rows of a nested set-up description, nested keys joined by dots.
+
+    >>> setup_items({"n": 3, "lines": ["L60", "L120"], "soil": {"porosity": 0.2}, "bed_seed": 12000})
+    [('n', 3), ('lines', 'L60, L120'), ('soil.porosity', 0.2), ('bed_seed', '12000')]
+    """
+    rows = []
+    for key, value in setup.items():
+        if isinstance(value, dict) and value:
+            rows += setup_items(value, f"{prefix}{key}.")
+        elif isinstance(value, (list, tuple)):
+            rows.append((f"{prefix}{key}", ", ".join(str(v) for v in value) if value else "-"))
+        elif "seed" in key and isinstance(value, int):
+            rows.append((f"{prefix}{key}", str(value)))      # an identifier: no thousands separators
+        else:
+            rows.append((f"{prefix}{key}", "-" if value == {} else value))
+    return rows
+
+
+def _unit(parameters: dict) -> str:
+    """`` <units>`` of a fitted parameter, empty for a dimensionless one (``-``: "0.35 -" reads as a minus)."""
+    u = parameters.get("units") or ""
+    return "" if u in ("-", "") else f" {u}"
