@@ -998,3 +998,19 @@ def test_the_report_text_has_no_artefacts():
                              "soil": {"porosity": 0.165}, "goodness_of_fit_roughness_seed": 777000}))
     assert rows == {"scenario": "s.toml", "bands": "[0.0, 53.0], [27.0, 80.0]", "mechanisms_unavailable": "-",
                     "soil.porosity": 0.165, "goodness_of_fit_roughness_seed": "777000"}
+
+
+def test_the_kernel_threads_change_no_sample(slope):
+    """A level's samples are the same with 1 and 2 kernel threads (one random stream per boulder), and
+    a thread count below 1 is refused with the parameter named."""
+    from rockpipe.diagnose.trajectory import TrajectoryLevel
+    from rockpipe.errors import InputError
+    path, level, _ = slope
+    two = TrajectoryLevel(path, n_boulders=300, mechanisms=["zone_dissipation"], workers=2)
+    one = TrajectoryLevel(path, n_boulders=300, mechanisms=["zone_dissipation"], workers=1)
+    zone = one.candidates()[0]
+    for cand, value in ((None, None), (zone, 0.4)):
+        a, b = one.simulate(cand, value, 3), two.simulate(cand, value, 3)
+        assert a.stops.equals(b.stops) and a.lines.equals(b.lines)
+    with pytest.raises(InputError, match="workers"):
+        TrajectoryLevel(path, n_boulders=300, workers=0)

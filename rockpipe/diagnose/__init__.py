@@ -42,7 +42,8 @@ def _progress(enabled: bool, what: str):
 
 
 def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress: bool = True,
-                        n_boulders: int | None = None, mechanisms=None, level=None, **options) -> DiagnosisResult:
+                        n_boulders: int | None = None, mechanisms=None, level=None, workers: int | None = 1,
+                        **options) -> DiagnosisResult:
     """Diagnose field recordings against the trajectory engine and write the report.
 
     Parameters
@@ -64,6 +65,9 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
         Catalogue subset.
     level : TrajectoryLevel, optional
         A level built before (reuses its cached simulations; ``scenario`` is then ignored).
+    workers : int or None
+        Threads of the compiled trajectory kernel (default 1; None: every core). The results do not
+        depend on it: each boulder has its own random stream.
     **options
         ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
 
@@ -73,7 +77,7 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
     """
     from .report import write_report
     from .trajectory import TrajectoryLevel, read_trajectory_observations
-    lv = level or TrajectoryLevel(scenario, n_boulders=n_boulders, mechanisms=mechanisms)
+    lv = level or TrajectoryLevel(scenario, n_boulders=n_boulders, mechanisms=mechanisms, workers=workers)
     obs = observed if hasattr(observed, "stops") else read_trajectory_observations(observed, lv.line_names, lv.n_releases)
     step, bar = _progress(progress, "trajectory")
     try:

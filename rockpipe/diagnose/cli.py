@@ -40,6 +40,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     tr.add_argument("--boulders", type=int, default=None, help="boulders per simulation "
                                                                "(default max(scenario's, 2000))")
     tr.add_argument("--mechanisms", nargs="*", default=None, help="catalogue subset")
+    tr.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all; "
+                                                              "the results do not depend on it)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print report.json")
     tr.set_defaults(func=_cmd_trajectory)
@@ -88,7 +90,7 @@ def _cmd_trajectory(args) -> int:
     from . import diagnose_trajectory
     _check_seed(args.seed)
     r = diagnose_trajectory(args.observed, args.scenario, args.out, seed=args.seed, progress=not args.quiet,
-                            n_boulders=args.boulders, mechanisms=args.mechanisms)
+                            n_boulders=args.boulders, mechanisms=args.mechanisms, workers=args.workers)
     return _print(r, args.json)
 
 

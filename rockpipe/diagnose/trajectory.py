@@ -389,8 +389,8 @@ class TrajectoryLevel:
         Boulders per simulation (default: the scenario's ``simulation.n_boulders``, at least 2000).
     mechanisms : sequence of str, optional
         Catalogue subset (default: every available mechanism).
-    workers : int, optional
-        Threads of the compiled engine.
+    workers : int or None
+        Threads of the compiled engine (default 1; None: every core). The samples do not depend on it.
     """
 
     name = "trajectory"
@@ -419,6 +419,9 @@ class TrajectoryLevel:
         self.n_boulders = int(n_boulders if n_boulders is not None else max(sc.n_boulders, 2000))
         if self.n_boulders < 50:
             raise InputError("n_boulders", self.n_boulders, ">= 50 simulated boulders")
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                    or workers < 1):
+            raise InputError("workers", workers, "an integer >= 1 (threads of the compiled kernel) or None (all)")
         self.workers = workers
         self.dem = None
         if sc.terrain_path.suffix.lower() in (".asc", ".tif", ".tiff"):
