@@ -50,9 +50,10 @@ def main() -> int:
         s = run_benchmark(level, args.cases, args.seed, out / level, reports=args.reports, progress=True)
         print(format_confusion(s))
         print(json.dumps(s["scores"], indent=2))
-        per_case = s["seconds"] / max(len(s["cases"]), 1)
-        print(f"{level}: {s['seconds']:.0f} s in total, {per_case:.1f} s per case = {per_case / base:.1f} x one "
-              f"baseline simulation")
+        per_case = s["case_seconds"] / max(len(s["cases"]), 1)
+        resumed = f", {s['resumed_cases']} of them diagnosed by an earlier run" if s["resumed_cases"] else ""
+        print(f"{level}: {s['case_seconds']:.0f} s over the cases{resumed} ({s['seconds']:.0f} s this run), "
+              f"{per_case:.1f} s per case = {per_case / base:.1f} x one baseline simulation")
         ok = ok and s["scores"]["targets_met"]
     print(f"load after: {os.getloadavg()}")
     return 0 if ok else 1

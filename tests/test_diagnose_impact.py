@@ -717,7 +717,8 @@ def test_an_interrupted_impact_benchmark_resumes_after_its_finished_cases(tmp_pa
     sim = BedSimulator()
     again = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=60)
     assert [r["case"] for r in again] == [0, 1]
-    assert again[0] == saved[0]                                  # the finished case is kept, not re-run
+    assert again[0] == {**saved[0], "resumed": True}             # the finished case is kept, not re-run
+    assert "resumed" not in again[1]
     assert again[1]["verdict"] == first[1]["verdict"] and again[1]["chi2_before"] == first[1]["chi2_before"]
     recorded = {c["bed_seed"] for c in sim.calls if c["bed_seed"] >= 1_000_000}
     # only case 1's recordings were simulated again

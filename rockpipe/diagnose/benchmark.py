@@ -206,7 +206,10 @@ def run_benchmark(level: str, cases: int, seed: int, out, *, reports: bool = Fal
     rows = (_run_trajectory if level == "trajectory" else _run_impact)(cases, seed, out, reports, progress,
                                                                       scenario)
     summary = summarize(rows, level, seed)
-    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    summary["seconds"] = round(time.perf_counter() - t0, 1)                 # this run only
+    # a resumed run: its own time covers only the cases it diagnosed; the cases' own times cover all
+    summary["case_seconds"] = round(float(sum(r.get("seconds", 0.0) for r in rows)), 1)
+    summary["resumed_cases"] = int(sum(bool(r.get("resumed")) for r in rows))
     (out / "benchmark.json").write_text(json.dumps(summary, indent=2, default=str))
     confusion_frame(summary).to_csv(out / "confusion.csv")
     return summary
@@ -222,7 +225,7 @@ def _bar(total, enabled, desc):
 def _run_cases(out: Path, specs: list[dict], progress: bool, desc: str, diagnose_case) -> list[dict]:
     """Rows of every case of ``specs``: those an interrupted run finished (:func:`_finished_cases`), then
     ``diagnose_case(case)`` of the others in order, each saved as soon as it is done (:func:`_save_finished`)."""
-    rows = _finished_cases(out, specs)
+    rows = [{**r, "resumed": True} for r in _finished_cases(out, specs)]     # diagnosed by an earlier run
     bar = _bar(len(specs), progress, desc)
     if bar is not None and rows:
         bar.update(len(rows))
