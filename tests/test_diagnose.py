@@ -990,6 +990,15 @@ def test_the_report_text_has_no_artefacts():
             fit_before={"n_components": 53, "chi2": 3622.6}, fit_after={"n_significant": 0, "chi2": 42.6,
                                                                           "loo": {"elpd_diff": 571.9, "dse": 27.8}})
     assert "factor = 0.351 (95 % interval" in summary_text(result("-", 0.351))
+    # a directional test (impact level) is counted, but the lead is the strongest recorded quantity
+    r = result("-", 0.142)
+    r.mismatch.insert(0, {"quantity": "signature", "where": "grain_shape 3.85", "mean_observed": -9.3,
+                          "mean_simulated": -22.3, "effect_size": 0.85, "evidence": {"q": 1e-15}})
+    r.mechanism = {"name": "contact_damping", "location": "everywhere"}
+    text = summary_text(r)
+    assert "(1 of them directional tests along candidate signatures)" in text
+    assert "the strongest on a recorded quantity is speed (line L60)" in text
+    assert "explained by contact_damping (everywhere):" in text and "at everywhere" not in text
     assert "factor = 672 stems/ha (95 % interval" in summary_text(result("stems/ha", 672.0))
     assert "not estimable" in _pareto_text({"pareto_k_max_baseline": None, "pareto_k_max_fitted": float("inf")})
     assert _pareto_text({"pareto_k_max_baseline": 0.31, "pareto_k_max_fitted": 0.52}) == \

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..report.html import Figure, HtmlReport, KeyValues, Note, Paragraph, Section, Table, figure_png
 from .core import DiagnosisResult, write_json
+from .impact import SIGNATURE
 
 log = logging.getLogger(__name__)
 
@@ -28,15 +29,21 @@ def summary_text(r: DiagnosisResult) -> str:
         return (f"The recordings are consistent with the {r.level}-level model: none of the "
                 f"{r.fit_before.get('n_components', 0)} stratified checks disagrees at a false-discovery rate of "
                 f"1 %.")
-    top = r.mismatch[0]
+    # the strongest check of a measured quantity leads: a directional test's means are projections on a
+    # candidate's signature, in no unit a reader can compare with the recordings
+    plain = [m for m in r.mismatch if m["quantity"] != SIGNATURE] or r.mismatch
+    top = plain[0]
     where = f"{top['quantity']} ({top['where']})"
-    lead = (f"{n} of the {r.fit_before.get('n_components', 0)} stratified checks disagree; the strongest is "
-            f"{where}, observed mean {top['mean_observed']:.4g} against {top['mean_simulated']:.4g} simulated "
-            f"(standardized difference {top['effect_size']:+.2f}, q = {top['evidence']['q']:.2g}).")
+    n_dir = sum(m["quantity"] == SIGNATURE for m in r.mismatch)
+    lead = (f"{n} of the {r.fit_before.get('n_components', 0)} stratified checks disagree"
+            f"{f' ({n_dir} of them directional tests along candidate signatures)' if n_dir else ''}; "
+            f"the strongest on a recorded quantity is {where}, observed mean {top['mean_observed']:.4g} against "
+            f"{top['mean_simulated']:.4g} simulated (standardized difference {top['effect_size']:+.2f}, "
+            f"q = {top['evidence']['q']:.2g}).")
     if r.verdict == "missing_physics":
         p = r.parameters
         loo = r.fit_after.get("loo", {})
-        return (lead + f" The mismatch is explained by {r.mechanism['name']} at {r.mechanism['location']}: "
+        return (lead + f" The mismatch is explained by {_named(r.mechanism)}: "
                 f"{p['name']} = {p['estimate']:.3g}{_unit(p)} (95 % interval {p['low']:.3g} to {p['high']:.3g}; "
                 f"absent = {p['baseline']:.3g}). With it, {r.fit_after.get('n_significant', 0)} checks disagree, "
                 f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f}; the PSIS-LOO "
@@ -160,7 +167,9 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
         figs.append(("Residuals against the locating covariate", res))
     if level.name == "trajectory":
         figs.append(("Map", _map_figure(level, samples, result)))
-    mism = [{"quantity": m["quantity"], "where": m["where"], "effect size": m["effect_size"],
+    mism = [{"quantity": "directional test" if m["quantity"] == SIGNATURE else m["quantity"],
+             "where": f"along the signature of {m['where']}" if m["quantity"] == SIGNATURE else m["where"],
+             "effect size": m["effect_size"],
              "observed": m["mean_observed"], "simulated": m["mean_simulated"], "q": m["evidence"]["q"]}
             for m in result.mismatch]
     cands = [{"rank": c["rank"] if c["rank"] is not None else "moved from " + c["location_search"]["moved_from"],
@@ -178,7 +187,7 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
                          "elpd_loo": f.get("elpd_loo"), "energy distances": f.get("energy_distance")})
     loo = result.fit_after.get("loo")
     p = result.parameters
-    mechanism = [Paragraph(f"{result.mechanism['name']} at {result.mechanism['location']}: "
+    mechanism = [Paragraph(f"{_named(result.mechanism)}: "
                            f"{result.mechanism['doc']}") if result.mechanism else Paragraph("none named")]
     if p:
         mechanism.append(Paragraph(
@@ -244,3 +253,9 @@ def _unit(parameters: dict) -> str:
     """`` <units>`` of a fitted parameter, empty for a dimensionless one (``-``: "0.35 -" reads as a minus)."""
     u = parameters.get("units") or ""
     return "" if u in ("-", "") else f" {u}"
+
+
+def _named(mechanism: dict) -> str:
+    """``name at location``, or ``name (everywhere)`` for a mechanism that acts everywhere."""
+    loc = mechanism.get("location")
+    return f"{mechanism['name']} (everywhere)" if loc in (None, "everywhere") else f"{mechanism['name']} at {loc}"
