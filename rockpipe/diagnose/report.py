@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..report.html import Figure, HtmlReport, KeyValues, Note, Paragraph, Section, Table, figure_png
-from .core import DiagnosisResult, write_json
+from .core import LOO_DRAWS, DiagnosisResult, write_json
 from .impact import SIGNATURE
 
 log = logging.getLogger(__name__)
@@ -227,7 +227,8 @@ def _pareto_text(loo: dict) -> str:
     ks = [loo.get("pareto_k_max_baseline"), loo.get("pareto_k_max_fitted")]
     if all(k is not None and np.isfinite(k) for k in ks):
         return f"max Pareto k {ks[0]:.2f} (baseline) / {ks[1]:.2f} (fitted)"
-    return "Pareto k not estimable from this few draws of the predictive (not a diagnostic here; docs/diagnose.md)"
+    return (f"Pareto k not estimable from the {LOO_DRAWS} draws of the predictive (too few for its tail fit; "
+            "not a diagnostic here, docs/diagnose.md)")
 
 
 def setup_items(setup: dict, prefix: str = "") -> list:
