@@ -990,6 +990,9 @@ def test_the_report_text_has_no_artefacts():
             fit_before={"n_components": 53, "chi2": 3622.6}, fit_after={"n_significant": 0, "chi2": 42.6,
                                                                           "loo": {"elpd_diff": 571.9, "dse": 27.8}})
     assert "factor = 0.351 (95 % interval" in summary_text(result("-", 0.351))
+    underflow = result("-", 0.351)
+    underflow.mismatch[0]["evidence"]["q"] = 0.0
+    assert "q < 1e-300" in summary_text(underflow) and "q = 0" not in summary_text(underflow)
     # a directional test (impact level) is counted, but the lead is the strongest recorded quantity
     r = result("-", 0.142)
     r.mismatch.insert(0, {"quantity": "signature", "where": "grain_shape 3.85", "mean_observed": -9.3,

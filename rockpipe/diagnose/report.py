@@ -39,7 +39,7 @@ def summary_text(r: DiagnosisResult) -> str:
             f"{f' ({n_dir} of them directional tests along candidate signatures)' if n_dir else ''}; "
             f"the strongest on a recorded quantity is {where}, observed mean {top['mean_observed']:.4g} against "
             f"{top['mean_simulated']:.4g} simulated (standardized difference {top['effect_size']:+.2f}, "
-            f"q = {top['evidence']['q']:.2g}).")
+            f"{_q_text(top['evidence']['q'])}).")
     if r.verdict == "missing_physics":
         p = r.parameters
         loo = r.fit_after.get("loo", {})
@@ -260,3 +260,8 @@ def _named(mechanism: dict) -> str:
     """``name at location``, or ``name (everywhere)`` for a mechanism that acts everywhere."""
     loc = mechanism.get("location")
     return f"{mechanism['name']} (everywhere)" if loc in (None, "everywhere") else f"{mechanism['name']} at {loc}"
+
+
+def _q_text(q: float) -> str:
+    """``q = 3.2e-05``, or ``q < 1e-300`` where the q-value underflowed to 0 (a "q = 0" claims certainty)."""
+    return "q < 1e-300" if q == 0 else f"q = {q:.2g}"
