@@ -807,10 +807,10 @@ class TrajectoryLevel:
             out["runout [m]"] = f[("runout", "all")]
             out["lateral [m]"] = f[("lateral", "all")]
         for name in self.line_names:
-            rec = sample.lines[sample.lines["line"] == name]
-            if len(rec):
-                out[f"H_max {name} [m]"] = rec["height"].to_numpy(float)
-                out[f"Ec_max {name} [kJ]"] = rec["energy"].to_numpy(float)
+            h, e, _ = sample.line_arrays(name)
+            if len(h):
+                out[f"H_max {name} [m]"] = h
+                out[f"Ec_max {name} [kJ]"] = e
             cx = sample.line_crossings(name)
             if len(cx):
                 out[f"crossing l {name} [m]"] = self._sl(cx)[1]
