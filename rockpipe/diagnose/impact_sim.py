@@ -171,8 +171,10 @@ def deposition_protocol(porosity: float) -> tuple[float, float]:
 
     Examples
     --------
-    >>> deposition_protocol(0.166)
+    >>> deposition_protocol(0.165)
     (0.0, 0.0)
+    >>> deposition_protocol(0.201)
+    (30.0, 0.0)
     """
     low, high = _porosity_range()
     check_range("soil.porosity", porosity, low, high)
