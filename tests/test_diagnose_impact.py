@@ -725,3 +725,33 @@ def test_an_interrupted_impact_benchmark_resumes_after_its_finished_cases(tmp_pa
     assert recorded == {again[1]["obs_seed"] + 100_000 * k for k in range(bm.IMPACT_OBS_BEDS)}, recorded
     other = bm._run_impact(1, 6, tmp_path, False, False, setup=_Setup(), simulator=BedSimulator(), n_obs=60)
     assert [r["obs_seed"] for r in other] != [saved[0]["obs_seed"]]
+
+
+class DroppingSimulator(BedSimulator):
+    """Stand-in whose recorded beds lose about a tenth of their impacts (status ``failed``), a different
+    tenth for each case, as DEM runs sometimes fail."""
+
+    def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
+        out = super().__call__(setup, conditions, seed=seed, cache_dir=cache_dir, progress=progress,
+                               bed_seed=bed_seed)
+        if bed_seed is not None and bed_seed >= 1_000_000:
+            failed = np.random.default_rng(bed_seed + 7).random(len(out)) < 0.1
+            out.loc[failed, "status"] = "failed"
+        return out
+
+
+def test_a_benchmark_case_is_diagnosed_as_it_would_be_alone(tmp_path):
+    """Each case gets a level built from its own recordings: a case diagnosed after another equals the
+    same case diagnosed first (here: resumed after case 0), although their recorded impacts differ."""
+    import json
+
+    from rockpipe.diagnose import benchmark as bm
+    sim = DroppingSimulator()
+    first = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=90)
+    assert first[0]["n_observed"] != first[1]["n_observed"]    # the cases' recordings differ
+    saved = json.loads((tmp_path / "cases_so_far.json").read_text())
+    (tmp_path / "cases_so_far.json").write_text(json.dumps(saved[:1]))
+    alone = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=DroppingSimulator(), n_obs=90)
+    drop = ("seconds", "resumed", "obs_bed_porosity")  # the last: NaN for a stand-in
+    assert {k: v for k, v in alone[1].items() if k not in drop} == {k: v for k, v in first[1].items()
+                                                                     if k not in drop}

@@ -385,17 +385,16 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
     specs = impact_cases(n, seed, setup, names)
     conds = impact_conditions(np.random.default_rng(seed + 1), n_obs)
     cache = out / "cache"
-    level = None
 
     def one(c):
-        nonlocal level
         t = time.perf_counter()
         obs = impact_observations(c, impact_truth(c, setup), conds, simulator, cache)
-        if level is None:
-            level = ImpactLevel(obs, setup, simulator=simulator, cache_dir=cache, replicates=IMPACT_REPLICATES,
-                                impacts_per_condition=IMPACT_SIM_PER_CONDITION, scatter_beds=IMPACT_SCATTER_BEDS)
-        else:  # same conditions: keep the level (and its cached simulations), swap the recordings
-            level.observed = obs
+        # A level of the case's own recordings, as `rockpipe diagnose impact` builds it: the strata edges
+        # and the simulated conditions come from the impacts that were recorded, which differ from case to
+        # case where an impact failed. (Reusing case 0's level changed seed 47 case 3's verdict.) The DEM's
+        # disk cache keeps the cost of the repeated simulations to reading them.
+        level = ImpactLevel(obs, setup, simulator=simulator, cache_dir=cache, replicates=IMPACT_REPLICATES,
+                            impacts_per_condition=IMPACT_SIM_PER_CONDITION, scatter_beds=IMPACT_SCATTER_BEDS)
         result, samples = Diagnosis(level, seed=0, refine=IMPACT_REFINE).run(level.observed)
         if reports:
             write_report(result, samples, level, out / f"case_{c['case']:03d}")
@@ -405,7 +404,7 @@ def _run_impact(n, seed, out, reports, progress, setup=None, simulator=None, n_o
             correct = result.verdict in ("unexplained", "consistent")
         else:
             correct = result.verdict == "missing_physics" and result.mechanism["name"] == c["kind"]
-        row = _row(c, result, correct, time.perf_counter() - t)
+        row = {**_row(c, result, correct, time.perf_counter() - t), "n_observed": len(obs)}
         log.info("impact case %d (%s %s): %s, %.0f s", c["case"], c["kind"], c["value"], row["predicted"],
                  row["seconds"])
         return row

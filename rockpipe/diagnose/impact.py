@@ -401,8 +401,12 @@ class ImpactLevel:
 
     @property
     def observed(self) -> pd.DataFrame:
-        """The recorded impacts; setting them (the benchmark swaps the recordings of a case and keeps
-        the cached simulations) also resets what is derived from their beds."""
+        """The recorded impacts.
+
+        Setting them swaps in other outputs *of the same incident conditions* and keeps the cached
+        simulations, the strata edges and the signature weights; what is derived from the recordings'
+        beds is reset. Recordings of other conditions need a level of their own (the benchmark builds
+        one per case: where impacts failed, the recorded conditions differ)."""
         return self._observed
 
     @observed.setter
