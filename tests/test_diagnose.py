@@ -1026,3 +1026,14 @@ def test_the_kernel_threads_change_no_sample(slope):
         assert a.stops.equals(b.stops) and a.lines.equals(b.lines)
     with pytest.raises(InputError, match="workers"):
         TrajectoryLevel(path, n_boulders=300, workers=0)
+
+
+@pytest.mark.parametrize("module", ["fit", "locate", "report", "impact", "impact_sim", "trajectory"])
+def test_the_diagnose_examples_run(module):
+    """The docstring examples of rockpipe.diagnose are part of the suite (an example printed 0.0 where
+    the function returned 0.83 for a session, unseen)."""
+    import doctest
+    import importlib
+    mod = importlib.import_module(f"rockpipe.diagnose.{module}")
+    result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0 and result.failed == 0, f"{result.failed} of {result.attempted} examples failed"

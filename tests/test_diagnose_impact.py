@@ -146,13 +146,15 @@ def test_clump_bed_stops_on_the_speed_rule(clump_sample):
 
 # -- the porosity calibration through the diagnosis (slow: about 8 min on 2 busy cores) ---------------
 @pytest.mark.slow
-def test_porosity_calibration_names_porosity_on_a_looser_bed(engine, tmp_path):
-    """Recordings on beds deposited for porosity 0.26 against a set-up of porosity 0.165 (docs/diagnose.md).
+def test_porosity_calibration_on_four_small_beds_holds_the_hidden_porosity(engine, tmp_path):
+    """Recordings on 4 beds deposited for porosity 0.26 against a set-up of porosity 0.165 (docs/diagnose.md).
 
-    Checks what the run in the docs showed: the mismatch is located, named ``porosity`` with an estimate
-    above 0.22 and the fit improves (deviance and PSIS-LOO). The 95 % interval it gave, [0.272, 0.273],
-    did not contain the hidden 0.26 (bed-to-bed scatter of the realised porosity, 0.25-0.35, is not in
-    it), so that is not asserted.
+    With the bed-to-bed variance of 16 described beds counted (since session 6), 200 recordings on 4
+    beds of 20 R_m locate nothing (session 11: deviance 68.7 over 34 checks, none significant; the
+    session-3 naming predates the bed term). Calibration mode still fits porosity: the deviance falls
+    (68.7 -> 36.9) but jumps from grid value to grid value, each a new set of beds (35-77), so the
+    interval, widened by that noise, must hold the hidden 0.26; it also holds the described 0.165, which
+    is what 4 such beds can say.
     """
     from rockpipe.diagnose import diagnose_impact
     from rockpipe.diagnose.impact_sim import ImpactSetup, SimulationSpec, simulate_impacts
@@ -169,10 +171,14 @@ def test_porosity_calibration_names_porosity_on_a_looser_bed(engine, tmp_path):
     # the bed column tells the diagnosis the recordings average 4 beds' scatter (ImpactLevel.bed_variance)
     obs = obs[obs["status"] == "ok"][["v_in", "alpha_in", "omega_in", "vt_out", "vn_out", "omega_out", "bed"]]
     r = diagnose_impact(obs, setup, tmp_path / "out", seed=0, progress=False, mechanisms=["porosity"],
-                        replicates=4, cache_dir=tmp_path / "cache")
-    assert r.verdict == "missing_physics" and r.mechanism["name"] == "porosity"
-    assert r.parameters["estimate"] > 0.22
-    assert r.fit_after["improved"] and r.fit_after["chi2"] < r.fit_before["chi2"]
+                        replicates=4, cache_dir=tmp_path / "cache", calibrate=True)
+    assert r.verdict in ("consistent", "missing_physics")
+    c = r.calibration
+    assert c["name"] == "porosity" and c["low"] <= 0.26 <= c["high"]
+    assert c["chi2_fitted"] < r.fit_before["chi2"]
+    assert c["smoothed"]["noise_sd"] > 0
+    import json
+    assert json.loads(r.report_json.read_text())["calibration"]["estimate"] == pytest.approx(c["estimate"])
 
 
 def test_the_dem_passed_explicitly_keeps_the_catalogue():
@@ -755,3 +761,46 @@ def test_a_benchmark_case_is_diagnosed_as_it_would_be_alone(tmp_path):
     drop = ("seconds", "resumed", "obs_bed_porosity")  # the last: NaN for a stand-in
     assert {k: v for k, v in alone[1].items() if k not in drop} == {k: v for k, v in first[1].items()
                                                                      if k not in drop}
+
+
+# -- calibration mode: the one mechanism fitted whatever the verdict ----------------------------------
+def test_calibration_gives_an_interval_when_nothing_disagrees():
+    """A restitution of 0.97 hides in the stand-in's bed scatter (consistent), yet calibration fits it:
+    the interval holds the truth, and the summary carries it."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.report import summary_text
+    level = ImpactLevel(_even_observed(40, n=120, restitution=0.97, sim=BedSimulator()), _Setup(),
+                        simulator=BedSimulator(), replicates=3, grid_points=5)
+    result, _ = Diagnosis(level, seed=0, refine=1, bootstrap=5, calibrate=True).run(level.observed)
+    plain, _ = Diagnosis(level, seed=0, refine=1, bootstrap=5).run(level.observed)
+    assert result.verdict == plain.verdict == "consistent" and plain.calibration is None
+    c = result.calibration
+    assert c["mechanism"] == "contact_damping" and c["name"] == "restitution"
+    assert c["low"] <= 0.97 <= c["high"] and c["low"] < c["estimate"] < c["high"]
+    assert len(c["grid"]["values"]) >= 5 and np.isfinite(c["loo"]["elpd_diff"])
+    assert "Calibrated restitution" in summary_text(result)
+
+
+def test_calibration_of_a_named_mechanism_is_its_fit():
+    """Where the mechanism is named, the calibration is its estimate and interval, not a second fit."""
+    from rockpipe.diagnose.core import Diagnosis
+    obs = _even_observed(40, restitution=0.8)
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator(LOWRANK_BED_SD), replicates=3, grid_points=7)
+    result, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5, calibrate=True).run(level.observed)
+    assert result.verdict == "missing_physics"
+    c, p = result.calibration, result.parameters
+    # the same fit: its estimate, and an interval that holds the named one's (the deviance profile added)
+    assert c["estimate"] == p["estimate"] and c["low"] <= p["low"] and c["high"] >= p["high"]
+
+
+def test_calibration_needs_exactly_one_candidate():
+    from rockpipe.diagnose.core import Diagnosis
+
+    class TwoMechanisms(BedSimulator):
+        mechanisms = ("contact_damping", "rolling_resistance")
+
+    level = ImpactLevel(_observed(), _Setup(), simulator=TwoMechanisms(), replicates=3)
+    with pytest.raises(InputError, match="calibrate.*exactly one candidate"):
+        Diagnosis(level, calibrate=True)
+    with pytest.raises(InputError, match="calibrate"):
+        Diagnosis(ImpactLevel(_observed(), _Setup(), simulator=BedSimulator()), calibrate="yes")

@@ -69,7 +69,7 @@ def diagnose_trajectory(observed, scenario, out_dir, *, seed: int = 0, progress:
         Threads of the compiled trajectory kernel (default 1; None: every core). The results do not
         depend on it: each boulder has its own random stream.
     **options
-        ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
+        ``top_candidates``, ``refine``, ``bootstrap``, ``calibrate`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
 
     Returns
     -------
@@ -132,7 +132,7 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
         :attr:`rockpipe.diagnose.impact.ImpactLevel.signature_tests`, on); they cost a second baseline and
         the probes' simulations at the start of every diagnosis, even a consistent one.
     **options
-        ``top_candidates``, ``refine``, ``bootstrap`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
+        ``top_candidates``, ``refine``, ``bootstrap``, ``calibrate`` of :class:`~rockpipe.diagnose.core.Diagnosis`.
     """
     from .impact import ImpactLevel, read_impact_observations
     from .report import write_report

@@ -27,6 +27,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     imp.add_argument("--no-signature-tests", action="store_true",
                      help="no directional component per probe signature (saves a second baseline and the probes "
                           "at the start; default: on)")
+    imp.add_argument("--calibrate", action="store_true",
+                     help="fit the one mechanism of --mechanisms (e.g. porosity) even when nothing disagrees, "
+                          "and report its estimate and 95 %% interval (report.json: calibration)")
     imp.add_argument("--quiet", action="store_true", help="no progress bar")
     imp.add_argument("--json", action="store_true", help="print report.json")
     imp.set_defaults(func=_cmd_impact)
@@ -82,7 +85,7 @@ def _cmd_impact(args) -> int:
     r = diagnose_impact(args.observed, args.setup, args.out, seed=args.seed, progress=not args.quiet,
                         mechanisms=args.mechanisms, replicates=args.replicates, cache_dir=args.cache,
                         scatter_beds=args.scatter_beds,
-                        signature_tests=False if args.no_signature_tests else None)
+                        signature_tests=False if args.no_signature_tests else None, calibrate=args.calibrate)
     return _print(r, args.json)
 
 

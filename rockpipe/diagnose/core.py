@@ -17,6 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
+from rockpipe.errors import InputError
+
 from . import fit as fitmod
 from .locate import (FDR, Component, Realisations, chi2_discrepancy, common_shift_test, compare_components,
                      component_z, decorrelated_statistic, mismatch_list,
@@ -142,6 +144,9 @@ class DiagnosisResult:
     fit_before, fit_after : dict
         Fit of the baseline and of the fitted model: chi2 (synthetic-likelihood deviance [-]),
         significant components, energy distance per marginal, and the PSIS-LOO comparison.
+    calibration : dict or None
+        With ``Diagnosis(calibrate=True)`` (one candidate): its parameter fitted whatever the verdict,
+        with the bootstrap interval, deviance and PSIS-LOO against the baseline (:meth:`Diagnosis.calibrate`).
     """
 
     verdict: str
@@ -154,6 +159,7 @@ class DiagnosisResult:
     level: str = ""
     seed: int = 0
     setup: dict = field(default_factory=dict)
+    calibration: dict | None = None
     report_json: Path | None = None
     report_html: Path | None = None
 
@@ -180,10 +186,21 @@ class Diagnosis:
     top_candidates, refine, bootstrap : int, optional
         Candidates modelled, bisection steps of the fit, bootstrap resamples of the interval
         (defaults :data:`TOP_CANDIDATES`, :data:`REFINE`, :data:`BOOTSTRAP`).
+    calibrate : bool, optional
+        Calibration mode, for a level with exactly one candidate (e.g. ``mechanisms=["porosity"]``):
+        its parameter is also fitted when nothing is located, and the result's ``calibration`` holds the
+        estimate and its interval. A verdict of "consistent" says the recordings do not contradict the
+        described value; the calibration says which values they allow.
     """
 
     def __init__(self, level: Level, seed: int = 0, progress=None, *, top_candidates: int = None,
-                 refine: int = None, bootstrap: int = None):
+                 refine: int = None, bootstrap: int = None, calibrate: bool = False):
+        if not isinstance(calibrate, (bool, np.bool_)):
+            raise InputError("calibrate", calibrate, "true or false")
+        self.calibrate = bool(calibrate)
+        if self.calibrate and len(level.candidates()) != 1:
+            raise InputError("calibrate", f"{len(level.candidates())} candidates",
+                             "exactly one candidate (one mechanism at one location, e.g. mechanisms=['porosity'])")
         self.level = level
         self.seed = int(seed)
         self.progress = progress
@@ -224,7 +241,10 @@ class Diagnosis:
         if not mismatch:
             loo = fitmod.loo_compare(ll_base, ll_base)
             fit_before["elpd_loo"] = loo["elpd_baseline"]
-            return self._result("consistent", mismatch, None, {}, [], fit_before, dict(fit_before)), samples
+            result = self._result("consistent", mismatch, None, {}, [], fit_before, dict(fit_before))
+            if self.calibrate:
+                result.calibration = self._calibration(observed, obs_f, comps, chi2_0, ll_base)
+            return result, samples
 
         # -- name: signatures of every candidate ------------------------------------------
         cands = lv.candidates()
@@ -306,7 +326,44 @@ class Diagnosis:
         elif chosen is not None:
             fit_after["closest_candidate"] = chosen.entry["mechanism"] + " @ " + chosen.entry["location"]
         samples["candidate"] = cand
-        return self._result(verdict, mismatch, mechanism, params, ranked, fit_before, fit_after), samples
+        result = self._result(verdict, mismatch, mechanism, params, ranked, fit_before, fit_after)
+        if self.calibrate:
+            # the one candidate's fit, reused where it was modelled (and bootstrapped, if chosen)
+            done = [m for m in modelled if m.candidate.label == lv.candidates()[0].label]
+            result.calibration = self._calibration(observed, obs_f, comps, chi2_0, ll_base,
+                                                   done[0] if done else None, bootstrapped=bool(done) and done[0] is chosen)
+        return result, samples
+
+    def _calibration(self, observed, obs_f, comps, chi2_0, ll_base, m: Modelled | None = None,
+                     bootstrapped: bool = False) -> dict:
+        """The level's one candidate fitted whatever the verdict (calibration mode), with its interval."""
+        cand = self.level.candidates()[0]
+        if m is None:
+            m = self._model(observed, cand, self._grid_fit(cand, [cand], obs_f, comps), obs_f, comps, chi2_0,
+                            ll_base)
+        est = m.entry["estimate"]
+        if self.bootstrap > 0 and not bootstrapped:
+            est.update(self._bootstrap_interval(observed, m.grid, comps, cand.allowed))
+            self._floor_interval(est, cand)
+        # and the profile interval of the deviance, which carries the level's realisation (bed) variance:
+        # the bootstrap resamples the recordings only, so where the recordings' own beds scatter more
+        # than their impacts it is too narrow (stand-in beds: [0.82, 0.93] for a hidden 0.97)
+        profile = fitmod.profile_estimate(m.grid.values, m.grid.chi2, cand.allowed)
+        low, high = min(est["low"], profile["low"]), max(est["high"], profile["high"])
+        # and a quadratic through the grid widened by its noise: a grid whose every value is a new
+        # realisation (porosity rebuilds the beds) has a jagged deviance (4 beds x 50 recordings of a
+        # 0.26 bed: 35-77 over 0.167-0.272, the raw profile [0.244, 0.259] around one lucky bed)
+        smooth = fitmod.smoothed_profile(m.grid.values, m.grid.chi2, cand.allowed)
+        if smooth is not None:
+            low, high = min(low, smooth["low"]), max(high, smooth["high"])
+        return {"mechanism": cand.mechanism, "location": cand.location, "name": cand.parameter,
+                "units": cand.units, "baseline": cand.baseline,
+                **{k: est[k] for k in ("estimate", "at_edge")}, "low": float(low), "high": float(high),
+                "interval": (f"union of the {est.get('interval')}, the deviance profile (chi2_min + 3.84) and a "
+                             "quadratic through the grid (smoothed minimum + 3.84 + 2 x its residual rms)"),
+                "smoothed": smooth,
+                "chi2_fitted": m.entry["chi2_fitted"], "explains": bool(m.entry["explains"]),
+                "loo": m.entry["loo"], "grid": m.entry["grid"]}
 
     def _to_model(self, ranked: list) -> list:
         """Ranked entries carried to the grid fit: the leading :attr:`top_candidates` with a share

@@ -29,6 +29,57 @@ log = logging.getLogger(__name__)
 CHI2_95 = 3.841
 
 
+def smoothed_profile(values, chi2, allowed, points: int = 401) -> dict | None:
+    """95 % interval of a parameter from a quadratic through its deviance grid, widened by the grid's noise.
+
+    Where every grid value is simulated on new realisations (the impact level's porosity rebuilds the
+    beds for each value), the deviance jumps from value to value by the realisation lottery and the
+    raw profile (:func:`profile_estimate`) holds the one lucky value. Here a least-squares quadratic
+    carries the trend; its residual rms ``s`` [-] is the noise of one grid deviance, and the interval
+    keeps every value whose smoothed deviance is within ``3.84 + 2 s`` of the smoothed minimum.
+
+    Parameters
+    ----------
+    values, chi2 : array_like
+        Evaluated parameter values [units of the parameter], increasing, and their deviances [-]. A
+        value whose deviance repeats its neighbour's exactly (simulated on the same realisations)
+        counts once.
+    allowed : (float, float)
+        Allowed range [units]; the interval is searched over the evaluated range within it.
+    points : int
+        Resolution of the search.
+
+    Returns
+    -------
+    dict or None
+        ``estimate`` (smoothed minimum), ``low``, ``high`` [units], ``noise_sd`` ``s`` [-]; None with
+        fewer than 4 distinct deviances.
+
+    Examples
+    --------
+    A noiseless parabola: the chi-square rule alone.
+
+    >>> r = smoothed_profile([0.0, 1.0, 2.0, 3.0, 4.0], [5.0, 2.0, 1.0, 2.0, 5.0], (0.0, 4.0))
+    >>> round(r["estimate"], 3), round(r["noise_sd"], 6), round(r["low"], 2), round(r["high"], 2)
+    (2.0, 0.0, 0.05, 3.95)
+    """
+    x = np.asarray(values, float)
+    y = np.asarray(chi2, float)
+    keep = np.r_[True, np.abs(np.diff(y)) > 1e-9]   # neighbours on the same realisations count once
+    x, y = x[keep], y[keep]
+    if len(x) < 4:
+        return None
+    coef = np.polyfit(x, y, 2)
+    resid = y - np.polyval(coef, x)
+    s = float(np.sqrt(np.sum(resid ** 2) / (len(x) - 3)))
+    lo_a, hi_a = allowed
+    g = np.linspace(max(x.min(), lo_a), min(x.max(), hi_a), points)
+    q = np.polyval(coef, g)
+    inside = g[q <= q.min() + CHI2_95 + 2.0 * s]
+    return {"estimate": float(g[int(np.argmin(q))]), "low": float(inside.min()), "high": float(inside.max()),
+            "noise_sd": s}
+
+
 def profile_estimate(values, chi2, allowed) -> dict:
     """Estimate and 95 % interval of a parameter from its deviance on a grid.
 

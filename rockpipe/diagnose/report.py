@@ -28,7 +28,7 @@ def summary_text(r: DiagnosisResult) -> str:
     if r.verdict == "consistent":
         return (f"The recordings are consistent with the {r.level}-level model: none of the "
                 f"{r.fit_before.get('n_components', 0)} stratified checks disagrees at a false-discovery rate of "
-                f"1 %.")
+                f"1 %." + (f" {calibration_text(r.calibration)}" if r.calibration else ""))
     # the strongest check of a measured quantity leads: a directional test's means are projections on a
     # candidate's signature, in no unit a reader can compare with the recordings
     plain = [m for m in r.mismatch if m["quantity"] != SIGNATURE] or r.mismatch
@@ -205,6 +205,8 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
         Section("Candidates", [Table.from_records(cands, list(cands[0]) if cands else [], digits=4)]),
         Section("Fit before and after", fit),
     ]
+    if result.calibration:
+        sections.append(Section("Calibration", [Paragraph(calibration_text(result.calibration))]))
     sections += [Section(title, [Figure.from_png(img, alt=title)]) for title, img in figs]
     report = HtmlReport(f"Mismatch diagnosis ({result.level} level)",
                         summary=[Note(f"Verdict: {result.verdict}. {summary_text(result)}",
@@ -215,6 +217,24 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
                                 KeyValues(setup_items(result.setup), caption="Set-up")])
     report.write(result.report_html)
     return result
+
+
+def calibration_text(c: dict) -> str:
+    """One sentence on a calibration (``DiagnosisResult.calibration``).
+
+    >>> calibration_text({"name": "porosity", "units": "-", "estimate": 0.2212, "low": 0.165, "high": 0.2736,
+    ...     "baseline": 0.165, "mechanism": "porosity", "location": "everywhere", "at_edge": False,
+    ...     "chi2_fitted": 40.0, "loo": {"elpd_diff": 1.5, "dse": 3.0}, "explains": False})
+    'Calibrated porosity = 0.221 (95 % interval 0.165 to 0.274; described 0.165); PSIS-LOO elpd difference (fitted - described) +1.5 (SE 3.0): the recordings do not tell the fitted value from the described one.'
+    """
+    loo = c.get("loo") or {}
+    diff, dse = loo.get("elpd_diff", float("nan")), loo.get("dse", float("nan"))
+    inside = c["low"] <= c["baseline"] <= c["high"]
+    verdict = ("the recordings do not tell the fitted value from the described one" if inside
+               else "the described value lies outside the interval")
+    return (f"Calibrated {c['name']} = {c['estimate']:.3g}{_unit(c)} (95 % interval {c['low']:.3g} to "
+            f"{c['high']:.3g}; described {c['baseline']:.3g}){'; at the edge of the grid' if c.get('at_edge') else ''}; "
+            f"PSIS-LOO elpd difference (fitted - described) {diff:+.1f} (SE {dse:.1f}): {verdict}.")
 
 
 def _pareto_text(loo: dict) -> str:
