@@ -1037,3 +1037,23 @@ def test_the_diagnose_examples_run(module):
     mod = importlib.import_module(f"rockpipe.diagnose.{module}")
     result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0, f"{result.failed} of {result.attempted} examples failed"
+
+
+def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):
+    """``rockpipe diagnose impact --calibrate`` asks the diagnosis for calibration mode (off without it)."""
+    import rockpipe.diagnose as diagnose
+    from rockpipe.cli import main
+    from rockpipe.diagnose.core import DiagnosisResult
+    seen = []
+
+    def fake(observed, setup, out_dir, **kw):
+        seen.append(kw)
+        (tmp_path / "report.json").write_text("{}")
+        return DiagnosisResult("consistent", [], None, {}, [], {}, {}, report_json=tmp_path / "report.json",
+                               report_html=tmp_path / "report.html")
+
+    monkeypatch.setattr(diagnose, "diagnose_impact", fake)
+    for extra in ([], ["--calibrate"]):
+        assert main(["diagnose", "impact", "--observed", "o.csv", "--setup", "s.toml", "--out", str(tmp_path),
+                     "--mechanisms", "porosity", "--quiet", "--json"] + extra) == 0
+    assert [kw["calibrate"] for kw in seen] == [False, True]

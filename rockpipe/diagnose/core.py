@@ -146,7 +146,7 @@ class DiagnosisResult:
         significant components, energy distance per marginal, and the PSIS-LOO comparison.
     calibration : dict or None
         With ``Diagnosis(calibrate=True)`` (one candidate): its parameter fitted whatever the verdict,
-        with the bootstrap interval, deviance and PSIS-LOO against the baseline (:meth:`Diagnosis.calibrate`).
+        with its 95 % interval, deviance and PSIS-LOO against the baseline (``Diagnosis._calibration``).
     """
 
     verdict: str
@@ -330,8 +330,9 @@ class Diagnosis:
         if self.calibrate:
             # the one candidate's fit, reused where it was modelled (and bootstrapped, if chosen)
             done = [m for m in modelled if m.candidate.label == lv.candidates()[0].label]
-            result.calibration = self._calibration(observed, obs_f, comps, chi2_0, ll_base,
-                                                   done[0] if done else None, bootstrapped=bool(done) and done[0] is chosen)
+            m = done[0] if done else None
+            result.calibration = self._calibration(observed, obs_f, comps, chi2_0, ll_base, m,
+                                                   bootstrapped=m is not None and m is chosen)
         return result, samples
 
     def _calibration(self, observed, obs_f, comps, chi2_0, ll_base, m: Modelled | None = None,

@@ -232,8 +232,9 @@ def calibration_text(c: dict) -> str:
     inside = c["low"] <= c["baseline"] <= c["high"]
     verdict = ("the recordings do not tell the fitted value from the described one" if inside
                else "the described value lies outside the interval")
+    edge = "; at the edge of the grid" if c.get("at_edge") else ""
     return (f"Calibrated {c['name']} = {c['estimate']:.3g}{_unit(c)} (95 % interval {c['low']:.3g} to "
-            f"{c['high']:.3g}; described {c['baseline']:.3g}){'; at the edge of the grid' if c.get('at_edge') else ''}; "
+            f"{c['high']:.3g}; described {c['baseline']:.3g}){edge}; "
             f"PSIS-LOO elpd difference (fitted - described) {diff:+.1f} (SE {dse:.1f}): {verdict}.")
 
 
