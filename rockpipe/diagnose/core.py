@@ -354,7 +354,12 @@ class Diagnosis:
         # and a quadratic through the grid widened by its noise: a grid whose every value is a new
         # realisation (porosity rebuilds the beds) has a jagged deviance (4 beds x 50 recordings of a
         # 0.26 bed: 35-77 over 0.167-0.272, the raw profile [0.244, 0.259] around one lucky bed)
-        smooth = fitmod.smoothed_profile(m.grid.values, m.grid.chi2, cand.allowed)
+        # (the baseline, simulated at the described value, is one more point of it)
+        values, chi2 = np.asarray(m.grid.values, float), np.asarray(m.grid.chi2, float)
+        if cand.baseline is not None and not np.any(np.isclose(values, cand.baseline)):
+            order = np.argsort(np.r_[values, cand.baseline], kind="stable")
+            values, chi2 = np.r_[values, cand.baseline][order], np.r_[chi2, chi2_0][order]
+        smooth = fitmod.smoothed_profile(values, chi2, cand.allowed)
         if smooth is not None:
             low, high = min(low, smooth["low"]), max(high, smooth["high"])
         return {"mechanism": cand.mechanism, "location": cand.location, "name": cand.parameter,
