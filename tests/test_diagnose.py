@@ -1002,6 +1002,11 @@ def test_the_report_text_has_no_artefacts():
     assert "(1 of them directional tests along candidate signatures)" in text
     assert "the strongest on a recorded quantity is speed (line L60)" in text
     assert "explained by contact_damping (everywhere):" in text and "at everywhere" not in text
+    # only a directional test disagrees (seed 53 case 0): no recorded quantity is named as the strongest
+    r.mismatch = r.mismatch[:1]
+    text = summary_text(r)
+    assert text.startswith("1 of the 53 stratified checks disagrees, a directional test along")
+    assert "along the signature of grain_shape 3.85" in text and "recorded quantity is" not in text
     assert "factor = 672 stems/ha (95 % interval" in summary_text(result("stems/ha", 672.0))
     assert "not estimable" in _pareto_text({"pareto_k_max_baseline": None, "pareto_k_max_fitted": float("inf")})
     assert _pareto_text({"pareto_k_max_baseline": 0.31, "pareto_k_max_fitted": 0.52}) == \

@@ -31,15 +31,24 @@ def summary_text(r: DiagnosisResult) -> str:
                 f"1 %." + (f" {calibration_text(r.calibration)}" if r.calibration else ""))
     # the strongest check of a measured quantity leads: a directional test's means are projections on a
     # candidate's signature, in no unit a reader can compare with the recordings
-    plain = [m for m in r.mismatch if m["quantity"] != SIGNATURE] or r.mismatch
-    top = plain[0]
-    where = f"{top['quantity']} ({top['where']})"
+    plain = [m for m in r.mismatch if m["quantity"] != SIGNATURE]
     n_dir = sum(m["quantity"] == SIGNATURE for m in r.mismatch)
-    lead = (f"{n} of the {r.fit_before.get('n_components', 0)} stratified checks disagree"
-            f"{f' ({n_dir} of them directional tests along candidate signatures)' if n_dir else ''}; "
-            f"the strongest on a recorded quantity is {where}, observed mean {top['mean_observed']:.4g} against "
-            f"{top['mean_simulated']:.4g} simulated (standardized difference {top['effect_size']:+.2f}, "
-            f"{_q_text(top['evidence']['q'])}).")
+    checks = (f"{n} of the {r.fit_before.get('n_components', 0)} stratified checks "
+              f"{'disagrees' if n == 1 else 'disagree'}")
+    if plain:
+        top = plain[0]
+        lead = (checks + f"{f' ({n_dir} of them directional tests along candidate signatures)' if n_dir else ''}; "
+                f"the strongest on a recorded quantity is {top['quantity']} ({top['where']}), observed mean "
+                f"{top['mean_observed']:.4g} against {top['mean_simulated']:.4g} simulated (standardized difference "
+                f"{top['effect_size']:+.2f}, {_q_text(top['evidence']['q'])}).")
+    else:
+        # only directional tests: their means are projections, so the sentence names the signature instead
+        top = r.mismatch[0]
+        kind = "a directional test along a candidate's signature" if n == 1 else \
+            "all directional tests along candidate signatures"
+        lead = (checks + f", {kind}: no recorded quantity disagrees alone, but the means move together "
+                f"along the signature of {top['where']} (standardized "
+                f"difference {top['effect_size']:+.2f}, {_q_text(top['evidence']['q'])}).")
     if r.verdict == "missing_physics":
         p = r.parameters
         loo = r.fit_after.get("loo", {})
