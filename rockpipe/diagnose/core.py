@@ -198,9 +198,13 @@ class Diagnosis:
         if not isinstance(calibrate, (bool, np.bool_)):
             raise InputError("calibrate", calibrate, "true or false")
         self.calibrate = bool(calibrate)
-        if self.calibrate and len(level.candidates()) != 1:
-            raise InputError("calibrate", f"{len(level.candidates())} candidates",
-                             "exactly one candidate (one mechanism at one location, e.g. mechanisms=['porosity'])")
+        self._calibrated = None     # the one candidate calibration mode fits
+        if self.calibrate:
+            cands = level.candidates()
+            if len(cands) != 1:
+                raise InputError("calibrate", f"{len(cands)} candidates",
+                                 "exactly one candidate (one mechanism at one location, e.g. mechanisms=['porosity'])")
+            self._calibrated = cands[0]
         self.level = level
         self.seed = int(seed)
         self.progress = progress
@@ -329,7 +333,7 @@ class Diagnosis:
         result = self._result(verdict, mismatch, mechanism, params, ranked, fit_before, fit_after)
         if self.calibrate:
             # the one candidate's fit, reused where it was modelled (and bootstrapped, if chosen)
-            done = [m for m in modelled if m.candidate.label == lv.candidates()[0].label]
+            done = [m for m in modelled if m.candidate.label == self._calibrated.label]
             m = done[0] if done else None
             result.calibration = self._calibration(observed, obs_f, comps, chi2_0, ll_base, m,
                                                    bootstrapped=m is not None and m is chosen)
@@ -338,7 +342,7 @@ class Diagnosis:
     def _calibration(self, observed, obs_f, comps, chi2_0, ll_base, m: Modelled | None = None,
                      bootstrapped: bool = False) -> dict:
         """The level's one candidate fitted whatever the verdict (calibration mode), with its interval."""
-        cand = self.level.candidates()[0]
+        cand = self._calibrated
         if m is None:
             m = self._model(observed, cand, self._grid_fit(cand, [cand], obs_f, comps), obs_f, comps, chi2_0,
                             ll_base)
