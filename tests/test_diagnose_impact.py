@@ -415,6 +415,23 @@ def test_scatter_beds_are_the_described_set_up_simulated_once(lowrank_on):
     assert np.allclose(rv_base.deviations(keys), rv_cand.deviations(keys))
 
 
+def test_scatter_beds_keep_enough_conditions_when_simulations_are_spread_thin():
+    """Spread over 12 beds (1 impact per condition), a simulation puts 48 of 576 conditions on a bed; the
+    scatter beds still get every 3rd condition (192, as with 3 beds), the same on each bed."""
+    from rockpipe.diagnose.impact import SCATTER_CONDITIONS
+    obs = _observed(576)
+    sim = BedSimulator()
+    thin = ImpactLevel(obs, _Setup(), simulator=sim, replicates=12, impacts_per_condition=1, scatter_beds=2)
+    assert len(thin._bed_conditions(0)) == 48
+    thin._scatter_samples()
+    scatter = [c for c in sim.calls if c["seed"] % REPLICATE_SEED_STEP == 0]
+    assert len(scatter) == 14 and {c["n"] for c in scatter} == {SCATTER_CONDITIONS}
+    three = ImpactLevel(obs, _Setup(), simulator=sim, replicates=3, impacts_per_condition=1)
+    assert three._scatter_conditions().equals(three._bed_conditions(0))     # the design of runs 8-10
+    every = ImpactLevel(obs, _Setup(), simulator=sim, replicates=2)
+    assert len(every._scatter_conditions()) == 576                          # each condition on every bed
+
+
 def test_lowrank_bed_term_locates_a_pattern_the_beds_do_not_make(monkeypatch):
     """e_n raised at 85 deg only, by about the bed sd: within the diagonal bed tolerance, but not a bed's pattern."""
     found = {}
@@ -620,7 +637,8 @@ def test_bed_term_scales_with_the_recordings_bed_count(beds, monkeypatch):
 # -- one simulated impact per recorded condition (session 8) ------------------------------------------
 def test_one_impact_per_condition_spreads_the_conditions_over_the_common_beds():
     """``impacts_per_condition=1``: condition i runs once, on bed i mod R, for the baseline and every
-    candidate alike (common beds and conditions); the scatter beds all get bed 0's conditions."""
+    candidate alike (common beds and conditions); the scatter beds all get the same conditions: every one of
+    these 90 (fewer than SCATTER_CONDITIONS were recorded)."""
     sim = BedSimulator()
     obs = _bed_observed(2, n=90)
     level = ImpactLevel(obs, _Setup(), simulator=sim, replicates=3, bed_seed=5, impacts_per_condition=1,
@@ -638,7 +656,7 @@ def test_one_impact_per_condition_spreads_the_conditions_over_the_common_beds():
     scatter = level._scatter_samples()
     assert len(scatter) == 5
     for part in scatter:
-        np.testing.assert_array_equal(part["v_in"].to_numpy(), obs["v_in"].to_numpy()[0::3])
+        np.testing.assert_array_equal(part["v_in"].to_numpy(), obs["v_in"].to_numpy())
     assert level.describe()["impacts_per_condition"] == 1
     # the default keeps every condition on every bed
     full = ImpactLevel(obs, _Setup(), simulator=BedSimulator(), replicates=3)
@@ -699,14 +717,18 @@ def test_benchmark_spreads_recordings_and_simulations_alike(tmp_path):
     """The impact benchmark's design: ``n_obs`` recordings on IMPACT_OBS_BEDS beds, every simulation one
     impact per condition on IMPACT_REPLICATES common beds, the bed variance from IMPACT_SCATTER_BEDS more."""
     from rockpipe.diagnose import benchmark as bm
+    from rockpipe.diagnose.impact import SCATTER_CONDITIONS
     sim = BedSimulator()
-    rows = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=60)
+    n_obs = 2 * bm.IMPACT_OBS_BEDS * bm.IMPACT_REPLICATES  # whole drops on every bed, recorded and simulated
+    rows = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=n_obs)
     assert len(rows) == 2
-    n_bed = 60 // bm.IMPACT_OBS_BEDS
+    n_bed = n_obs // bm.IMPACT_OBS_BEDS
     recorded = [c for c in sim.calls if c["bed_seed"] >= 1_000_000]
     assert len(recorded) == 2 * bm.IMPACT_OBS_BEDS and all(c["n"] == n_bed for c in recorded)
     common = [c for c in sim.calls if c["bed_seed"] < bm.IMPACT_REPLICATES]
-    assert common and all(c["n"] == 60 * bm.IMPACT_SIM_PER_CONDITION // bm.IMPACT_REPLICATES for c in common)
+    per_bed = n_obs * bm.IMPACT_SIM_PER_CONDITION // bm.IMPACT_REPLICATES
+    # the simulations' share of the conditions, or the scatter beds' (every 3rd condition on beds 0-11 too)
+    assert common and {c["n"] for c in common} == {per_bed, SCATTER_CONDITIONS}
     scatter = sorted({c["bed_seed"] for c in sim.calls if bm.IMPACT_REPLICATES <= c["bed_seed"] < 1_000_000})
     assert scatter == list(range(bm.IMPACT_REPLICATES, bm.IMPACT_REPLICATES + bm.IMPACT_SCATTER_BEDS))
 

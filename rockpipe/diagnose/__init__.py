@@ -126,7 +126,8 @@ def diagnose_impact(observed, setup, out_dir, *, seed: int = 0, progress: bool =
     scatter_beds : int, optional
         Beds of the described set-up simulated once, besides the replicates, to estimate the bed-to-bed
         variance of the component means (default :attr:`rockpipe.diagnose.impact.ImpactLevel.scatter_beds`,
-        12; each costs one bed generation, about 2 min for a clump bed on 2 cores; 0: the replicates only).
+        12; each costs one bed generation: on the 20 R_m beds of the benchmark 2 s for discs and 32 s for clumps on
+        average, LAMMPS time of 150 and 12 beds of impact run 10; 0: the replicates only).
     signature_tests : bool, optional
         One directional component per probe signature (default
         :attr:`rockpipe.diagnose.impact.ImpactLevel.signature_tests`, on); they cost a second baseline and

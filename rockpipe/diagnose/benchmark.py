@@ -55,18 +55,23 @@ IMPACT_KINDS = {"null": 0.25, "contact_damping": 0.13, "rolling_resistance": 0.1
 OUT_OF_CATALOGUE = ("side_slope", "dense_boulder")
 #: Impact level: recorded conditions per case, beds they are spread over, simulated beds
 #: (replicates) per diagnosis simulation, bisection steps of the fit, bed width / R_m and impact
-#: points per bed of the benchmark's set-up (small beds: a clump bed settles in about 2 min).
-#: Session 8: 576 recordings (192 drops on each of 3 beds; drops are cheap, beds are not), each
-#: condition simulated once (``IMPACT_SIM_PER_CONDITION``, spread over the 3 simulated beds as the
-#: recordings are over theirs): the sampling variance of a component's mean difference is that of 384
-#: recordings simulated 3 times each, at the DEM cost of 192 x 3 (offline power, /tmp/i8/power.py).
-IMPACT_N_OBSERVED, IMPACT_OBS_BEDS, IMPACT_REPLICATES, IMPACT_REFINE = 576, 3, 3, 2
+#: points per bed of the benchmark's set-up (small beds: a disc bed settles in 2-5 s, a clump bed in 20-50 s).
+#: Session 8: 576 recordings, each condition simulated once (``IMPACT_SIM_PER_CONDITION``, spread over
+#: the simulated beds as the recordings are over theirs): the sampling variance of a component's mean
+#: difference is that of 384 recordings simulated 3 times each, at the DEM cost of 576 impacts.
+#: Session 12: the recordings are spread over 24 beds (24 drops each, as a field campaign drops at many
+#: places) and each simulation over 12, not 3 and 3. On these 6 m beds of about 60 grains the bed means
+#: scatter as much as a porosity change of 0.1 moves them (session 11: e_n sd 0.027 over 24 beds), and at
+#: 576 recordings that bed term, ``v_k (1 / B_o + 1 / B_s)``, was 1.67 times the sampling variance (session
+#: 8); 1/24 + 1/12 is 0.19 of 1/3 + 1/3. The impacts per simulation stay 576: the beds cost 2-5 s each
+#: (clumps 20-50 s; the clump beds of the level's seeds are shared by every case of a run).
+IMPACT_N_OBSERVED, IMPACT_OBS_BEDS, IMPACT_REPLICATES, IMPACT_REFINE = 576, 24, 12, 2
 IMPACT_SIM_PER_CONDITION = 1
-#: Scatter beds of the bed variance (``ImpactLevel.scatter_beds``; 3 + 27 = 30 beds of the described
-#: set-up, simulated once per level on 192 conditions each, about 2 min). With 576 recordings the bed term
-#: dominates the tests, so its estimate decides their calibration: on 20 fresh null sets (session 8, dev
+#: Scatter beds of the bed variance (``ImpactLevel.scatter_beds``; 12 + 18 = 30 beds of the described
+#: set-up, simulated once per level on 48 conditions each). With 576 recordings the bed term
+#: weighs in every test, so its estimate decides their calibration: on 20 fresh null sets (session 8, dev
 #: conditions) 15 beds gave 1 false alarm and mean z^2 1.26, 30 beds none and 1.04.
-IMPACT_SCATTER_BEDS = 27
+IMPACT_SCATTER_BEDS = 18
 IMPACT_WIDTH_RATIO, IMPACT_POINTS = 20.0, 30
 
 

@@ -54,6 +54,8 @@ N_BINS = 3
 MAX_LEVELS = 6
 #: Seed offset between the replicates of one simulation (impact points).
 REPLICATE_SEED_STEP = 100_000
+#: Recorded conditions simulated on each scatter bed, at least (:meth:`ImpactLevel._scatter_conditions`).
+SCATTER_CONDITIONS = 192
 #: Recording resolution of the reflected velocities [m/s] and spin [rad/s] (standard deviation of a
 #: Gaussian recording error) added to the predictive covariance of the PSIS-LOO scores.
 RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
@@ -520,13 +522,22 @@ class ImpactLevel:
         return self._conditions_once[(r - i) % n_r < m]
 
     def _scatter_conditions(self) -> pd.DataFrame:
-        """The conditions of every scatter bed: the same on each bed (bed 0's share of the conditions).
+        """The conditions of every scatter bed: the same on each bed.
 
         The bed means of the scatter beds must differ by the bed and the impact points only: beds
         simulated on different subsets of the conditions would add the subsets' differences (their
-        speeds within a stratum) to the bed variance.
+        speeds within a stratum) to the bed variance. Every condition when each runs on every bed;
+        with fewer :attr:`impacts_per_condition` than :attr:`replicates`, every k-th recorded condition,
+        ``k = min(replicates, max(1, round(N / SCATTER_CONDITIONS)))``: bed 0's share for 3 replicates and
+        576 recordings, and never fewer than about :data:`SCATTER_CONDITIONS` when the simulations
+        are spread over more beds (the bed variance is what a bed mean scatters beyond its sampling
+        variance, and 48 impacts a bed would leave mostly sampling variance to subtract).
         """
-        return self._bed_conditions(0)
+        m, n_r = self.impacts_per_condition, self.replicates
+        if m >= n_r:
+            return self._conditions_once
+        k = min(n_r, max(1, round(len(self._conditions_once) / SCATTER_CONDITIONS)))
+        return self._conditions_once.iloc[::k]
 
     def scatter_beds_features(self) -> list[dict]:
         """Features of the described set-up on each of ``replicates + scatter_beds`` beds (simulated once).
