@@ -186,6 +186,24 @@ def test_same_seed_same_numbers_when_rerun(oblique, cache):
                                   first.iloc[:6][["vt_out", "vn_out", "omega_out"]].to_numpy())
 
 
+def test_a_cached_failure_is_run_again_and_then_read_back(engine, tmp_path):
+    """An impact cached as ``error`` (a LAMMPS failure of this machine or of an older rockpipe) is re-run
+    on the next call, and its new result, not the error, is read back afterwards."""
+    from pathlib import Path
+
+    table = conditions(2, 45.0)
+    first = simulate_impacts(SMALL, table, seed=0, cache_dir=tmp_path, workers=1)
+    parts = sorted((Path(first.attrs["impact_sim"]["bed"]) / "impacts").glob("*.parquet"))
+    for part in parts:  # as if both impacts had failed
+        failed = pd.read_parquet(part).assign(status="error", vt_out=np.nan, vn_out=np.nan)
+        failed.to_parquet(part)
+    retried = simulate_impacts(SMALL, table, seed=0, cache_dir=tmp_path, workers=1)
+    assert retried.attrs["impact_sim"]["n_run"] == 2 and (retried["status"] == "ok").all()
+    np.testing.assert_array_equal(retried["vn_out"].to_numpy(), first["vn_out"].to_numpy())
+    again = simulate_impacts(SMALL, table, seed=0, cache_dir=tmp_path, workers=1)
+    assert again.attrs["impact_sim"]["n_run"] == 0 and (again["status"] == "ok").all()
+
+
 def test_bed_seed_runs_on_another_seeds_bed_at_its_own_points(oblique, cache):
     table, first = oblique
     other = simulate_impacts(SMALL, table.iloc[:6], seed=5, bed_seed=0, cache_dir=cache, workers=1)

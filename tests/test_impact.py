@@ -83,6 +83,26 @@ def test_impact_on_a_clump_sample(clump_sample, engine, tmp_path):
     assert np.isfinite(r.v_re).all()
 
 
+def test_clump_span_bounds_every_clump_and_sets_the_ghost_cutoff(clump_sample, tmp_path):
+    """The ghost cutoff of a clump bed's impact deck reaches across its largest clump (LAMMPS refused a bed
+    whose body extent exceeded the default cutoff by 2e-5 m); discs get no such line."""
+    import pandas as pd
+
+    from rockpipe.dem.impact import clump_span, impact_values
+    from rockpipe.rundir import RunFolder
+    two = pd.DataFrame({"mol": [1, 1, 2], "x": [0.0, 1.0, 5.0], "y": [0.0, 0.0, 0.0], "radius": [0.1, 0.2, 0.4]})
+    span = clump_span(two)
+    assert span >= 1.0 + 0.1 + 0.2 and span >= 0.8       # both clumps inside, the disc of mol 2 too
+    bed = clump_sample.bed()
+    exact = max(float((np.hypot(g["x"].to_numpy()[:, None] - g["x"].to_numpy()[None],
+                                g["y"].to_numpy()[:, None] - g["y"].to_numpy()[None])
+                       + g["radius"].to_numpy()[:, None] + g["radius"].to_numpy()[None]).max())
+                for _, g in bed.groupby("mol"))
+    values, _ = impact_values(clump_sample, ImpactSettings(point=3), RunFolder.create(tmp_path / "c"))
+    cutoff = float(values["soil_integrator"].split("cutoff ")[1].split()[0])
+    assert cutoff >= exact and "rigid/small" in values["soil_integrator"]
+
+
 def test_impact_point_outside_the_sample_is_rejected(disc_sample, tmp_path):
     with pytest.raises(InputError, match="point"):
         run_impact(disc_sample, ImpactSettings(point=999), tmp_path)

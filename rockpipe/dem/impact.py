@@ -182,6 +182,22 @@ def analyse_trajectory(track: pd.DataFrame, radius: float, timestep: float, halt
     }
 
 
+def clump_span(bed: pd.DataFrame) -> float:
+    """Upper bound of the largest clump's span [m]: twice the farthest disc edge from its clump's centroid.
+
+    ``fix rigid/small`` needs the ghost-atom cutoff to reach across a whole body, and LAMMPS's default
+    (twice the largest radius plus the skin) does not always: a clump bed of L/w up to 4 failed every
+    impact with "Rigid body extent 0.65674 > ghost atom cutoff 0.65672" (session 12). The impact deck of
+    a clump bed sets ``comm_modify cutoff`` to this span plus the skin. 0 for a bed without ``mol``.
+    """
+    if "mol" not in bed or bed.empty:
+        return 0.0
+    xy = bed[["x", "y"]].to_numpy(float)
+    centre = bed.groupby("mol")[["x", "y"]].transform("mean").to_numpy(float)
+    edge = np.hypot(*(xy - centre).T) + bed["radius"].to_numpy(float)
+    return float(2.0 * pd.Series(edge).groupby(bed["mol"].to_numpy()).max().max())
+
+
 def impact_values(sample: Sample, settings: ImpactSettings, run: RunFolder,
                   bed: pd.DataFrame | None = None) -> tuple[dict, float]:
     """The deck values of an impact, and the impact point's abscissa [m]."""
@@ -200,14 +216,16 @@ def impact_values(sample: Sample, settings: ImpactSettings, run: RunFolder,
     vx, vy = settings.incident_velocity
     dt = sample.timestep * settings.timestep_scale
     top = float((bed["y"] + bed["radius"]).max())
+    skin = 0.3 * float(bed["radius"].min())
     values = {
-        "bed_data": sample.bed_file, "timestep": dt, "skin": 0.3 * float(bed["radius"].min()),
+        "bed_data": sample.bed_file, "timestep": dt, "skin": skin,
         "width": sample.settings.width, "box_top": max(top + 4 * radius, by + 2 * radius) + 10.0,
         "boulder_x": bx, "boulder_y": by, "boulder_diameter": 2 * radius,
         "density": settings.contact.density, "vx": vx, "vy": vy, "omega": float(settings.spin),
         "soil_integrator": ("fix             move_soil soil nve/sphere disc"
                             if sample.settings.grain_shape == "disc"
-                            else "fix             move_soil soil rigid/small molecule infile "
+                            else f"comm_modify     vel yes cutoff {clump_span(bed) + skin!r}\n"
+                            "fix             move_soil soil rigid/small molecule infile "
                             f"{sample.rigid_file()}"),
         "output_every": settings.output_every, "vy_drop": GRAVITY * settings.free_flight,
         "dump_file": run.file(DUMP_FILE), "thermo_every": 1000,

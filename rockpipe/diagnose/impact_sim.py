@@ -646,6 +646,8 @@ def _load_cache(folder: Path) -> pd.DataFrame:
     if not parts:
         return pd.DataFrame(columns=["key", *_RESULT_COLUMNS]).set_index("key")
     table = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+    # an impact re-run after an error (simulate_impacts retries them) is read back, not its error
+    table = table.sort_values("status", key=lambda status: status.eq("error"), kind="stable")
     return table.drop_duplicates("key", keep="first").set_index("key")
 
 
@@ -786,7 +788,10 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
     first_request = {}
     for k, r in zip(keys, requests):
         first_request.setdefault(k, r)  # a repeated condition and point runs once
-    todo_keys = [k for k in first_request if k not in cached.index]
+    # an impact that failed (LAMMPS error) is run again, not read back: the failure may have been this
+    # machine's or an older rockpipe's (clump beds whose bodies outreached the ghost cutoff, session 12)
+    failed = set(cached.index[cached["status"] == "error"])
+    todo_keys = [k for k in first_request if k not in cached.index or k in failed]
     batch = [first_request[k] for k in todo_keys]
     n_workers = min(workers or _default_workers(len(batch)), 2, max(len(batch), 1))
     run_started = time.perf_counter()
@@ -796,7 +801,7 @@ def simulate_impacts(setup: ImpactSetup, conditions: pd.DataFrame, *, seed: int 
         new = pd.DataFrame(rows)
         new.insert(0, "key", todo_keys)
         _store_cache(sample.folder, new[["key", *_RESULT_COLUMNS, "seconds"]])
-        cached = pd.concat([cached, new.set_index("key")[_RESULT_COLUMNS]])
+        cached = pd.concat([cached.drop(index=todo_keys, errors="ignore"), new.set_index("key")[_RESULT_COLUMNS]])
     out = conditions.copy()
     results = cached.loc[keys, _RESULT_COLUMNS]
     for column in _RESULT_COLUMNS:
