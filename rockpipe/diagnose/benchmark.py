@@ -68,7 +68,7 @@ OUT_OF_CATALOGUE = ("side_slope", "dense_boulder")
 IMPACT_N_OBSERVED, IMPACT_OBS_BEDS, IMPACT_REPLICATES, IMPACT_REFINE = 576, 24, 12, 2
 IMPACT_SIM_PER_CONDITION = 1
 #: Scatter beds of the bed variance (``ImpactLevel.scatter_beds``; 12 + 18 = 30 beds of the described
-#: set-up, simulated once per level on 48 conditions each). With 576 recordings the bed term
+#: set-up, simulated once per level on every 3rd recorded condition, 192). With 576 recordings the bed term
 #: weighs in every test, so its estimate decides their calibration: on 20 fresh null sets (session 8, dev
 #: conditions) 15 beds gave 1 false alarm and mean z^2 1.26, 30 beds none and 1.04.
 IMPACT_SCATTER_BEDS = 18

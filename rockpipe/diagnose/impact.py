@@ -542,7 +542,7 @@ class ImpactLevel:
     def scatter_beds_features(self) -> list[dict]:
         """Features of the described set-up on each of ``replicates + scatter_beds`` beds (simulated once).
 
-        Bed r (bed seed ``bed_seed + r``) gets the conditions of bed 0 of every simulation
+        Bed r (bed seed ``bed_seed + r``) gets the same conditions as every other
         (:meth:`_scatter_conditions`: all recorded conditions unless :attr:`impacts_per_condition` <
         ``replicates``) at the impact points of seed ``REPLICATE_SEED_STEP r``: the first ``replicates``
         are the beds of every simulation, the others only estimate the bed covariance.
