@@ -972,6 +972,46 @@ def test_components_with_a_recording_resolution_are_checked_at_it():
     assert compare_components(near, sim, at)["p"].iloc[0] == checked["p"].iloc[0]
 
 
+def test_omnibus_test_holds_its_level_where_the_plain_chi_square_does_not():
+    """32 correlated components (4 common factors, as strata and quantities share impacts): under the model
+    the omnibus test rejects at about its level, the chi-square of 32 degrees of freedom 3-4 times too
+    often; a small shift of every component, none beyond |z| 3, is rejected."""
+    from scipy import stats
+
+    from rockpipe.diagnose.locate import omnibus_test
+    rng = np.random.default_rng(11)
+    a = rng.standard_normal((32, 4))
+    cov = a @ a.T + np.diag(rng.uniform(0.3, 1.0, 32))
+    corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    z = rng.standard_normal((3000, 32)) @ np.linalg.cholesky(corr).T
+    p = np.array([omnibus_test(zi, corr)["p"] for zi in z])
+    assert 0.035 < (p < 0.05).mean() < 0.075 and (p < 0.01).mean() < 0.02
+    assert (stats.chi2.sf((z ** 2).sum(1), 32) < 0.05).mean() > 0.12
+    assert omnibus_test(z[0], corr)["df"] < 10                    # far fewer independent checks than 32
+    shifted = np.full(32, 2.0) * np.sign(a[:, 0]) + 0.3 * z[0]  # every component a little off, the same way
+    assert np.abs(shifted).max() < 3.0 and omnibus_test(shifted, np.eye(32))["p"] < 1e-6
+    independent = omnibus_test(np.full(4, 1.5), np.eye(4))
+    assert independent["df"] == pytest.approx(4.0) and independent["p"] == pytest.approx(stats.chi2.sf(9.0, 4))
+    with pytest.raises(InputError, match="correlation"):
+        omnibus_test(np.zeros(3), np.eye(4))
+
+
+def test_a_consistent_verdict_says_when_the_checks_disagree_together():
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.report import summary_text
+    r = SimpleNamespace(verdict="consistent", mismatch=[], level="impact", calibration=None,
+                        fit_before={"n_components": 42, "chi2": 159.7,
+                                    "omnibus": {"statistic": 75.7, "df": 9.1, "scale": 3.5, "p": 0.0031,
+                                                "n_components": 32}})
+    text = summary_text(r)
+    assert "none of the 42 stratified checks disagrees" in text and "Together, though, the 32 checks" in text
+    r.fit_before["omnibus"]["p"] = 0.4
+    assert "Together they agree too (omnibus p 0.4" in summary_text(r)
+    del r.fit_before["omnibus"]                                   # a level without it (trajectory)
+    assert "Together" not in summary_text(r)
+
+
 def test_the_report_text_has_no_artefacts():
     """A dimensionless parameter is written without a '-' unit (it read as a minus), a Pareto k that
     arviz cannot estimate from 20 draws is said to be so (not 'inf'), and the set-up is a table of

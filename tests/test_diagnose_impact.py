@@ -508,6 +508,32 @@ def test_diagnosis_with_the_lowrank_bed_term_names_a_real_damping(lowrank_on):
     assert 0.7 < result.parameters["estimate"] < 0.9
 
 
+def test_the_impact_diagnosis_reports_the_omnibus_test_of_its_recorded_quantities():
+    """``fit_before["omnibus"]``: over the per-quantity components (not the directional ones), with their
+    correlation; quiet on null recordings, decisive on a damping the checks also locate (beds that
+    scatter the vn_out coefficient by 0.02, a tenth of the damping's shift)."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.impact import SIGNATURE
+    sim = BedSimulator(0.02)
+    table = _observed(120).drop(columns=["vt_out", "vn_out", "omega_out"])
+    null = ImpactLevel(sim(_Setup(), table, seed=3, bed_seed=99).drop(columns="status"), _Setup(), simulator=sim,
+                       replicates=2)
+    result, samples = Diagnosis(null, seed=0, refine=1, bootstrap=5).run(null.observed)
+    omnibus = result.fit_before["omnibus"]
+    n_plain = sum(c.quantity != SIGNATURE for c in samples["components"])
+    assert omnibus["n_components"] == n_plain < len(samples["components"])
+    assert omnibus["p"] > 0.01 and 1.0 <= omnibus["df"] < n_plain
+    keys, corr = null.component_correlation(null.observed, samples["baseline"], samples["components"])
+    assert len(keys) == n_plain and np.allclose(np.diag(corr), 1.0) and np.allclose(corr, corr.T)
+    whole = keys.index(("vn_out", "all"))
+    nested = [i for i, (q, where) in enumerate(keys) if q == "vn_out" and where != "all"]
+    assert min(corr[whole, i] for i in nested) > 0.1               # a stratum's impacts are in the whole set
+    damped = ImpactLevel(sim(_Setup(0.7), table, seed=3, bed_seed=99).drop(columns="status"), _Setup(),
+                         simulator=sim, replicates=2)
+    result, _ = Diagnosis(damped, seed=0, refine=1, bootstrap=5).run(damped.observed)
+    assert result.verdict == "missing_physics" and result.fit_before["omnibus"]["p"] < 1e-6
+
+
 def test_diagonal_bed_term_is_each_components_own_from_the_scatter_beds(monkeypatch):
     """``bed_model = "diagonal"``: v_k (1/B_o + 1/B_s) from the bed means of the described set-up's
     replicates + scatter beds, the same for the baseline and a candidate (it cannot widen its own test)."""

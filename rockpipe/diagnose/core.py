@@ -21,7 +21,7 @@ from rockpipe.errors import InputError
 
 from . import fit as fitmod
 from .locate import (FDR, Component, Realisations, chi2_discrepancy, common_shift_test, compare_components,
-                     component_z, decorrelated_statistic, mismatch_list,
+                     component_z, decorrelated_statistic, mismatch_list, omnibus_test,
                      realisation_check, realisations)
 from .name import Candidate, component_moments, rank_candidates
 
@@ -224,6 +224,23 @@ class Diagnosis:
             self.progress(self._sims, what)
         return out
 
+    def _omnibus(self, observed, base, comps, table, realisation_var) -> dict | None:
+        """The omnibus test of the per-quantity components (levels with ``component_correlation``), or None.
+
+        Reported, not a verdict: it says whether the checks disagree together when none does alone
+        (session 12, post hoc on recorded seed 59: porosity 0.262, no check significant, omnibus p
+        about 0.003). Whether it should lead to modelling is for a recorded benchmark run to show.
+        """
+        correlate = getattr(self.level, "component_correlation", None)
+        if correlate is None:
+            return None
+        keys, corr = correlate(observed, base, comps, realisation_var)
+        z_of = {(q, w): z for q, w, z in zip(table["quantity"], table["where"], table["z"])}
+        z = np.array([z_of.get(k, np.nan) for k in keys], float)
+        out = omnibus_test(z, corr)
+        return {"statistic": round(out["statistic"], 3), "df": round(out["df"], 2), "scale": round(out["scale"], 3),
+                "p": float(f"{out['p']:.3g}"), "n_components": out["n_components"]}
+
     def run(self, observed) -> tuple[DiagnosisResult, dict]:
         """Diagnose ``observed``; returns the result and the samples (for the report's figures)."""
         lv = self.level
@@ -242,6 +259,9 @@ class Diagnosis:
                       "n_significant": int(table0["significant"].sum()),
                       "energy_distance": fitmod.energy_distances(lv.marginals(observed), lv.marginals(base)),
                       "elpd_loo": None}
+        omnibus = self._omnibus(observed, base, comps, table0, rv0)
+        if omnibus is not None:
+            fit_before["omnibus"] = omnibus
         if not mismatch:
             loo = fitmod.loo_compare(ll_base, ll_base)
             fit_before["elpd_loo"] = loo["elpd_baseline"]

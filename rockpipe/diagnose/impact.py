@@ -696,6 +696,33 @@ class ImpactLevel:
             phi[m, j] = mean_influence(f_vals[q][m], n)[0]
         return phi.T @ phi / n ** 2
 
+    def component_correlation(self, observed: pd.DataFrame, sample: pd.DataFrame, components: list[Component],
+                              realisation_var=None) -> tuple[list, np.ndarray]:
+        """(keys, correlation) of the per-quantity components' mean differences under the model [-].
+
+        The covariance of ``mean(observed) - mean(sample)`` over the components that are not
+        directional: the sampling covariance of both sets of means (:meth:`_mean_covariance`: an impact
+        is in the whole set and in one stratum per covariate, and vn_out and e_n are nearly one
+        quantity) plus, when the tests carry a bed term (``realisation_var`` not None), the bed
+        covariance of :meth:`_bed_covariance` over ``1/B_o + 1/B_s`` (else the diagonal ``realisation_var``).
+        Read by the omnibus test of :class:`rockpipe.diagnose.core.Diagnosis`
+        (:func:`rockpipe.diagnose.locate.omnibus_test`).
+        """
+        keys = [c.key for c in components if c.quantity != SIGNATURE]
+        cov = self._mean_covariance(observed, keys) + self._mean_covariance(sample, keys)
+        bed_cov = self._bed_covariance(sample, keys) if realisation_var is not None else None
+        if bed_cov is not None:
+            # the beds move the components together (nearly one pattern): with the diagonal alone the
+            # omnibus test would take a bed's common shift for many independent disagreements
+            cov = cov + bed_cov * (1.0 / self.observed_beds + 1.0 / sample[BED].nunique())
+        elif isinstance(realisation_var, dict):
+            cov = cov + np.diag([float(realisation_var.get(k, 0.0)) for k in keys])
+        sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            corr = np.where(np.outer(sd, sd) > 0, cov / np.outer(sd, sd), 0.0)
+        np.fill_diagonal(corr, 1.0)
+        return keys, corr
+
     def _values_and_masks(self, sample: pd.DataFrame) -> tuple[dict, dict]:
         """(per-impact values of each quantity, stratum masks) of ``sample``, as :meth:`features` uses them."""
         feats = self.features(sample)
@@ -737,10 +764,6 @@ class ImpactLevel:
         comps = self._base_components()
         keys = [c.key for c in comps]
 
-        def means(sample):
-            f = self.features(sample)
-            return np.array([np.nanmean(f[k]) if len(f.get(k, [])) else np.nan for k in keys])
-
         base = self.simulate(None, None, 0)
         # sampling variances only (diagonal): the full sampling covariance has near-singular directions
         # (vt_out - R omega_out, the take-off slip, is sharp) that carry bed scatter 15 beds do not
@@ -748,33 +771,50 @@ class ImpactLevel:
         # 27/40 sets alarmed (session 7, /tmp/i7/variants.py fullS:1). The recordings' count is taken as
         # the level's conditions (fixed when the level is made, not per case).
         sigma = np.diag(np.diag(self._mean_covariance(base, keys))) * (len(base) / len(self._conditions_once) + 1.0)
-        if self.bed_scatter and BED in base and base[BED].nunique() >= 2:
-            parts = (self._scatter_samples() if self._per_bed and self.scatter_beds > 0
-                     else [base[base[BED] == b].reset_index(drop=True) for b in sorted(base[BED].unique())])
-            bed_means = np.array([means(p) for p in parts])
-            between = np.cov(np.nan_to_num(bed_means), rowvar=False) - np.mean(
-                [self._mean_covariance(p, keys) for p in parts], axis=0)
-            lam, vec = np.linalg.eigh(0.5 * (between + between.T))
-            lam, vec = np.clip(lam[::-1], 0.0, None), vec[:, ::-1]
-            r = int(self.signature_bed_directions)
-            # each component's own bed variance plus the leading bed pattern(s), the part of the bed
-            # covariance that 15 beds estimate well (top eigenvalue 51 sampling variances, the next 5.6)
-            bed_cov = np.diag(np.clip(np.diag(between), 0.0, None)) + (vec[:, :r] * lam[:r]) @ vec[:, :r].T
+        bed_cov = self._bed_covariance(base, keys)
+        if bed_cov is not None:
             # nominal B_o = B_s: the weights must not depend on the recordings (nor on their bed count,
             # which the benchmark may change while it keeps the level); any fixed direction is a valid
             # test, whose variance bed_variance gives with the actual B_o
             sigma = sigma + bed_cov * (2.0 / base[BED].nunique())
         sigma_inv = np.linalg.pinv(sigma, rcond=1e-10, hermitian=True)
-        ref = means(self.simulate(None, None, SIGNATURE_BASE_SEED))
+        ref = self._component_means(self.simulate(None, None, SIGNATURE_BASE_SEED), keys)
         weights = {}
         for k, cand in enumerate(self.candidates()):
             for j, probe in enumerate(cand.probes):
-                shift = np.nan_to_num(means(self.simulate(cand, probe, 1000 * (k + 1) + j)) - ref)
+                shift = np.nan_to_num(self._component_means(self.simulate(cand, probe, 1000 * (k + 1) + j), keys) - ref)
                 w = sigma_inv @ shift
                 norm = float(np.sqrt(max(w @ sigma @ w, 0.0)))
                 if norm > 0:
                     weights[f"{cand.mechanism} {probe:.4g}"] = {key: float(x / norm) for key, x in zip(keys, w)}
         return weights
+
+    def _component_means(self, sample: pd.DataFrame, keys: list) -> np.ndarray:
+        """Mean of each component ``keys`` over ``sample`` (NaN where its stratum is empty) [unit]."""
+        f = self.features(sample)
+        return np.array([np.nanmean(f[k]) if len(f.get(k, [])) else np.nan for k in keys])
+
+    def _bed_covariance(self, base: pd.DataFrame, keys: list) -> np.ndarray | None:
+        """Bed covariance of the means of components ``keys`` for one bed [unit^2], or None without beds.
+
+        From the ``replicates + scatter_beds`` beds of the described set-up (:meth:`_scatter_samples`;
+        the sample's own beds when there are none): the covariance of their bed means minus their mean
+        sampling covariance, kept as its diagonal plus its :attr:`signature_bed_directions` leading
+        eigenvectors, the part that 15 beds estimate well (session 7: top eigenvalue 51 sampling
+        variances, the next 5.6). Divide by the beds averaged (``1/B_o + 1/B_s``) for a mean difference.
+        """
+        if not (self.bed_scatter and BED in base and base[BED].nunique() >= 2):
+            return None
+        parts = (self._scatter_samples() if self._per_bed and self.scatter_beds > 0
+                 else [base[base[BED] == b].reset_index(drop=True) for b in sorted(base[BED].unique())])
+
+        bed_means = np.array([self._component_means(p, keys) for p in parts])
+        between = np.cov(np.nan_to_num(bed_means), rowvar=False) - np.mean(
+            [self._mean_covariance(p, keys) for p in parts], axis=0)
+        lam, vec = np.linalg.eigh(0.5 * (between + between.T))
+        lam, vec = np.clip(lam[::-1], 0.0, None), vec[:, ::-1]
+        r = int(self.signature_bed_directions)
+        return np.diag(np.clip(np.diag(between), 0.0, None)) + (vec[:, :r] * lam[:r]) @ vec[:, :r].T
 
     def _derived_names(self) -> tuple:
         out = []

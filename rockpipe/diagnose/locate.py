@@ -506,6 +506,55 @@ def _diagonal(realisation_var) -> dict:
     return realisation_var or {}
 
 
+def omnibus_test(z: np.ndarray, correlation: np.ndarray) -> dict:
+    """Do the components disagree together, whether or not one does alone? [-]
+
+    The statistic is ``T = sum_k z_k^2``. Under the model the z are normal with the given correlation
+    ``R``, so ``T`` is distributed as ``sum_i lambda_i chi2_1`` (``lambda_i`` the eigenvalues of ``R``),
+    which Satterthwaite's scaled chi-square ``c chi2_nu`` matches in mean and variance:
+    ``c = sum lambda^2 / sum lambda`` and ``nu = (sum lambda)^2 / sum lambda^2`` (the effective number
+    of independent components). Strata that nest (the whole set and its angle bins) and quantities that
+    move together (vn_out and e_n) make ``nu`` far smaller than the number of components, which is why
+    the plain chi-square of ``len(z)`` degrees of freedom would not do.
+
+    A small shift of every component, each within its own tolerance, is what the per-component tests
+    with their false-discovery control miss and this test sees.
+
+    Parameters
+    ----------
+    z : ndarray (p,)
+        Standardized mean differences of the components [-].
+    correlation : ndarray (p, p)
+        Their correlation under the model [-].
+
+    Returns
+    -------
+    dict
+        ``statistic`` (T), ``df`` (nu), ``scale`` (c), ``p`` and ``n_components``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> r = omnibus_test(np.full(4, 1.5), np.eye(4))
+    >>> round(r["statistic"], 2), r["df"], round(r["p"], 3)
+    (9.0, 4.0, 0.061)
+    """
+    z = np.asarray(z, float)
+    corr = np.asarray(correlation, float)
+    if z.ndim != 1 or corr.shape != (len(z), len(z)):
+        raise InputError("correlation", corr.shape, f"a ({len(z)}, {len(z)}) matrix for {len(z)} components")
+    keep = np.isfinite(z)
+    z, corr = z[keep], corr[np.ix_(keep, keep)]
+    if len(z) == 0:
+        return {"statistic": 0.0, "df": 0.0, "scale": 1.0, "p": 1.0, "n_components": 0}
+    lam = np.clip(np.linalg.eigvalsh(0.5 * (corr + corr.T)), 0.0, None)
+    scale = float((lam ** 2).sum() / lam.sum())
+    df = float(lam.sum() ** 2 / (lam ** 2).sum())
+    statistic = float((z ** 2).sum())
+    return {"statistic": statistic, "df": df, "scale": scale, "p": float(stats.chi2.sf(statistic / scale, df)),
+            "n_components": int(len(z))}
+
+
 def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
                      realisation_var: dict | None = None) -> float:
     """Sum over components of the squared Welch z of the means [-] (the synthetic-likelihood deviance).

@@ -26,9 +26,11 @@ def summary_text(r: DiagnosisResult) -> str:
     """The verdict in plain words."""
     n = len(r.mismatch)
     if r.verdict == "consistent":
+        omnibus = r.fit_before.get("omnibus")
         return (f"The recordings are consistent with the {r.level}-level model: none of the "
                 f"{r.fit_before.get('n_components', 0)} stratified checks disagrees at a false-discovery rate of "
-                f"1 %." + (f" {calibration_text(r.calibration)}" if r.calibration else ""))
+                f"1 %." + (f" {omnibus_text(omnibus)}" if omnibus else "")
+                + (f" {calibration_text(r.calibration)}" if r.calibration else ""))
     # the strongest check of a measured quantity leads: a directional test's means are projections on a
     # candidate's signature, in no unit a reader can compare with the recordings
     plain = [m for m in r.mismatch if m["quantity"] != SIGNATURE]
@@ -226,6 +228,26 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
                                 KeyValues(setup_items(result.setup), caption="Set-up")])
     report.write(result.report_html)
     return result
+
+
+#: Omnibus p-value below which a consistent verdict's summary warns that the checks disagree together.
+OMNIBUS_WARN_P = 0.01
+
+
+def omnibus_text(o: dict) -> str:
+    """One sentence on the omnibus test of the per-quantity checks (``fit_before["omnibus"]``).
+
+    >>> omnibus_text({"statistic": 75.7, "df": 9.1, "scale": 3.5, "p": 0.0031, "n_components": 32})
+    'Together, though, the 32 checks of recorded quantities disagree (sum of squared z 75.7, about 9.1 independent checks; omnibus p 0.0031): the model misses something too small to locate in any one of them.'
+    >>> omnibus_text({"statistic": 20.2, "df": 8.8, "scale": 3.6, "p": 0.87, "n_components": 32})
+    'Together they agree too (omnibus p 0.87 over the 32 checks of recorded quantities).'
+    """
+    if o["p"] < OMNIBUS_WARN_P:
+        return (f"Together, though, the {o['n_components']} checks of recorded quantities disagree (sum of squared "
+                f"z {o['statistic']:.1f}, about {o['df']:.1f} independent checks; omnibus p {o['p']:.2g}): the model "
+                "misses something too small to locate in any one of them.")
+    return (f"Together they agree too (omnibus p {o['p']:.2g} over the {o['n_components']} checks of recorded "
+            "quantities).")
 
 
 def calibration_text(c: dict) -> str:
