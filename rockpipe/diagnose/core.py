@@ -229,7 +229,7 @@ class Diagnosis:
 
         Reported, not a verdict: it says whether the checks disagree together when none does alone
         (session 12, post hoc on recorded seed 59: porosity 0.262, no check significant, omnibus p
-        about 0.003). Whether it should lead to modelling is for a recorded benchmark run to show.
+        0.005). Whether it should lead to modelling is for a recorded benchmark run to show.
         """
         correlate = getattr(self.level, "component_correlation", None)
         if correlate is None:

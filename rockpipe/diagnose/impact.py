@@ -782,7 +782,8 @@ class ImpactLevel:
         weights = {}
         for k, cand in enumerate(self.candidates()):
             for j, probe in enumerate(cand.probes):
-                shift = np.nan_to_num(self._component_means(self.simulate(cand, probe, 1000 * (k + 1) + j), keys) - ref)
+                probed = self.simulate(cand, probe, 1000 * (k + 1) + j)
+                shift = np.nan_to_num(self._component_means(probed, keys) - ref)
                 w = sigma_inv @ shift
                 norm = float(np.sqrt(max(w @ sigma @ w, 0.0)))
                 if norm > 0:
@@ -807,7 +808,6 @@ class ImpactLevel:
             return None
         parts = (self._scatter_samples() if self._per_bed and self.scatter_beds > 0
                  else [base[base[BED] == b].reset_index(drop=True) for b in sorted(base[BED].unique())])
-
         bed_means = np.array([self._component_means(p, keys) for p in parts])
         between = np.cov(np.nan_to_num(bed_means), rowvar=False) - np.mean(
             [self._mean_covariance(p, keys) for p in parts], axis=0)
