@@ -852,3 +852,69 @@ def test_calibration_needs_exactly_one_candidate():
         Diagnosis(level, calibrate=True)
     with pytest.raises(InputError, match="calibrate"):
         Diagnosis(ImpactLevel(_observed(), _Setup(), simulator=BedSimulator()), calibrate="yes")
+
+
+# -- detection limits (session 13) --------------------------------------------------------------------------
+def _directional_z(level, name):
+    from rockpipe.diagnose.impact import SIGNATURE
+    from rockpipe.diagnose.locate import compare_components
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    t = compare_components(level.features(level.observed), level.features(base), comps,
+                           realisation_var=level.bed_variance(base, comps))
+    return float(t[(t["quantity"] == SIGNATURE) & (t["where"] == name)]["z"].iloc[0])
+
+
+def test_recordings_at_the_detection_limit_give_the_z_it_needs(monkeypatch):
+    """The oracle: recordings simulated at the reported limit (fresh beds) move the directional test of the
+    nearest probe by ``z_needed`` on average, and recordings at the baseline by about 0 (the stand-in's
+    damping scales the vn_out coefficient, so the expected z is linear in it)."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    sim = PatternSimulator(PATTERN_BED_SD)
+    level = ImpactLevel(_pattern_observed(1), _Setup(), simulator=sim, replicates=3)
+    limits = level.detection_limits(4.0)
+    entry = limits["contact_damping"]
+    limit = entry["limit"]
+    assert entry["z_needed"] == 4.0 and 0.55 < limit < 1.0, entry
+    near = min(entry["probes"], key=lambda p: abs(p["value"] - 1.0))
+    assert near["expected_z"] > 4.0
+    name = f"contact_damping {near['value']:.4g}"
+    at_limit, at_base = [], []
+    for k in range(8):
+        level.observed = _even_observed(40 + k, restitution=limit, sim=sim, seed_base=9000)
+        at_limit.append(_directional_z(level, name))
+        level.observed = _even_observed(60 + k, restitution=1.0, sim=sim, seed_base=9000)
+        at_base.append(_directional_z(level, name))
+    assert abs(np.mean(np.abs(at_limit)) - 4.0) < 1.2, at_limit
+    assert abs(np.mean(at_base)) < 1.0, at_base
+
+
+def test_more_recordings_resolve_a_smaller_change(monkeypatch):
+    """The limit comes from the recordings' count and beds: four times the recordings move it toward the
+    baseline; the recordings' values do not enter it (simulations only)."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    sim = PatternSimulator(PATTERN_BED_SD)
+    few = ImpactLevel(_even_observed(5, n=120, sim=sim), _Setup(), simulator=sim, replicates=3)
+    many = ImpactLevel(_even_observed(5, n=480, sim=sim), _Setup(), simulator=sim, replicates=3)
+    lim_few = few.detection_limits(4.0)["contact_damping"]["limit"]
+    lim_many = many.detection_limits(4.0)["contact_damping"]["limit"]
+    assert 1.0 - lim_many < 0.8 * (1.0 - lim_few), (lim_few, lim_many)
+    same = ImpactLevel(_even_observed(5, n=120, restitution=0.5, sim=sim), _Setup(), simulator=sim, replicates=3)
+    assert same.detection_limits(4.0) == few.detection_limits(4.0)
+
+
+def test_the_diagnosis_reports_what_the_recordings_can_resolve():
+    """``fit_before["detection"]`` at the impact level, with the BH bar of its own checks; a consistent
+    verdict's summary says how small a change would have gone unseen."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.locate import detectable_z
+    from rockpipe.diagnose.report import summary_text
+    sim = BedSimulator(0.02)
+    table = _observed(120).drop(columns=["vt_out", "vn_out", "omega_out"])
+    level = ImpactLevel(sim(_Setup(), table, seed=3, bed_seed=99).drop(columns="status"), _Setup(), simulator=sim,
+                        replicates=2)
+    result, _ = Diagnosis(level, seed=0, refine=1, bootstrap=5).run(level.observed)
+    d = result.fit_before["detection"]["contact_damping"]
+    assert d["z_needed"] == pytest.approx(detectable_z(result.fit_before["n_components"]), abs=1e-3)
+    assert d["baseline"] == 1.0 and d["limit"] is not None and 0.1 < d["limit"] < 1.0
+    assert result.verdict == "consistent" and "contact_damping below" in summary_text(result)

@@ -306,7 +306,29 @@ def _row(c, result, correct, seconds):
             "chi2_after": result.fit_after.get("chi2"),
             "elpd_diff": (result.fit_after.get("loo") or {}).get("elpd_diff"),
             "dse": (result.fit_after.get("loo") or {}).get("dse"),
-            "fit_improved": bool(result.fit_after.get("improved", False)), "seconds": round(seconds, 1)}
+            "fit_improved": bool(result.fit_after.get("improved", False)),
+            "detectable": beyond_detection_limit(c, result.fit_before.get("detection")), "seconds": round(seconds, 1)}
+
+
+def beyond_detection_limit(case: dict, detection: dict | None) -> bool | None:
+    """Whether a case's hidden magnitude lies beyond the diagnosis's own detection limit of its mechanism.
+
+    None when the diagnosis reports no limits (the trajectory level) or the hidden kind has none (a null,
+    a mechanism out of the catalogue). The limits come from the diagnosis's simulations only; the truth is
+    read here, by the benchmark, to sort the cases the recordings could reveal from those they could not.
+
+    >>> d = {"porosity": {"baseline": 0.165, "limit": 0.25}, "soil_depth": {"baseline": 3.75, "limit": None}}
+    >>> [beyond_detection_limit({"kind": k, "value": v}, d)
+    ...  for k, v in (("porosity", 0.26), ("porosity", 0.23), ("soil_depth", 1.0), ("null", None))]
+    [True, False, False, None]
+    """
+    entry = (detection or {}).get(case.get("kind"))
+    if entry is None or case.get("value") is None:
+        return None
+    if entry.get("limit") is None:
+        return False
+    base, limit, value = float(entry["baseline"]), float(entry["limit"]), float(case["value"])
+    return bool((value - base) * np.sign(limit - base) >= abs(limit - base))
 
 
 def impact_conditions(rng, n: int) -> pd.DataFrame:
@@ -425,6 +447,9 @@ def summarize(rows: list[dict], level: str, seed: int) -> dict:
     nul = df[df["kind"] == "null"]
     ooc = df[df["kind"].isin(OUT_OF_CATALOGUE)]
     right = eff[eff["correct"]]
+    # the effect cases beyond the diagnosis's own detection limit (impact level): the rest no test of
+    # these recordings could reveal, which the targets still count
+    seen = eff[eff["detectable"].eq(True)] if "detectable" in eff else eff.iloc[:0]
     scores = {
         "effect_cases": int(len(eff)), "effect_correct": int(eff["correct"].sum()),
         "effect_correct_rate": float(eff["correct"].mean()) if len(eff) else None,
@@ -436,6 +461,7 @@ def summarize(rows: list[dict], level: str, seed: int) -> dict:
         "fit_improved_in_correct": int(right["fit_improved"].sum()),
         "fit_improved_all_correct": bool(right["fit_improved"].all()) if len(right) else None,
         "air_drag_named": int((df["named"] == "air_drag").sum()),
+        "effect_detectable_cases": int(len(seen)), "effect_detectable_correct": int(seen["correct"].sum()),
     }
     scores["targets_met"] = bool((scores["effect_correct_rate"] or 0) >= 0.9
                                  and (scores["null_consistent_rate"] if scores["null_consistent_rate"] is not None
@@ -461,4 +487,7 @@ def format_confusion(summary: dict) -> str:
              f"{s['out_of_catalogue_not_named']}/{s['out_of_catalogue_cases']} (unexplained "
              f"{s['out_of_catalogue_unexplained']}); fit improved in {s['fit_improved_in_correct']} correctly "
              f"named case(s); air_drag named {s['air_drag_named']} time(s); targets met: {s['targets_met']}"]
+    if s.get("effect_detectable_cases") or any(c.get("detectable") is False for c in summary["cases"]):
+        lines.append(f"effect cases beyond the diagnosis's detection limit: right {s['effect_detectable_correct']}/"
+                     f"{s['effect_detectable_cases']} (the targets count every effect case)")
     return "\n".join(lines)

@@ -21,7 +21,7 @@ from rockpipe.errors import InputError
 
 from . import fit as fitmod
 from .locate import (FDR, Component, Realisations, chi2_discrepancy, common_shift_test, compare_components,
-                     component_z, decorrelated_statistic, mismatch_list, omnibus_test,
+                     component_z, decorrelated_statistic, detectable_z, mismatch_list, omnibus_test,
                      realisation_check, realisations)
 from .name import Candidate, component_moments, rank_candidates
 
@@ -262,6 +262,11 @@ class Diagnosis:
         omnibus = self._omnibus(observed, base, comps, table0, rv0)
         if omnibus is not None:
             fit_before["omnibus"] = omnibus
+        limits = getattr(lv, "detection_limits", None)
+        detection = limits(detectable_z(max(len(table0), 1))) if callable(limits) else None
+        if detection:
+            # what the design can resolve (simulations only): a consistent verdict rules out no smaller change
+            fit_before["detection"] = detection
         if not mismatch:
             loo = fitmod.loo_compare(ll_base, ll_base)
             fit_before["elpd_loo"] = loo["elpd_baseline"]

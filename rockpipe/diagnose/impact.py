@@ -40,7 +40,8 @@ import pandas as pd
 from rockpipe.errors import InputError
 
 from .fit import robust_log_density
-from .locate import Component, Realisations, read_observed_table, realisations
+from .locate import (Component, Realisations, detection_limit, directional_expected_z, read_observed_table,
+                     realisations)
 from .name import Candidate
 
 log = logging.getLogger(__name__)
@@ -328,6 +329,10 @@ class ImpactLevel:
     #: (:meth:`signature_weights`). 1 and 2 are calibrated on 40 fresh null sets (0/40 alarms, rms z
     #: 0.79-1.10 per direction); all 14 are not (rms 1.04-1.54 with the full sampling covariance).
     signature_bed_directions = 1
+    #: Share of the diagonal in the sampling metric of the directional weights, ``(1 - rho) S + rho
+    #: diag(S)`` (:meth:`signature_weights`): 1, the diagonal alone (session 7: the full ``S`` has
+    #: near-singular directions that carry bed scatter the scatter beds do not resolve).
+    signature_shrinkage = 1.0
     #: Low-rank bed term: beds of the described set-up simulated once, besides the ``replicates`` beds of
     #: every simulation, to estimate the bed covariance of the component means (:meth:`scatter_beds_features`).
     #: Three beds give it 2 degrees of freedom: the standardised mean difference along a bed pattern is
@@ -400,6 +405,8 @@ class ImpactLevel:
         self._scatter_parts = None  # their simulated impacts
         self._sig = None            # {name: weights} of the directional components (signature_weights)
         self._computing_sig = False # features without them while the weights are computed
+        self._probe_shifts = []     # (candidate, probe, shift, its noise variance) for detection_limits
+        self._signature_metric = None
 
     @property
     def observed(self) -> pd.DataFrame:
@@ -770,7 +777,9 @@ class ImpactLevel:
         # resolve; weighted by its inverse the directional z of 40 fresh null sets had rms 1.8-4.3 and
         # 27/40 sets alarmed (session 7, /tmp/i7/variants.py fullS:1). The recordings' count is taken as
         # the level's conditions (fixed when the level is made, not per case).
-        sigma = np.diag(np.diag(self._mean_covariance(base, keys))) * (len(base) / len(self._conditions_once) + 1.0)
+        samp = self._mean_covariance(base, keys)
+        rho = float(self.signature_shrinkage)
+        sigma = ((1.0 - rho) * samp + rho * np.diag(np.diag(samp))) * (len(base) / len(self._conditions_once) + 1.0)
         bed_cov = self._bed_covariance(base, keys)
         if bed_cov is not None:
             # nominal B_o = B_s: the weights must not depend on the recordings (nor on their bed count,
@@ -778,17 +787,75 @@ class ImpactLevel:
             # test, whose variance bed_variance gives with the actual B_o
             sigma = sigma + bed_cov * (2.0 / base[BED].nunique())
         sigma_inv = np.linalg.pinv(sigma, rcond=1e-10, hermitian=True)
-        ref = self._component_means(self.simulate(None, None, SIGNATURE_BASE_SEED), keys)
+        reference = self.simulate(None, None, SIGNATURE_BASE_SEED)
+        ref = self._component_means(reference, keys)
+        ref_var = np.diag(self._mean_covariance(reference, keys))
         weights = {}
+        self._probe_shifts = []
         for k, cand in enumerate(self.candidates()):
             for j, probe in enumerate(cand.probes):
                 probed = self.simulate(cand, probe, 1000 * (k + 1) + j)
                 shift = np.nan_to_num(self._component_means(probed, keys) - ref)
+                # kept for the detection limits: the shift and its noise. On the same beds the bed draw
+                # cancels from probe - reference and the impact points do not; a mechanism that
+                # regenerates the beds (a resolution) adds the bed draws of both (seed 97: without them
+                # porosity 0.2686 looked detectable at z 8, where the recordings at 0.262 were not)
+                noise = np.diag(np.diag(self._mean_covariance(probed, keys)) + ref_var)
+                if bed_cov is not None and self.resolution(cand) is not None:
+                    noise = noise + bed_cov * (2.0 / base[BED].nunique())
+                self._probe_shifts.append((cand, float(probe), shift, noise))
                 w = sigma_inv @ shift
                 norm = float(np.sqrt(max(w @ sigma @ w, 0.0)))
                 if norm > 0:
                     weights[f"{cand.mechanism} {probe:.4g}"] = {key: float(x / norm) for key, x in zip(keys, w)}
+        self._signature_metric = sigma
         return weights
+
+    def detection_limits(self, z_needed: float) -> dict | None:
+        """Smallest change of each mechanism these recordings would reveal, from its probes [param units].
+
+        For every probe of :meth:`signature_weights`, the expected z of its directional test were the
+        recordings simulated at the probe (:func:`rockpipe.diagnose.locate.directional_expected_z`: the
+        noise of the simulated shift taken out), divided by that test's own standard deviation with the
+        recordings' count and beds: the sampling variance of its per-impact scores over the baseline and
+        its bed variance (:meth:`bed_variance`), as the test charges it. The limit is where that expected
+        z, interpolated from 0 at the baseline through the probes, reaches ``z_needed``
+        (:func:`rockpipe.diagnose.locate.detection_limit`; see
+        :func:`rockpipe.diagnose.locate.detectable_z`). It is what the design can resolve, computed from
+        simulations only: a "consistent" verdict rules out changes beyond it, not smaller ones.
+
+        Returns ``{mechanism: {"parameter", "units", "baseline", "limit" (None: not reached within the
+        probes), "probes": [{"value", "expected_z"}], "z_needed"}}``, or None without directional tests.
+        """
+        if not self.signature_tests:
+            return None
+        weights = self.signature_weights()
+        sigma = self._signature_metric
+        base = self.simulate(None, None, 0)
+        comps = self.components(self.observed, base)
+        feats = self.features(base)
+        rv = self.bed_variance(base, comps)
+        bed_var = rv.var if isinstance(rv, Realisations) else (rv or {})
+        n_o, n_s = max(len(self.observed), 1), len(base)
+        out = {}
+        for cand, probe, shift, noise in self._probe_shifts:
+            entry = out.setdefault(cand.mechanism, {"parameter": cand.parameter, "units": cand.units,
+                                                    "baseline": cand.baseline, "probes": []})
+            name = f"{cand.mechanism} {probe:.4g}"
+            if name not in weights:
+                continue
+            key = (SIGNATURE, name)
+            u = np.asarray(feats[key], float)
+            sd = float(np.sqrt(u.var(ddof=1) * (1.0 / n_o + 1.0 / n_s) + float(bed_var.get(key, 0.0))))
+            ez = directional_expected_z(shift, noise, sigma, sd) if sd > 0 else 0.0
+            entry["probes"].append({"value": round(probe, 6), "expected_z": round(float(ez), 3)})
+        for entry in out.values():
+            values = [p["value"] for p in entry["probes"]]
+            limit = detection_limit(values, [p["expected_z"] for p in entry["probes"]], entry["baseline"],
+                                    z_needed)
+            entry["limit"] = None if limit is None else round(limit, 6)
+            entry["z_needed"] = round(float(z_needed), 3)
+        return out
 
     def _component_means(self, sample: pd.DataFrame, keys: list) -> np.ndarray:
         """Mean of each component ``keys`` over ``sample`` (NaN where its stratum is empty) [unit]."""

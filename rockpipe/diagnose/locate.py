@@ -555,6 +555,101 @@ def omnibus_test(z: np.ndarray, correlation: np.ndarray) -> dict:
             "n_components": int(len(z))}
 
 
+#: Power at which :func:`detection_limit` calls a change detectable [-].
+DETECTION_POWER = 0.8
+
+
+def detectable_z(n_components: int, fdr: float = FDR, power: float = DETECTION_POWER) -> float:
+    """Expected z a lone disagreeing component needs to be found with probability ``power`` [-].
+
+    Under Benjamini-Hochberg over ``n`` components, one component that disagrees alone is significant
+    when its two-sided p is at most ``fdr / n``: ``|z| > z_c = Phi^-1(1 - fdr / (2 n))``. A test whose z
+    has mean ``mu`` (and unit variance) passes with probability ``power`` when ``mu = z_c +
+    Phi^-1(power)``. Several components that disagree together pass at a lower bar, so this is the
+    cautious side.
+
+    >>> round(detectable_z(40), 2)
+    4.5
+    """
+    if not (isinstance(n_components, (int, np.integer)) and n_components >= 1):
+        raise InputError("n_components", n_components, "an integer >= 1")
+    if not 0.0 < power < 1.0:
+        raise InputError("power", power, "a probability in (0, 1)")
+    return float(stats.norm.isf(fdr / (2.0 * n_components)) + stats.norm.isf(1.0 - power))
+
+
+def directional_expected_z(shift: np.ndarray, noise: np.ndarray, metric: np.ndarray, test_sd: float = 1.0) -> float:
+    """Expected z of the directional test built from a simulated shift, were the recordings that shift [-].
+
+    A probe's signature ``s_hat`` (probe minus reference, both simulated) is the true shift ``s`` plus
+    noise of covariance ``noise`` (sampling; and the bed draw, when the mechanism regenerates the
+    beds). The directional test weighs the component means by ``w = M^+ s_hat / sqrt(s_hat' M^+ s_hat)``
+    (``M`` the ``metric``, so that ``w' M w = 1``) and divides by the test's standard deviation of ``w'``
+    (mean difference), ``test_sd``. Its mean under recordings shifted by ``s`` is ``w' s / test_sd``, and
+    ``w' s`` is estimated without the noise's bias, ``(s_hat' M^+ s_hat - tr(M^+ noise)) / sqrt(s_hat' M^+
+    s_hat)`` (floored at 0): a probe that moves nothing gets 0, not the length of its noise.
+
+    Parameters
+    ----------
+    shift : ndarray (p,)
+        Simulated shift of the component means [unit].
+    noise : ndarray (p,) or (p, p)
+        Variance of each entry of ``shift``, or their covariance [unit^2].
+    metric : ndarray (p, p)
+        Covariance the weights are built with [unit^2].
+    test_sd : float
+        Standard deviation of the test's weighted mean difference [-] (1: the metric is the test's).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> round(directional_expected_z(np.array([3.0, 4.0]), np.zeros(2), np.eye(2)), 6)
+    5.0
+    >>> directional_expected_z(np.array([1.0, -1.0]), np.ones(2), np.eye(2))
+    0.0
+    """
+    s = np.nan_to_num(np.asarray(shift, float))
+    noise = np.nan_to_num(np.asarray(noise, float))
+    noise = np.diag(noise) if noise.ndim == 1 else noise
+    m = np.asarray(metric, float)
+    if s.ndim != 1 or m.shape != (len(s), len(s)) or noise.shape != m.shape:
+        raise InputError("metric", m.shape, f"a ({len(s)}, {len(s)}) matrix, as noise, for a shift of length {len(s)}")
+    if not test_sd > 0:
+        raise InputError("test_sd", test_sd, "a standard deviation > 0")
+    inv = np.linalg.pinv(m, rcond=1e-10, hermitian=True)
+    q = float(s @ inv @ s)
+    if q <= 0.0:
+        return 0.0
+    return float(max(q - float(np.trace(inv @ noise)), 0.0) / np.sqrt(q) / float(test_sd))
+
+
+def detection_limit(values, expected_z, baseline: float, z_needed: float) -> float | None:
+    """Parameter value at which a mechanism's expected z first reaches ``z_needed``, or None [param units].
+
+    The expected z is 0 at the ``baseline`` (the mechanism absent) and ``expected_z[i]`` at
+    ``values[i]`` (its probes, all on one side of the baseline); it is interpolated linearly in the
+    parameter between them, in order of distance from the baseline, and the first crossing is the
+    limit. None when no probe reaches it: the change is not detectable within the probed range.
+
+    >>> detection_limit([0.5, 1.0], [2.0, 6.0], 0.0, 4.0)
+    0.75
+    >>> detection_limit([2.0], [1.0], 3.0, 4.0) is None
+    True
+    """
+    v = np.asarray(values, float)
+    ez = np.asarray(expected_z, float)
+    if v.shape != ez.shape or v.ndim != 1:
+        raise InputError("expected_z", ez.shape, f"one value per probe ({v.shape})")
+    order = np.argsort(np.abs(v - baseline))
+    prev_v, prev_z = float(baseline), 0.0
+    for x, z in zip(v[order], ez[order]):
+        if np.isfinite(z) and z >= z_needed:
+            return float(prev_v + (z_needed - prev_z) / (z - prev_z) * (x - prev_v))
+        if np.isfinite(z):
+            prev_v, prev_z = float(x), max(float(z), prev_z)
+    return None
+
+
 def chi2_discrepancy(obs: dict, sim: dict, components: list[Component],
                      realisation_var: dict | None = None) -> float:
     """Sum over components of the squared Welch z of the means [-] (the synthetic-likelihood deviance).

@@ -30,6 +30,7 @@ def summary_text(r: DiagnosisResult) -> str:
         return (f"The recordings are consistent with the {r.level}-level model: none of the "
                 f"{r.fit_before.get('n_components', 0)} stratified checks disagrees at a false-discovery rate of "
                 f"1 %." + (f" {omnibus_text(omnibus)}" if omnibus else "")
+                + (f" {detection_text(r.fit_before['detection'])}" if r.fit_before.get("detection") else "")
                 + (f" {calibration_text(r.calibration)}" if r.calibration else ""))
     # the strongest check of a measured quantity leads: a directional test's means are projections on a
     # candidate's signature, in no unit a reader can compare with the recordings
@@ -218,6 +219,10 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
     ]
     if result.calibration:
         sections.append(Section("Calibration", [Paragraph(calibration_text(result.calibration))]))
+    if result.fit_before.get("detection"):
+        sections.append(Section("What these recordings can resolve", [
+            Paragraph(detection_text(result.fit_before["detection"])),
+            Table.from_records(detection_rows(result.fit_before["detection"]), digits=4)]))
     sections += [Section(title, [Figure.from_png(img, alt=title)]) for title, img in figs]
     report = HtmlReport(f"Mismatch diagnosis ({result.level} level)",
                         summary=[Note(f"Verdict: {result.verdict}. {summary_text(result)}",
@@ -248,6 +253,42 @@ def omnibus_text(o: dict) -> str:
                 "misses something too small to locate in any one of them.")
     return (f"Together they agree too (omnibus p {o['p']:.2g} over the {o['n_components']} checks of recorded "
             "quantities).")
+
+
+def detection_text(d: dict) -> str:
+    """One sentence on the detection limits (``fit_before["detection"]``, from the candidates' probes).
+
+    >>> detection_text({"porosity": {"parameter": "porosity", "units": "-", "baseline": 0.165, "limit": None,
+    ...                              "probes": [{"value": 0.2195, "expected_z": 0.0},
+    ...                                         {"value": 0.2686, "expected_z": 3.1}], "z_needed": 4.5},
+    ...                 "soil_depth": {"parameter": "depth", "units": "m", "baseline": 3.75, "limit": 1.8,
+    ...                                "probes": [], "z_needed": 4.5}})
+    'With 80 % power these recordings would reveal soil_depth below 1.8 m; no change of porosity up to 0.2686 would be.'
+    """
+    seen, unseen = [], []
+    for name, e in d.items():
+        if e.get("limit") is None:
+            far = max((p["value"] for p in e.get("probes", [])), key=lambda v: abs(v - e["baseline"]), default=None)
+            unseen.append(name + (f" up to {far:.4g}" if far is not None else ""))
+        else:
+            unit = "" if e.get("units") in (None, "", "-") else f" {e['units']}"
+            side = "below" if e["limit"] < e["baseline"] else "above"
+            seen.append(f"{name} {side} {e['limit']:.3g}{unit}")
+    out = []
+    if seen:
+        out.append("With 80 % power these recordings would reveal " + ", ".join(seen))
+    if unseen:
+        out.append(("no change of " if seen else "With 80 % power these recordings would reveal no change of ")
+                   + ", ".join(unseen) + " would be" * bool(seen))
+    return "; ".join(out) + "."
+
+
+def detection_rows(d: dict) -> list[dict]:
+    """Rows of the detection-limit table of the HTML report."""
+    return [{"mechanism": name, "parameter": e["parameter"], "absent": e["baseline"],
+             "detectable beyond": "not within the probes" if e["limit"] is None else e["limit"],
+             "expected z at the probes": ", ".join(f"{p['value']:.4g}: {p['expected_z']:.1f}" for p in e["probes"]),
+             "z needed": e["z_needed"]} for name, e in d.items()]
 
 
 def calibration_text(c: dict) -> str:
