@@ -529,6 +529,26 @@ def test_benchmark_scores_and_confusion():
     assert overlap((0, 10), (5, 20)) == 5 and overlap((0, 1), (2, 3)) == 0
 
 
+def test_benchmark_counts_the_effect_cases_beyond_the_detection_limit():
+    """Cases the recordings could reveal (beyond the diagnosis's own limit) are scored apart as well; the
+    targets still count every effect case."""
+    from rockpipe.diagnose.benchmark import beyond_detection_limit, format_confusion, summarize
+    det = {"porosity": {"baseline": 0.165, "limit": 0.25}, "rolling_resistance": {"baseline": 0.0, "limit": None}}
+    rows = []
+    for kind, value, predicted in (("porosity", 0.26, "porosity"), ("porosity", 0.2, "consistent"),
+                                   ("rolling_resistance", 0.5, "consistent"), ("null", None, "consistent")):
+        c = {"kind": kind, "value": value}
+        rows.append({**c, "predicted": predicted, "verdict": "consistent" if predicted == "consistent" else
+                     "missing_physics", "named": None if predicted == "consistent" else predicted,
+                     "correct": predicted == kind or (kind == "null" and predicted == "consistent"),
+                     "fit_improved": predicted == kind, "detectable": beyond_detection_limit(c, det)})
+    assert [r["detectable"] for r in rows] == [True, False, False, None]
+    s = summarize(rows, "impact", 5)["scores"]
+    assert (s["effect_detectable_cases"], s["effect_detectable_correct"]) == (1, 1)
+    assert s["effect_correct"] == 1 and s["effect_cases"] == 3 and not s["targets_met"]
+    assert "detection limit: right 1/1" in format_confusion(summarize(rows, "impact", 5))
+
+
 def test_band_location_is_scored_by_overlap():
     from rockpipe.diagnose.benchmark import band_located
     bands = [(0.0, 52.0), (26.0, 78.0), (52.0, 104.0), (78.0, 130.0), (104.0, 156.0)]
