@@ -918,3 +918,31 @@ def test_the_diagnosis_reports_what_the_recordings_can_resolve():
     assert d["z_needed"] == pytest.approx(detectable_z(result.fit_before["n_components"]), abs=1e-3)
     assert d["baseline"] == 1.0 and d["limit"] is not None and 0.1 < d["limit"] < 1.0
     assert result.verdict == "consistent" and "contact_damping below" in summary_text(result)
+
+
+def test_an_omnibus_rejection_sends_the_diagnosis_to_the_candidates(monkeypatch, tmp_path):
+    """With ``omnibus_routes`` a level whose checks lean together, none past its bar, gets its candidates
+    modelled, and the damping is named only because its fit explains; without it the verdict stays
+    consistent. (The route's bar is raised here: in the one-quantity stand-in the checks themselves are
+    the stronger test, so a rejection at 0.01 without a significant check does not occur.)"""
+    from rockpipe.diagnose import core
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.report import summary_text
+    monkeypatch.setattr(ImpactLevel, "signature_tests", False)
+    sim = BedSimulator(0.005)
+    level = ImpactLevel(_even_observed(1, n=240, restitution=0.965, sim=sim), _Setup(), simulator=sim, replicates=3)
+    plain, _ = Diagnosis(level, seed=0, refine=1, bootstrap=5).run(level.observed)
+    p = plain.fit_before["omnibus"]["p"]
+    assert plain.verdict == "consistent" and plain.fit_before["n_significant"] == 0 and 0.01 < p < 0.2, p
+    monkeypatch.setattr(ImpactLevel, "omnibus_routes", True)
+    same, _ = Diagnosis(level, seed=0, refine=1, bootstrap=5).run(level.observed)
+    assert same.verdict == "consistent" and "routed" not in same.fit_before["omnibus"]   # p above the bar
+    monkeypatch.setattr(core, "OMNIBUS_ROUTE_P", 0.5)
+    routed, samples = Diagnosis(level, seed=0, refine=1, bootstrap=5).run(level.observed)
+    assert routed.fit_before["omnibus"]["routed"] and routed.mismatch == []
+    assert routed.verdict == "missing_physics" and routed.mechanism["name"] == "contact_damping"
+    assert routed.parameters["low"] <= 0.965 <= routed.parameters["high"] and routed.fit_after["improved"]
+    assert "disagree together" in summary_text(routed)
+    from rockpipe.diagnose.report import write_report
+    write_report(routed, samples, level, tmp_path)
+    assert "disagree together" in (tmp_path / "report.html").read_text()

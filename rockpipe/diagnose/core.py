@@ -33,6 +33,9 @@ TOP_CANDIDATES = 3
 MIN_SHARE = 0.3
 #: Draws (sub-samples of the predictive) of the pointwise log-likelihood.
 LOO_DRAWS = 20
+#: Omnibus p below which a level that asks for it (``omnibus_routes``) models the candidates although no
+#: single check disagrees (:meth:`Diagnosis.run`).
+OMNIBUS_ROUTE_P = 0.01
 #: Bootstrap resamples of the observations for the parameter interval.
 BOOTSTRAP = 40
 #: Share of the baseline deviance a mechanism must remove to explain the mismatch.
@@ -267,7 +270,13 @@ class Diagnosis:
         if detection:
             # what the design can resolve (simulations only): a consistent verdict rules out no smaller change
             fit_before["detection"] = detection
-        if not mismatch:
+        # many checks leaning together, none past its bar: a level may ask to model the candidates then;
+        # the verdict still needs a mechanism that explains (deviance down, PSIS-LOO up by its SE)
+        routed = (not mismatch and omnibus is not None and bool(getattr(lv, "omnibus_routes", False))
+                  and omnibus["p"] < OMNIBUS_ROUTE_P)
+        if routed:
+            omnibus["routed"] = True
+        if not mismatch and not routed:
             loo = fitmod.loo_compare(ll_base, ll_base)
             fit_before["elpd_loo"] = loo["elpd_baseline"]
             result = self._result("consistent", mismatch, None, {}, [], fit_before, dict(fit_before))

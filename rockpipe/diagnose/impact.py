@@ -329,6 +329,10 @@ class ImpactLevel:
     #: (:meth:`signature_weights`). 1 and 2 are calibrated on 40 fresh null sets (0/40 alarms, rms z
     #: 0.79-1.10 per direction); all 14 are not (rms 1.04-1.54 with the full sampling covariance).
     signature_bed_directions = 1
+    #: Model the candidates when no check disagrees alone but the omnibus test of the checks of recorded
+    #: quantities rejects at ``core.OMNIBUS_ROUTE_P`` (read by ``core``). Off: see docs/diagnose_runs.md,
+    #: "Session 13", for what it gave post hoc.
+    omnibus_routes = False
     #: Share of the diagonal in the sampling metric of the directional weights, ``(1 - rho) S + rho
     #: diag(S)`` (:meth:`signature_weights`): 1, the diagonal alone (session 7: the full ``S`` has
     #: near-singular directions that carry bed scatter the scatter beds do not resolve).

@@ -38,7 +38,13 @@ def summary_text(r: DiagnosisResult) -> str:
     n_dir = sum(m["quantity"] == SIGNATURE for m in r.mismatch)
     checks = (f"{n} of the {r.fit_before.get('n_components', 0)} stratified checks "
               f"{'disagrees' if n == 1 else 'disagree'}")
-    if plain:
+    if not r.mismatch:
+        # sent to the candidates by the omnibus test (core.OMNIBUS_ROUTE_P): no check disagrees alone
+        o = r.fit_before.get("omnibus") or {}
+        lead = (f"None of the {r.fit_before.get('n_components', 0)} stratified checks disagrees alone, but the "
+                f"{o.get('n_components', '?')} checks of recorded quantities disagree together (omnibus p "
+                f"{o.get('p', float('nan')):.2g}), so the candidates were modelled.")
+    elif plain:
         top = plain[0]
         lead = (checks + f"{f' ({n_dir} of them directional tests along candidate signatures)' if n_dir else ''}; "
                 f"the strongest on a recorded quantity is {top['quantity']} ({top['where']}), observed mean "
