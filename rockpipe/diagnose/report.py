@@ -269,13 +269,13 @@ def detection_text(d: dict) -> str:
     ...                                         {"value": 0.2686, "expected_z": 3.1}], "z_needed": 4.5},
     ...                 "soil_depth": {"parameter": "depth", "units": "m", "baseline": 3.75, "limit": 1.8,
     ...                                "probes": [], "z_needed": 4.5}})
-    'With 80 % power these recordings would reveal soil_depth below 1.8 m; no change of porosity up to 0.2686 would be.'
+    'With 80 % power these recordings would reveal soil_depth below 1.8 m; no change of porosity as far as 0.2686 would be.'
     """
     seen, unseen = [], []
     for name, e in d.items():
         if e.get("limit") is None:
             far = max((p["value"] for p in e.get("probes", [])), key=lambda v: abs(v - e["baseline"]), default=None)
-            unseen.append(name + (f" up to {far:.4g}" if far is not None else ""))
+            unseen.append(name + (f" as far as {far:.4g}" if far is not None else ""))
         else:
             unit = "" if e.get("units") in (None, "", "-") else f" {e['units']}"
             side = "below" if e["limit"] < e["baseline"] else "above"
