@@ -334,9 +334,13 @@ class ImpactLevel:
     #: "Session 13", for what it gave post hoc.
     omnibus_routes = False
     #: Share of the diagonal in the sampling metric of the directional weights, ``(1 - rho) S + rho
-    #: diag(S)`` (:meth:`signature_weights`): 1, the diagonal alone (session 7: the full ``S`` has
-    #: near-singular directions that carry bed scatter the scatter beds do not resolve).
-    signature_shrinkage = 1.0
+    #: diag(S)`` (:meth:`signature_weights`). 1 is the diagonal alone, the default until session 13
+    #: (session 7: the full ``S``, rho 0, has near-singular directions that carry bed scatter the scatter
+    #: beds do not resolve). 0.3 since session 14: on 15 fresh DEM null sets (development seed 97) it
+    #: held the level as the diagonal did (rms directional z 0.81 against 0.84, no set significant), and on
+    #: the stored run-11 cases it raised the right signature's z (rolling friction 3.7 to about 5.8,
+    #: grain shape 3.2 to about 6; docs/diagnose_runs.md, "Session 13").
+    signature_shrinkage = 0.3
     #: Low-rank bed term: beds of the described set-up simulated once, besides the ``replicates`` beds of
     #: every simulation, to estimate the bed covariance of the component means (:meth:`scatter_beds_features`).
     #: Three beds give it 2 degrees of freedom: the standardised mean difference along a bed pattern is
