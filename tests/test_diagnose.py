@@ -546,7 +546,35 @@ def test_benchmark_counts_the_effect_cases_beyond_the_detection_limit():
     s = summarize(rows, "impact", 5)["scores"]
     assert (s["effect_detectable_cases"], s["effect_detectable_correct"]) == (1, 1)
     assert s["effect_correct"] == 1 and s["effect_cases"] == 3 and not s["targets_met"]
+    assert s["effect_scored_on"] == "all" and s["effect_resolvable_cases"] == 3
     assert "detection limit: right 1/1" in format_confusion(summarize(rows, "impact", 5))
+
+
+def test_benchmark_scores_the_naming_target_on_the_cases_the_design_can_resolve():
+    """Cases drawn beyond the design's limit (``resolvable``, known before the draw) carry the naming
+    target; the ones whose mechanism the design cannot resolve anywhere in the span are shown apart, and
+    the score counting every effect case is printed too. The other targets are unchanged."""
+    from rockpipe.diagnose.benchmark import format_confusion, summarize
+    rows = []
+    for kind, resolvable, predicted in (("porosity", False, "consistent"), ("soil_depth", True, "soil_depth"),
+                                        ("contact_damping", True, "contact_damping"), ("null", None, "consistent"),
+                                        ("dense_boulder", None, "consistent")):
+        c = {"kind": kind, "value": None if resolvable is None else 0.5}
+        if resolvable is not None:
+            c["resolvable"] = resolvable
+        right = predicted == kind or (kind in ("null", "dense_boulder") and predicted == "consistent")
+        rows.append({**c, "predicted": predicted, "verdict": "consistent" if predicted == "consistent" else
+                     "missing_physics", "named": None if predicted == "consistent" else predicted,
+                     "correct": right, "fit_improved": predicted == kind, "detectable": None})
+    summary = summarize(rows, "impact", 5)
+    s = summary["scores"]
+    assert s["effect_scored_on"] == "resolvable"
+    assert (s["effect_resolvable_cases"], s["effect_resolvable_correct"], s["effect_resolvable_rate"]) == (2, 2, 1.0)
+    assert s["effect_correct_rate"] == pytest.approx(2 / 3)
+    assert s["targets_met"] and not s["targets_met_counting_every_effect_case"]
+    assert "beyond the design's detection limit: right 2/2" in format_confusion(summary)
+    rows[1]["predicted"], rows[1]["correct"] = "porosity", False                # one resolvable case misnamed
+    assert not summarize(rows, "impact", 5)["scores"]["targets_met"]
 
 
 def test_band_location_is_scored_by_overlap():

@@ -750,7 +750,9 @@ def test_benchmark_spreads_recordings_and_simulations_alike(tmp_path):
     assert len(rows) == 2
     n_bed = n_obs // bm.IMPACT_OBS_BEDS
     recorded = [c for c in sim.calls if c["bed_seed"] >= 1_000_000]
-    assert len(recorded) == 2 * bm.IMPACT_OBS_BEDS and all(c["n"] == n_bed for c in recorded)
+    # two cases and the design reference (bm.design_detection), each on IMPACT_OBS_BEDS beds of its own
+    assert len(recorded) == 3 * bm.IMPACT_OBS_BEDS and all(c["n"] == n_bed for c in recorded)
+    assert len({c["bed_seed"] for c in recorded}) == len(recorded)
     common = [c for c in sim.calls if c["bed_seed"] < bm.IMPACT_REPLICATES]
     per_bed = n_obs * bm.IMPACT_SIM_PER_CONDITION // bm.IMPACT_REPLICATES
     # the simulations' share of the conditions, or the scatter beds' (every 3rd condition on beds 0-11 too)
@@ -779,6 +781,51 @@ def test_an_interrupted_impact_benchmark_resumes_after_its_finished_cases(tmp_pa
     assert recorded == {again[1]["obs_seed"] + 100_000 * k for k in range(bm.IMPACT_OBS_BEDS)}, recorded
     other = bm._run_impact(1, 6, tmp_path, False, False, setup=_Setup(), simulator=BedSimulator(), n_obs=60)
     assert [r["obs_seed"] for r in other] != [saved[0]["obs_seed"]]
+
+
+def test_benchmark_draws_each_magnitude_where_the_design_can_resolve_it(tmp_path):
+    """The design reference (the described set-up recorded once on beds of its own) gives the limits
+    before any case is drawn; a mechanism's magnitude is then drawn beyond its limit, kept in
+    ``design.json`` and in the case's row, and a resumed run reuses it without recording it again."""
+    import json
+
+    from rockpipe.diagnose import benchmark as bm
+    sim = BedSimulator(0.02)
+    rows = bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=sim, n_obs=96)
+    design = json.loads((tmp_path / "design.json").read_text())
+    limit = design["detection"]["contact_damping"]["limit"]
+    assert design["obs_seed"] == bm._obs_seed(5, bm.DESIGN_CASE) and 0.1 < limit < 1.0, design
+    effect = [r for r in rows if r["kind"] == "contact_damping"]
+    assert effect and all(r["resolvable"] and r["design_limit"] == limit and r["value"] <= limit for r in effect)
+    undrawn = bm.impact_cases(2, 5, _Setup(), ["contact_damping"])           # the same draws without limits
+    assert [c["kind"] for c in undrawn] == [r["kind"] for r in rows]
+    again = BedSimulator(0.02)
+    bm._run_impact(2, 5, tmp_path, False, False, setup=_Setup(), simulator=again, n_obs=96)
+    assert not again.calls                                                   # all resumed, design reused
+
+
+def test_magnitudes_start_at_the_design_limit_and_keep_their_draws():
+    """One uniform per case with or without limits: a limit inside the span moves the draw's start to it
+    (the case is resolvable), one beyond the span or none leaves the draw as it was (not resolvable)."""
+    from rockpipe.diagnose import benchmark as bm
+    plain = bm.impact_cases(12, 3, _Setup(), ["contact_damping"])
+    start, end = bm.IMPACT_DRAW_SPAN
+    for limit, resolvable in ((0.3, True), (0.5, True), (0.15, False), (None, False)):
+        drawn = bm.impact_cases(12, 3, _Setup(), ["contact_damping"], {"contact_damping": {"limit": limit}})
+        assert [c["kind"] for c in drawn] == [c["kind"] for c in plain]
+        for a, b in zip(plain, drawn):
+            if a["kind"] != "contact_damping":
+                assert a == b
+                continue
+            assert b["resolvable"] is resolvable and b["design_limit"] == limit
+            if not resolvable:
+                assert b["value"] == a["value"]
+            else:
+                # baseline 1, far end 0.1: the draw's fraction u on [0.4, 0.9] is mapped onto [limit's, 0.9]
+                u = (1.0 - a["value"]) / 0.9
+                frac = max(start, (1.0 - limit) / 0.9)
+                assert b["value"] == pytest.approx(1.0 - 0.9 * (frac + (u - start) / (end - start) * (end - frac)))
+                assert b["value"] <= limit + 1e-12
 
 
 class DroppingSimulator(BedSimulator):

@@ -244,6 +244,27 @@ class Diagnosis:
         return {"statistic": round(out["statistic"], 3), "df": round(out["df"], 2), "scale": round(out["scale"], 3),
                 "p": float(f"{out['p']:.3g}"), "n_components": out["n_components"]}
 
+    def _detection(self, table) -> dict | None:
+        """The level's detection limits at the Benjamini-Hochberg bar of the checks in ``table``, or None."""
+        limits = getattr(self.level, "detection_limits", None)
+        return limits(detectable_z(max(len(table), 1))) if callable(limits) else None
+
+    def detection(self, observed) -> dict | None:
+        """What the design of ``observed`` can resolve: the ``fit_before["detection"]`` of :meth:`run`.
+
+        The baseline and the checks of the recordings as :meth:`run` makes them, without the rest of the
+        diagnosis (no candidate is modelled). The limits come from the level's simulations and the
+        recordings' count and beds, not from their values; None when the level reports none.
+        """
+        lv = self.level
+        if not callable(getattr(lv, "detection_limits", None)):
+            return None
+        base = self._sim(None, None, self.seed, "baseline")
+        comps = lv.components(observed, base)
+        table = compare_components(lv.features(observed), lv.features(base), comps,
+                                   realisation_var=self._realisation_var(base, comps))
+        return self._detection(table)
+
     def run(self, observed) -> tuple[DiagnosisResult, dict]:
         """Diagnose ``observed``; returns the result and the samples (for the report's figures)."""
         lv = self.level
@@ -265,8 +286,7 @@ class Diagnosis:
         omnibus = self._omnibus(observed, base, comps, table0, rv0)
         if omnibus is not None:
             fit_before["omnibus"] = omnibus
-        limits = getattr(lv, "detection_limits", None)
-        detection = limits(detectable_z(max(len(table0), 1))) if callable(limits) else None
+        detection = self._detection(table0)
         if detection:
             # what the design can resolve (simulations only): a consistent verdict rules out no smaller change
             fit_before["detection"] = detection
