@@ -573,6 +573,8 @@ def test_benchmark_scores_the_naming_target_on_the_cases_the_design_can_resolve(
     assert s["effect_correct_rate"] == pytest.approx(2 / 3)
     assert s["targets_met"] and not s["targets_met_counting_every_effect_case"]
     assert "beyond the design's detection limit: right 2/2" in format_confusion(summary)
+    summary["design"] = {"detection": {"porosity": {"limit": None}, "soil_depth": {"limit": 1.7512}}}
+    assert "limits: porosity none within the probes, soil_depth 1.751" in format_confusion(summary)
     rows[1]["predicted"], rows[1]["correct"] = "porosity", False                # one resolvable case misnamed
     assert not summarize(rows, "impact", 5)["scores"]["targets_met"]
 

@@ -576,6 +576,11 @@ def format_confusion(summary: dict) -> str:
              f"{s['out_of_catalogue_not_named']}/{s['out_of_catalogue_cases']} (unexplained "
              f"{s['out_of_catalogue_unexplained']}); fit improved in {s['fit_improved_in_correct']} correctly "
              f"named case(s); air_drag named {s['air_drag_named']} time(s); targets met: {s['targets_met']}"]
+    design = (summary.get("design") or {}).get("detection") or {}
+    if design:
+        lines.append("the design's detection limits: " + ", ".join(
+            f"{k} {v['limit']:.4g}" if v.get("limit") is not None else f"{k} none within the probes"
+            for k, v in design.items()))
     if s.get("effect_scored_on") == "resolvable":
         lines.append(f"effect cases drawn beyond the design's detection limit: right {s['effect_resolvable_correct']}/"
                      f"{s['effect_resolvable_cases']} (the naming target is scored on these); counting every "
