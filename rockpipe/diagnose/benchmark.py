@@ -529,8 +529,8 @@ def summarize(rows: list[dict], level: str, seed: int) -> dict:
     nul = df[df["kind"] == "null"]
     ooc = df[df["kind"].isin(OUT_OF_CATALOGUE)]
     right = eff[eff["correct"]]
-    # the effect cases beyond the diagnosis's own detection limit (impact level): the rest no test of
-    # these recordings could reveal, which the targets still count
+    # the effect cases beyond the diagnosis's own detection limit (impact level, read after the run): the
+    # rest no test of their recordings could reveal
     seen = eff[eff["detectable"].eq(True)] if "detectable" in eff else eff.iloc[:0]
     # the effect cases drawn beyond the design's limit, known before the case was drawn (impact level,
     # :func:`design_detection`): the naming target is scored on these when the run has them
@@ -549,7 +549,8 @@ def summarize(rows: list[dict], level: str, seed: int) -> dict:
         "air_drag_named": int((df["named"] == "air_drag").sum()),
         "effect_detectable_cases": int(len(seen)), "effect_detectable_correct": int(seen["correct"].sum()),
         "effect_scored_on": "resolvable" if drawn else "all",
-        "effect_resolvable_cases": int(len(resolvable)), "effect_resolvable_correct": int(resolvable["correct"].sum()),
+        "effect_resolvable_cases": int(len(resolvable)),
+        "effect_resolvable_correct": int(resolvable["correct"].sum()),
         "effect_resolvable_rate": float(resolvable["correct"].mean()) if len(resolvable) else None,
     }
     others = (scores["null_consistent_rate"] if scores["null_consistent_rate"] is not None else 1.0) >= 0.95 \

@@ -338,8 +338,8 @@ class ImpactLevel:
     #: (session 7: the full ``S``, rho 0, has near-singular directions that carry bed scatter the scatter
     #: beds do not resolve). 0.3 since session 14: on 15 fresh DEM null sets (development seed 97) it
     #: held the level as the diagonal did (rms directional z 0.81 against 0.84, no set significant), and on
-    #: the stored run-11 cases it raised the right signature's z (rolling friction 3.7 to about 5.8,
-    #: grain shape 3.2 to about 6; docs/diagnose_runs.md, "Session 13").
+    #: the stored run-11 cases rho 0.5-0.2 raised the right signature's z (rolling friction 3.7 to 5.5-6.0,
+    #: grain shape 3.2 to 5.3-6.6; docs/diagnose_runs.md, "Session 13").
     signature_shrinkage = 0.3
     #: Low-rank bed term: beds of the described set-up simulated once, besides the ``replicates`` beds of
     #: every simulation, to estimate the bed covariance of the component means (:meth:`scatter_beds_features`).
