@@ -508,6 +508,33 @@ def test_diagnosis_with_the_lowrank_bed_term_names_a_real_damping(lowrank_on):
     assert 0.7 < result.parameters["estimate"] < 0.9
 
 
+def test_the_impact_level_asks_psis_loo_for_two_standard_errors(monkeypatch, lowrank_on):
+    """A fit that removes the mismatch of the stratified means but beats the baseline's PSIS-LOO by only 1.5
+    standard errors does not explain at the impact level (``loo_improvement_ses`` 2): the verdict is
+    unexplained and the candidate says why. With the trajectory level's bar of 1 it is named."""
+    from rockpipe.diagnose import core
+    from rockpipe.diagnose.core import Diagnosis
+    real = core.fitmod.loo_compare
+
+    def lukewarm(a, b, names=("baseline", "fitted")):
+        out = dict(real(a, b, names))
+        if a is not b:
+            out["dse"] = abs(out["dse"]) or 1.0
+            out["elpd_diff"] = 1.5 * out["dse"]
+        return out
+
+    monkeypatch.setattr(core.fitmod, "loo_compare", lukewarm)
+    obs = _even_observed(40, restitution=0.8)
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator(LOWRANK_BED_SD), replicates=3, grid_points=7)
+    assert level.loo_improvement_ses == 2.0
+    strict, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5).run(level.observed)
+    damping = [c for c in strict.candidates if c["mechanism"] == "contact_damping"]
+    assert strict.verdict == "unexplained" and damping and damping[0]["loo_improves"] is False
+    monkeypatch.setattr(ImpactLevel, "loo_improvement_ses", 1.0)
+    lenient, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5).run(level.observed)
+    assert lenient.verdict == "missing_physics" and lenient.mechanism["name"] == "contact_damping"
+
+
 def test_the_impact_diagnosis_reports_the_omnibus_test_of_its_recorded_quantities():
     """``fit_before["omnibus"]``: over the per-quantity components (not the directional ones), with their
     correlation; quiet on null recordings, decisive on a damping the checks also locate (beds that

@@ -523,7 +523,9 @@ class Diagnosis:
         # baseline (a denser boulder mimicked by contact damping), or better by less than the standard
         # error of the difference (a zone 2 factor of 0.013 for an offset forest: +5.2, SE 7.1), has
         # not explained them
-        entry["loo_improves"] = bool(loo["elpd_diff"] > max(loo["dse"], 0.0))
+        # how many standard errors a level asks for (``loo_improvement_ses``; 1 unless it says otherwise)
+        bar = float(getattr(lv, "loo_improvement_ses", 1.0))
+        entry["loo_improves"] = bool(loo["elpd_diff"] > max(bar * loo["dse"], 0.0))
         entry["explains"] = bool(entry["explains"] and entry["loo_improves"])
         if est["at_edge"] and not getattr(lv, "edge_estimate_explains", True):
             # the deviance still falls at the last value the level can simulate: the mechanism at its

@@ -352,6 +352,15 @@ class ImpactLevel:
     #: approaches the recordings. Seed 31 (session 5): both denser boulders (x2-3, out of the catalogue)
     #: were named porosity at 0.2718, the last grid value; session 4 proposed it for the seed-23 one.
     edge_estimate_explains = False
+    #: Standard errors by which a fitted mechanism's PSIS-LOO must beat the baseline's to explain (read by
+    #: ``core``; 1 at the trajectory level). This level has no goodness-of-fit test (a recording set is a
+    #: DEM campaign), so PSIS-LOO is its only check of a fit beyond the stratified means, which a wrong
+    #: mechanism can match: a denser boulder (out of the catalogue) fitted as contact damping took the
+    #: deviance from 633 to 68 and PSIS-LOO up by only 42.5 (SE 39.3; recorded run 11), and by 1.6 and 1.7
+    #: SE in runs 8 and 4 (2.8 SE in run 10). The right mechanisms of runs 8-12 gained 2.9 to 17 SE. Two is
+    #: the usual bar for a clear difference (Sivula, Magnusson and Vehtari 2020 treat elpd_diff / SE as
+    #: normal once the difference exceeds 4). Set in session 14, first recorded on seed 67.
+    loo_improvement_ses = 2.0
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
                  cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0,
