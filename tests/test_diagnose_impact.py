@@ -939,11 +939,14 @@ def _directional_z(level, name):
     return float(t[(t["quantity"] == SIGNATURE) & (t["where"] == name)]["z"].iloc[0])
 
 
-def test_recordings_at_the_detection_limit_give_the_z_it_needs(monkeypatch):
+@pytest.mark.parametrize("rho", [1.0, 0.3])
+def test_recordings_at_the_detection_limit_give_the_z_it_needs(monkeypatch, rho):
     """The oracle: recordings simulated at the reported limit (fresh beds) move the directional test of the
     nearest probe by ``z_needed`` on average, and recordings at the baseline by about 0 (the stand-in's
-    damping scales the vn_out coefficient, so the expected z is linear in it)."""
+    damping scales the vn_out coefficient, so the expected z is linear in it). With the diagonal metric
+    (rho 1) and with a shrunk one, whose noise bias needs the probes' whole sampling covariance."""
     monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    monkeypatch.setattr(ImpactLevel, "signature_shrinkage", rho)
     sim = PatternSimulator(PATTERN_BED_SD)
     level = ImpactLevel(_pattern_observed(1), _Setup(), simulator=sim, replicates=3)
     limits = level.detection_limits(4.0)
@@ -961,6 +964,24 @@ def test_recordings_at_the_detection_limit_give_the_z_it_needs(monkeypatch):
         at_base.append(_directional_z(level, name))
     assert abs(np.mean(np.abs(at_limit)) - 4.0) < 1.2, at_limit
     assert abs(np.mean(at_base)) < 1.0, at_base
+
+
+def test_probe_noise_is_the_whole_sampling_covariance_of_probe_and_reference():
+    """The noise the detection limit takes out of a probe's simulated shift is the sampling covariance of
+    the probe's and the reference's component means, off-diagonal included: the strata nest and omega_out
+    follows vt_out, so the components correlate, and under a shrunk metric the noise's bias tr(M^+ N)
+    depends on it (the diagonal alone gave porosity 0.2686 an expected z of 0 on the DEM)."""
+    from rockpipe.diagnose.impact import SIGNATURE_BASE_SEED
+    level = ImpactLevel(_pattern_observed(1), _Setup(), simulator=PatternSimulator(PATTERN_BED_SD), replicates=3)
+    level.signature_weights()
+    keys = [c.key for c in level._base_components()]
+    reference = level.simulate(None, None, SIGNATURE_BASE_SEED)
+    for j, (cand, probe, _, noise) in enumerate(level._probe_shifts):
+        probed = level.simulate(cand, probe, 1000 + j)
+        whole = level._mean_covariance(probed, keys) + level._mean_covariance(reference, keys)
+        np.testing.assert_allclose(noise, whole, rtol=1e-12, atol=1e-15)
+        corr = noise / np.sqrt(np.outer(np.diag(noise), np.diag(noise)))
+        assert np.max(np.abs(corr - np.eye(len(keys)))) > 0.5
 
 
 def test_more_recordings_resolve_a_smaller_change(monkeypatch):

@@ -806,7 +806,7 @@ class ImpactLevel:
         sigma_inv = np.linalg.pinv(sigma, rcond=1e-10, hermitian=True)
         reference = self.simulate(None, None, SIGNATURE_BASE_SEED)
         ref = self._component_means(reference, keys)
-        ref_var = np.diag(self._mean_covariance(reference, keys))
+        ref_cov = self._mean_covariance(reference, keys)
         weights = {}
         self._probe_shifts = []
         for k, cand in enumerate(self.candidates()):
@@ -816,8 +816,11 @@ class ImpactLevel:
                 # kept for the detection limits: the shift and its noise. On the same beds the bed draw
                 # cancels from probe - reference and the impact points do not; a mechanism that
                 # regenerates the beds (a resolution) adds the bed draws of both (seed 97: without them
-                # porosity 0.2686 looked detectable at z 8, where the recordings at 0.262 were not)
-                noise = np.diag(np.diag(self._mean_covariance(probed, keys)) + ref_var)
+                # porosity 0.2686 looked detectable at z 8, where the recordings at 0.262 were not). The
+                # whole sampling covariance, not its diagonal: the noise's bias tr(M^+ N) needs N's
+                # off-diagonal once the metric M has one (signature_shrinkage < 1), and the nested strata
+                # correlate strongly (the diagonal alone gave porosity 0.2686 expected z 0, seed-67 design)
+                noise = self._mean_covariance(probed, keys) + ref_cov
                 if bed_cov is not None and self.resolution(cand) is not None:
                     noise = noise + bed_cov * (2.0 / base[BED].nunique())
                 self._probe_shifts.append((cand, float(probe), shift, noise))
