@@ -359,7 +359,7 @@ class ImpactLevel:
     #: deviance from 633 to 68 and PSIS-LOO up by only 42.5 (SE 39.3; recorded run 11), and by 1.6 and 1.7
     #: SE in runs 8 and 4 (2.8 SE in run 10). The right mechanisms of runs 8-12 gained 2.9 to 17 SE. Two is
     #: the usual bar for a clear difference (Sivula, Magnusson and Vehtari 2020 treat elpd_diff / SE as
-    #: normal once the difference exceeds 4). Set in session 14, first recorded on seed 67.
+    #: normal once the difference exceeds 4). Set in session 14, first recorded on seed 71.
     loo_improvement_ses = 2.0
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
