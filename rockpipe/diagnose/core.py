@@ -259,21 +259,29 @@ class Diagnosis:
         lv = self.level
         if not callable(getattr(lv, "detection_limits", None)):
             return None
-        base = self._sim(None, None, self.seed, "baseline")
-        comps = lv.components(observed, base)
-        table = compare_components(lv.features(observed), lv.features(base), comps,
-                                   realisation_var=self._realisation_var(base, comps))
-        return self._detection(table)
+        return self._detection(self._checks(observed)["table"])
 
-    def run(self, observed) -> tuple[DiagnosisResult, dict]:
-        """Diagnose ``observed``; returns the result and the samples (for the report's figures)."""
+    def _checks(self, observed) -> dict:
+        """The baseline and the located checks of ``observed`` against it: the start of every diagnosis.
+
+        Keys ``baseline``, ``components``, ``observed_features``, ``baseline_features``, ``realisation``
+        (the baseline's realisation variances) and ``table`` (:func:`compare_components`).
+        """
         lv = self.level
         base = self._sim(None, None, self.seed, "baseline")
         comps = lv.components(observed, base)
         obs_f, base_f = lv.features(observed), lv.features(base)
         # a baseline made of parts (replicate beds, realisations) is checked with their scatter
         rv0 = self._realisation_var(base, comps)
-        table0 = compare_components(obs_f, base_f, comps, realisation_var=rv0)
+        return {"baseline": base, "components": comps, "observed_features": obs_f, "baseline_features": base_f,
+                "realisation": rv0, "table": compare_components(obs_f, base_f, comps, realisation_var=rv0)}
+
+    def run(self, observed) -> tuple[DiagnosisResult, dict]:
+        """Diagnose ``observed``; returns the result and the samples (for the report's figures)."""
+        lv = self.level
+        checks = self._checks(observed)
+        base, comps, rv0, table0 = checks["baseline"], checks["components"], checks["realisation"], checks["table"]
+        obs_f, base_f = checks["observed_features"], checks["baseline_features"]
         mismatch = mismatch_list(table0)
         chi2_0 = chi2_discrepancy(obs_f, base_f, comps, rv0)
         samples = {"observed": observed, "baseline": base, "fitted": None, "table_before": table0,
