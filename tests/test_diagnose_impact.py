@@ -1041,3 +1041,54 @@ def test_an_omnibus_rejection_sends_the_diagnosis_to_the_candidates(monkeypatch,
     from rockpipe.diagnose.report import write_report
     write_report(routed, samples, level, tmp_path)
     assert "disagree together" in (tmp_path / "report.html").read_text()
+
+
+# -- the bootstrap of the fitted parameter's interval ----------------------------------------------
+def _beds_frame(beds, per_bed=5):
+    return pd.DataFrame({"bed": np.repeat(np.arange(beds), per_bed), "vn_out": np.arange(beds * per_bed, dtype=float)})
+
+
+def test_resample_draws_whole_beds_from_frames_with_enough_beds():
+    level = ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), replicates=1)
+    many = _beds_frame(level.bootstrap_min_beds + 2)
+    drawn = level.resample(many, np.random.default_rng(4))
+    counts = drawn.groupby("bed").size()
+    assert len(drawn) == len(many) and (counts % 5 == 0).all()     # every bed drawn whole, 0, 1, 2... times
+    assert counts.nunique() > 1                                      # with replacement
+    for b, part in drawn.groupby("bed"):                             # with all its impacts
+        assert sorted(set(part["vn_out"])) == sorted(many.loc[many["bed"] == b, "vn_out"])
+    # the same beds from the same state for another sample on the same beds (common random numbers)
+    other = many.assign(vn_out=-many["vn_out"])
+    assert (level.resample(other, np.random.default_rng(4))["bed"].to_numpy() == drawn["bed"].to_numpy()).all()
+
+
+def test_resample_draws_impacts_from_frames_with_few_beds_or_none():
+    level = ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), replicates=1)
+    few = _beds_frame(level.bootstrap_min_beds - 1)
+    counts = level.resample(few, np.random.default_rng(4)).groupby("vn_out").size()
+    assert counts.max() > 1 and len(counts) < len(few)                # rows with replacement
+    plain = few.drop(columns="bed")
+    assert len(level.resample(plain, np.random.default_rng(4))) == len(plain)
+
+
+def test_bed_bootstrap_interval_holds_a_value_the_impact_bootstrap_misses():
+    """Recordings on 12 beds whose packing shifts vn_out: the impact-by-impact bootstrap treats the beds'
+    shared shift as if every impact had drawn it anew, and its interval is too narrow."""
+    from rockpipe.diagnose.core import Diagnosis
+    truth, beds, n = 0.7, 12, 240
+    rng = np.random.default_rng(505)
+    table = pd.DataFrame({"v_in": rng.uniform(4, 12, n), "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], n),
+                          "omega_in": np.zeros(n)})
+    obs = pd.concat([BedSimulator(0.1)(_Setup(truth), table.iloc[b::beds], seed=9000 + b, bed_seed=9000 + b)
+                     .assign(bed=b) for b in range(beds)]).sort_index().drop(columns="status")
+    level = ImpactLevel(obs, _Setup(), simulator=BedSimulator(0.1), replicates=beds, grid_points=7)
+    diagnosis = Diagnosis(level, seed=1, bootstrap=60, refine=2)
+    checks = diagnosis._checks(obs)
+    cand = level.candidates()[0]
+    fit = diagnosis._grid_fit(cand, [cand], checks["observed_features"], checks["components"])
+    by_bed = diagnosis._bootstrap_interval(obs, fit, checks["components"], cand.allowed)
+    level.bootstrap_min_beds = beds + 1
+    by_impact = diagnosis._bootstrap_interval(obs, fit, checks["components"], cand.allowed)
+    assert not by_impact["low"] <= truth <= by_impact["high"]
+    assert by_bed["low"] <= truth <= by_bed["high"]
+    assert by_bed["high"] - by_bed["low"] > 2 * (by_impact["high"] - by_impact["low"])

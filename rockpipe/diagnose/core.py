@@ -52,7 +52,8 @@ REFINE = 5
 #: realisations, is the finer test of the same question, and since session 9 it alone decides where
 #: the level has one (the trajectory level; the check is still reported, ``realisation_rule``).
 MIN_REALISATION_P = 0.1
-#: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate.
+#: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate
+#: (a level may ask for more with a ``bootstrap_values`` attribute).
 BOOTSTRAP_VALUES = 7
 #: Standard errors of the pairwise PSIS-LOO difference by which a random-field ensemble must beat an
 #: explaining deterministic candidate to be named (:meth:`Diagnosis._choose`).
@@ -783,7 +784,8 @@ class Diagnosis:
         # the re-fit of a replicate only sees the evaluated values nearest the minimum (the bisection
         # steps crowd them there): the far grid values cost a re-featurisation each and never win
         i0 = int(np.argmin(dev))
-        keep = np.sort(np.argsort(np.abs(np.arange(len(grid)) - i0), kind="stable")[:BOOTSTRAP_VALUES])
+        n_keep = int(getattr(lv, "bootstrap_values", None) or BOOTSTRAP_VALUES)
+        keep = np.sort(np.argsort(np.abs(np.arange(len(grid)) - i0), kind="stable")[:n_keep])
         grid, grid_s, rvs = np.asarray(grid)[keep], [grid_s[k] for k in keep], [rvs[k] for k in keep]
         ests = []
         for _ in range(self.bootstrap):

@@ -361,6 +361,15 @@ class ImpactLevel:
     #: the usual bar for a clear difference (Sivula, Magnusson and Vehtari 2020 treat elpd_diff / SE as
     #: normal once the difference exceeds 4). Set in session 14, first recorded on seed 71.
     loo_improvement_ses = 2.0
+    #: Fewest beds (``bed`` column) over which :meth:`resample` draws whole beds instead of single
+    #: impacts. The impacts of one bed share its packing (see :attr:`bed_scatter`), so resampling them
+    #: one by one treats a bed's pattern as if every impact had drawn it anew, and the bootstrap
+    #: interval comes out too narrow; below this count a bed bootstrap has too few distinct resamples.
+    bootstrap_min_beds = 8
+    #: Evaluated values re-fitted in each bootstrap replicate (read by ``core``; its default is the 7
+    #: nearest the minimum): every one, since a resample of whole beds can move the minimum past the
+    #: nearest few, and re-featurising 576 impacts takes about 0.1 s.
+    bootstrap_values = 64
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
                  cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0,
@@ -956,7 +965,21 @@ class ImpactLevel:
         return ll
 
     def resample(self, observed: pd.DataFrame, rng) -> pd.DataFrame:
-        """Bootstrap resample of the recorded impacts (rows with replacement)."""
+        """Bootstrap resample of recorded or simulated impacts.
+
+        A frame spread over at least :attr:`bootstrap_min_beds` beds (its ``bed`` column) is resampled
+        by bed: as many beds as it has are drawn with replacement, each with all its impacts (a cluster
+        bootstrap, which keeps the bed-to-bed scatter in the resamples). Any other frame is resampled by
+        row. The beds are taken in the order they first appear, so two samples simulated on the same
+        beds (common random numbers) get the same beds from the same ``rng`` state.
+        """
+        if BED in observed:
+            beds = pd.unique(observed[BED])
+            if len(beds) >= self.bootstrap_min_beds:
+                rows = observed.groupby(BED, sort=False).indices
+                drawn = rng.integers(0, len(beds), len(beds))
+                take = np.concatenate([rows[beds[k]] for k in drawn])
+                return observed.iloc[take].reset_index(drop=True)
         return observed.iloc[rng.integers(0, len(observed), len(observed))].reset_index(drop=True)
 
     def _cells(self, df) -> np.ndarray:
