@@ -1092,3 +1092,42 @@ def test_bed_bootstrap_interval_holds_a_value_the_impact_bootstrap_misses():
     assert not by_impact["low"] <= truth <= by_impact["high"]
     assert by_bed["low"] <= truth <= by_bed["high"]
     assert by_bed["high"] - by_bed["low"] > 2 * (by_impact["high"] - by_impact["low"])
+
+
+def _damped_with_slower_vt(loss):
+    """Recordings of restitution 0.7 whose vt_out (and omega_out with it) is ``loss`` lower: a change no
+    catalogue mechanism of the stand-in makes."""
+    sim = BedSimulator(0.02)
+    table = _observed(240).drop(columns=["vt_out", "vn_out", "omega_out"])
+    obs = sim(_Setup(0.7), table, seed=3, bed_seed=99).drop(columns="status")
+    obs["vt_out"] *= 1.0 - loss
+    obs["omega_out"] = obs["vt_out"] / 0.3
+    return ImpactLevel(obs, _Setup(), simulator=sim, replicates=2)
+
+
+def test_a_fit_whose_checks_lean_together_does_not_explain(monkeypatch):
+    """The omnibus test of the fitted checks (``fit_omnibus_p``): a 13 % loss of vt_out beside the damping
+    leaves no check significant after the damping fit, and PSIS-LOO gains, but the vt_out and omega_out
+    checks all lean one way; without the rule the damping would be named."""
+    from rockpipe.diagnose.core import Diagnosis
+    level = _damped_with_slower_vt(0.13)
+    result, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5).run(level.observed)
+    damping = [c for c in result.candidates if c["mechanism"] == "contact_damping"][0]
+    assert damping["n_significant_after"] == 0 and damping["loo_improves"]
+    assert damping["omnibus_after"]["p"] < level.fit_omnibus_p and damping["omnibus_rule"] is False
+    assert result.verdict == "unexplained"
+    from rockpipe.diagnose.report import summary_text
+    assert "contact_damping" in summary_text(result) and "lean together (omnibus p" in summary_text(result)
+    monkeypatch.setattr(ImpactLevel, "fit_omnibus_p", None)
+    lenient, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5).run(level.observed)
+    assert lenient.verdict == "missing_physics" and lenient.mechanism["name"] == "contact_damping"
+    assert "omnibus_after" not in lenient.candidates[0]
+
+
+def test_a_right_fit_passes_the_omnibus_test_of_its_checks():
+    from rockpipe.diagnose.core import Diagnosis
+    level = _damped_with_slower_vt(0.0)
+    result, _ = Diagnosis(level, seed=0, refine=2, bootstrap=5).run(level.observed)
+    assert result.verdict == "missing_physics" and result.mechanism["name"] == "contact_damping"
+    damping = [c for c in result.candidates if c["mechanism"] == "contact_damping"][0]
+    assert damping["omnibus_after"]["p"] > 0.5 and damping["omnibus_rule"] is True

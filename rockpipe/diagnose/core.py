@@ -503,6 +503,16 @@ class Diagnosis:
             check = realisation_check(obs_f, [lv.features(p) for p in fitted.parts], [c.key for c in comps])
             entry["realisation_check"] = check
             entry["explains"] = bool(entry["explains"] and check["p"] >= MIN_REALISATION_P)
+        bar_p = getattr(lv, "fit_omnibus_p", None)
+        if bar_p is not None:
+            # a level without a goodness-of-fit test of its own asks the omnibus test of the fit's
+            # checks: a mechanism can match every stratified mean within its bar and still leave them
+            # leaning together (the impact level's denser boulder fitted as contact damping)
+            omnibus = self._omnibus(observed, fitted, comps, table1, rv)
+            if omnibus is not None:
+                entry["omnibus_after"] = omnibus
+                entry["omnibus_rule"] = bool(omnibus["p"] >= float(bar_p))
+                entry["explains"] = bool(entry["explains"] and entry["omnibus_rule"])
         gof, replicates = self._goodness_of_fit(observed, cand, est["estimate"], fit_f, rv, comps, chi2_1)
         if gof is not None:
             entry["goodness_of_fit"] = gof

@@ -361,6 +361,16 @@ class ImpactLevel:
     #: the usual bar for a clear difference (Sivula, Magnusson and Vehtari 2020 treat elpd_diff / SE as
     #: normal once the difference exceeds 4). Set in session 14, first recorded on seed 71.
     loo_improvement_ses = 2.0
+    #: Smallest p of the omnibus test of a fitted mechanism's checks (read by ``core``: the fit's
+    #: per-quantity checks taken together, :meth:`component_correlation`) for the mechanism to explain.
+    #: It stands in for the goodness-of-fit test the level cannot afford (a recording set is a DEM
+    #: campaign), so it has that test's bar (``core.MIN_GOF_P``). A denser boulder (out of the catalogue)
+    #: fitted as contact damping matched every stratified mean within its bar and passed the 2-SE
+    #: PSIS-LOO bar in recorded run 13 (+97.0, SE 36.3), with a deviance above the right fits' (70.7
+    #: against 26.8-49.2; 65-143 in runs 3-11). Set in session 15 before its recorded run. Development
+    #: sets (seed-71 conditions, new recordings): dense boulders x 2.3 and x 2.7 gave p 0.048 and 0.054
+    #: (both already unexplained by PSIS-LOO), a damping of 0.45 fitted right 0.55.
+    fit_omnibus_p = 0.05
     #: Fewest beds (``bed`` column) over which :meth:`resample` draws whole beds instead of single
     #: impacts. The impacts of one bed share its packing (see :attr:`bed_scatter`), so resampling them
     #: one by one treats a bed's pattern as if every impact had drawn it anew, and the bootstrap

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..report.html import Figure, HtmlReport, KeyValues, Note, Paragraph, Section, Table, figure_png
-from .core import LOO_DRAWS, DiagnosisResult, write_json
+from .core import LOO_DRAWS, MIN_GOF_P, DiagnosisResult, write_json
 from .impact import SIGNATURE
 
 log = logging.getLogger(__name__)
@@ -68,9 +68,37 @@ def summary_text(r: DiagnosisResult) -> str:
                 f"elpd difference (fitted - baseline) is {loo.get('elpd_diff', float('nan')):+.1f} "
                 f"(SE {loo.get('dse', float('nan')):.1f}).")
     closest = r.fit_after.get("closest_candidate")
-    return (lead + " No catalogued mechanism explains it" +
-            (f" (the closest, {closest}, still leaves {r.fit_after.get('n_significant', '?')} checks in "
-             f"disagreement)" if closest else "") + ": the missing physics is unexplained.")
+    entry = next((c for c in r.candidates if f"{c['mechanism']} @ {c['location']}" == closest), None)
+    why = why_not_explained(entry) if entry else f"still leaves {r.fit_after.get('n_significant', '?')} checks " \
+        "in disagreement"
+    return (lead + " No catalogued mechanism explains it" + (f" (the closest, {closest}, {why})" if closest else "")
+            + ": the missing physics is unexplained.")
+
+
+def why_not_explained(entry: dict) -> str:
+    """Why a modelled candidate (its entry in ``candidates``) does not explain the recordings, in words.
+
+    >>> why_not_explained({"n_significant_after": 0, "loo": {"elpd_diff": 97.0, "dse": 36.3}, "loo_improves": True,
+    ...                    "omnibus_after": {"p": 0.004}, "omnibus_rule": False})
+    'leaves no check in disagreement alone, but its checks lean together (omnibus p 0.004)'
+    >>> why_not_explained({"n_significant_after": 3, "loo": {"elpd_diff": 2.2, "dse": 43.7}, "loo_improves": False})
+    'still leaves 3 checks in disagreement; PSIS-LOO gains only +2.2 (SE 43.7)'
+    """
+    n = int(entry.get("n_significant_after") or 0)
+    reasons = [f"still leaves {n} check{'s' if n != 1 else ''} in disagreement"] if n else []
+    if entry.get("omnibus_rule") is False:
+        lean = f"its checks lean together (omnibus p {entry['omnibus_after']['p']:.2g})"
+        reasons.append(lean if n else "leaves no check in disagreement alone, but " + lean)
+    if entry.get("loo_improves") is False:
+        loo = entry.get("loo") or {}
+        reasons.append(f"PSIS-LOO gains only {loo.get('elpd_diff', float('nan')):+.1f} "
+                       f"(SE {loo.get('dse', float('nan')):.1f})")
+    gof = entry.get("goodness_of_fit")
+    if gof and gof.get("p") is not None and gof["p"] < MIN_GOF_P:
+        reasons.append(f"recordings simulated from its fit score better than these (goodness of fit p {gof['p']:.2g})")
+    if entry.get("edge_estimate"):
+        reasons.append("its estimate is at the edge of what can be simulated")
+    return "; ".join(reasons) or "leaves too much of the deviance"
 
 
 def _cdf_figure(level, samples):
@@ -197,6 +225,7 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
               "checks failing after": c.get("n_significant_after"),
               "elpd_diff (PSIS-LOO)": (c.get("loo") or {}).get("elpd_diff"),
               "goodness of fit p": (c.get("goodness_of_fit") or {}).get("p"),
+              "omnibus p after": (c.get("omnibus_after") or {}).get("p"),
               "realisation check p": (c.get("realisation_check") or {}).get("p"), "explains": c.get("explains")}
              for c in result.candidates]
     fit_rows = []
