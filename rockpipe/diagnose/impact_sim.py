@@ -132,7 +132,8 @@ IMPACT_MECHANISMS: dict[str, MechanismSpec] = {
         "contact_damping", "restitution", "-", 1.0, (0.1, 1.0),
         "Viscous dissipation at every contact (exact normal restitution e of LAMMPS' damping "
         "coeff_restitution, 1 = elastic Hertz-Mindlin): lowers vn_out and e_n, most at normal and "
-        "60 deg incidence, vt_out and omega_out little."),
+        "60 deg incidence, vt_out and omega_out little. A boulder heavier than described (outside "
+        "the catalogue) can look the same: check the boulder's mass before reading a damping."),
     "rolling_resistance": MechanismSpec(
         "rolling_resistance", "rolling_friction", "-", 0.0, (0.0, 1.0),
         "Rolling friction mu_roll at every contact (LAMMPS rolling sds, k_roll 1e9 N/m, gamma_roll "
