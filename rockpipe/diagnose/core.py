@@ -792,7 +792,8 @@ class Diagnosis:
         rng = np.random.default_rng(self.seed + 99)
         grid, grid_s, rvs, dev = fit.values, fit.samples, fit.realisation, fit.chi2
         # the re-fit of a replicate only sees the evaluated values nearest the minimum (the bisection
-        # steps crowd them there): the far grid values cost a re-featurisation each and never win
+        # steps crowd them there): the far grid values cost a re-featurisation each and rarely win
+        # (a level whose resamples can move the minimum far asks for more, ``bootstrap_values``)
         i0 = int(np.argmin(dev))
         n_keep = int(getattr(lv, "bootstrap_values", None) or BOOTSTRAP_VALUES)
         keep = np.sort(np.argsort(np.abs(np.arange(len(grid)) - i0), kind="stable")[:n_keep])

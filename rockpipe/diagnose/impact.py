@@ -368,8 +368,10 @@ class ImpactLevel:
     #: fitted as contact damping matched every stratified mean within its bar and passed the 2-SE
     #: PSIS-LOO bar in recorded run 13 (+97.0, SE 36.3), with a deviance above the right fits' (70.7
     #: against 26.8-49.2; 65-143 in runs 3-11). Set in session 15 before its recorded run. Development
-    #: sets (seed-71 conditions, new recordings): dense boulders x 2.3 and x 2.7 gave p 0.048 and 0.054
-    #: (both already unexplained by PSIS-LOO), a damping of 0.45 fitted right 0.55.
+    #: sets (seed-71 conditions, new recordings): dense boulders x 2.3, 2.5 and 2.7 gave p 0.048, 0.26 and
+    #: 0.054 (all three already unexplained by PSIS-LOO); right fits 0.44-0.55. Post hoc, run 13's dense
+    #: boulder gave 0.81: against that set the test is no help, and a heavier boulder stays a known
+    #: look-alike of contact damping (its signature says so).
     fit_omnibus_p = 0.05
     #: Fewest beds (``bed`` column) over which :meth:`resample` draws whole beds instead of single
     #: impacts. The impacts of one bed share its packing (see :attr:`bed_scatter`), so resampling them
