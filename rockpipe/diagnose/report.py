@@ -83,6 +83,8 @@ def why_not_explained(entry: dict) -> str:
     'leaves no check in disagreement alone, but its checks lean together (omnibus p 0.004)'
     >>> why_not_explained({"n_significant_after": 3, "loo": {"elpd_diff": 2.2, "dse": 43.7}, "loo_improves": False})
     'still leaves 3 checks in disagreement; PSIS-LOO gains only +2.2 (SE 43.7)'
+    >>> why_not_explained({"n_significant_after": 0, "loo": {"elpd_diff": -12.7, "dse": 34.2}, "loo_improves": False})
+    'it predicts no better than the baseline (PSIS-LOO -12.7, SE 34.2)'
     """
     n = int(entry.get("n_significant_after") or 0)
     reasons = [f"still leaves {n} check{'s' if n != 1 else ''} in disagreement"] if n else []
@@ -91,8 +93,9 @@ def why_not_explained(entry: dict) -> str:
         reasons.append(lean if n else "leaves no check in disagreement alone, but " + lean)
     if entry.get("loo_improves") is False:
         loo = entry.get("loo") or {}
-        reasons.append(f"PSIS-LOO gains only {loo.get('elpd_diff', float('nan')):+.1f} "
-                       f"(SE {loo.get('dse', float('nan')):.1f})")
+        diff, dse = loo.get("elpd_diff", float("nan")), loo.get("dse", float("nan"))
+        reasons.append(f"PSIS-LOO gains only {diff:+.1f} (SE {dse:.1f})" if diff > 0 else
+                       f"it predicts no better than the baseline (PSIS-LOO {diff:+.1f}, SE {dse:.1f})")
     gof = entry.get("goodness_of_fit")
     if gof and gof.get("p") is not None and gof["p"] < MIN_GOF_P:
         reasons.append(f"recordings simulated from its fit score better than these (goodness of fit p {gof['p']:.2g})")
