@@ -1092,6 +1092,11 @@ def test_bed_bootstrap_interval_holds_a_value_the_impact_bootstrap_misses():
     assert not by_impact["low"] <= truth <= by_impact["high"]
     assert by_bed["low"] <= truth <= by_bed["high"]
     assert by_bed["high"] - by_bed["low"] > 2 * (by_impact["high"] - by_impact["low"])
+    # every evaluated value is re-fitted (``bootstrap_values = "all"``), not only the 7 nearest the minimum
+    assert len(fit.values) > 7 and f"over the {len(fit.values)} evaluated values" in by_bed["interval"]
+    level.bootstrap_values = 7
+    assert "over the 7 evaluated values" in diagnosis._bootstrap_interval(obs, fit, checks["components"],
+                                                                         cand.allowed)["interval"]
 
 
 def _damped_with_slower_vt(loss):

@@ -53,7 +53,7 @@ REFINE = 5
 #: the level has one (the trajectory level; the check is still reported, ``realisation_rule``).
 MIN_REALISATION_P = 0.1
 #: Evaluated parameter values (nearest the deviance minimum) re-fitted in each bootstrap replicate
-#: (a level may ask for more with a ``bootstrap_values`` attribute).
+#: (a level may ask for another count, or ``"all"``, with a ``bootstrap_values`` attribute).
 BOOTSTRAP_VALUES = 7
 #: Standard errors of the pairwise PSIS-LOO difference by which a random-field ensemble must beat an
 #: explaining deterministic candidate to be named (:meth:`Diagnosis._choose`).
@@ -795,7 +795,8 @@ class Diagnosis:
         # steps crowd them there): the far grid values cost a re-featurisation each and rarely win
         # (a level whose resamples can move the minimum far asks for more, ``bootstrap_values``)
         i0 = int(np.argmin(dev))
-        n_keep = int(getattr(lv, "bootstrap_values", None) or BOOTSTRAP_VALUES)
+        n_keep = getattr(lv, "bootstrap_values", BOOTSTRAP_VALUES)
+        n_keep = len(grid) if n_keep == "all" else int(n_keep)
         keep = np.sort(np.argsort(np.abs(np.arange(len(grid)) - i0), kind="stable")[:n_keep])
         grid, grid_s, rvs = np.asarray(grid)[keep], [grid_s[k] for k in keep], [rvs[k] for k in keep]
         ests = []

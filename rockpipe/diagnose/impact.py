@@ -379,9 +379,9 @@ class ImpactLevel:
     #: interval comes out too narrow; below this count a bed bootstrap has too few distinct resamples.
     bootstrap_min_beds = 8
     #: Evaluated values re-fitted in each bootstrap replicate (read by ``core``; its default is the 7
-    #: nearest the minimum): every one, since a resample of whole beds can move the minimum past the
+    #: nearest the minimum): ``"all"``, since a resample of whole beds can move the minimum past the
     #: nearest few, and re-featurising 576 impacts takes about 0.1 s.
-    bootstrap_values = 64
+    bootstrap_values = "all"
 
     def __init__(self, observed: pd.DataFrame, setup, *, simulator=None, mechanisms=None, replicates: int = 2,
                  cache_dir=None, grid_points: int = 5, progress: bool = False, bed_seed: int = 0,
