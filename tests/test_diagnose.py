@@ -261,6 +261,10 @@ def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
     assert r.fit_after["chi2"] < r.fit_before["chi2"] and r.fit_after["loo"]["elpd_diff"] > 0
     html = (tmp_path / "report.html").read_text()
     assert "data:image/png;base64," in html and "contact_damping" in html
+    # the located checks with the units of their means, in report.json and in the page
+    units = {m["quantity"]: m["units"] for m in r.mismatch}
+    assert {units.get("vn_out", "m/s"), units.get("vt_out", "m/s")} == {"m/s"} and units.get("e_n", "-") == "-"
+    assert "<th>units</th>" in html and '<th class="num">standardized difference</th>' in html
 
 
 def test_impact_signature_tests_can_be_switched_off_and_are_checked(tmp_path):
@@ -308,6 +312,15 @@ def slope(tmp_path_factory):
 def _obs_zone(gen, zone, factor, seed):
     cand = [c for c in gen.candidates() if c.location == f"zone {zone}"][0]
     return gen.simulate(cand, factor, seed)
+
+
+def test_every_quantity_the_trajectory_level_checks_has_its_units(slope):
+    from rockpipe.diagnose.locate import QUANTITY_UNITS
+    path, level, gen = slope
+    obs = gen.simulate(None, None, 4242)
+    checked = {c.quantity for c in level.components(obs, level.simulate(None, None, 0))}
+    assert {"runout", "H_max", "Ec_max"} <= checked and checked <= set(QUANTITY_UNITS)
+    assert (QUANTITY_UNITS["Ec_max"], QUANTITY_UNITS["H_max"]) == ("kJ", "m")
 
 
 def test_trajectory_null_case_is_consistent(slope, tmp_path):

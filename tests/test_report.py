@@ -59,10 +59,32 @@ def test_html_is_self_contained_and_escaped(tmp_path):
     text = out.read_text()
     assert "<script" not in text and "&lt;script&gt;" in text
     assert "T &lt;b&gt;" in text and "x&amp;y" in text
-    assert "<td>1.25 m</td>" in text and "<td>-</td>" in text
+    assert "<td>1.25 m</td>" in text and '<td class="num">-</td>' in text
     assert text.count("data:image/png;base64,") == 1
     assert not re.search(r'(src|href)="(https?:)?//', text)        # nothing fetched from elsewhere
     assert 'class="note bad"' in text and 'href="#s1"' in text
+
+
+def test_number_columns_align_right_and_text_columns_left():
+    """A column of numbers (empty cells allowed) is marked ``num`` (right-aligned by the CSS); a column
+    with any text is not, header included."""
+    html = Table(["name", "value", "mixed"], [["a", 1.5, 2.0], ["b", None, "n/a"]]).html()
+    assert '<th>name</th><th class="num">value</th><th>mixed</th>' in html
+    assert '<td>a</td><td class="num">1.5</td><td>2</td>' in html
+    assert '<td>b</td><td class="num">-</td><td>n/a</td>' in html
+    assert '<td class="num">&lt; 1e-300</td>' in Table(["q"], [[0.5], ["< 1e-300"]]).html()   # a bound is a number
+    assert "th.num, td.num { text-align: right" in HtmlReport("T").render()
+
+
+def test_every_section_is_a_link_target_of_the_table_of_contents():
+    """Sections without an anchor get one from their title; two of one title get distinct ids."""
+    from rockpipe.report.html import slug
+    report = HtmlReport("T", sections=[Section("Fit before and after", []), Section("Map", []),
+                                       Section("Map", []), Section("Own", [], anchor="mine")])
+    text = report.render()
+    for target in ("fit-before-and-after", "map", "map-2", "mine"):
+        assert f'<a href="#{target}">' in text and f'<section id="{target}">' in text
+    assert slug("CDFs before and after") == "cdfs-before-and-after" and slug("!!") == "section"
 
 
 def test_records_tables_png_bytes_lists_and_footer(tmp_path):

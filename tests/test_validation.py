@@ -169,7 +169,7 @@ def test_report_page_has_the_sections_in_order_and_metrics_without_nan(tmp_path)
     assert re.findall(r"<h2>(.*?)</h2>", text) == ["Data sources", "Set-up", "Scores", "Empty", "Map"]
     assert "<h1>V &lt;1&gt;</h1>" in text and f"rockpipe {__version__}" in text
     assert "<li>Source &amp; co, doi 10.1/x</li>" in text and "<p>one</p><p>two</p>" in text
-    assert "<td>1.235</td>" in text and text.count("<td>-</td>") == 2          # 4 digits; missing cells
+    assert '<td class="num">1.235</td>' in text and text.count('<td class="num">-</td>') == 2  # 4 digits; missing
     assert text.count("data:image/png;base64,") == 1 and "<script" not in text
     assert read_metrics(tmp_path) == {"a": None, "b": 2}
 

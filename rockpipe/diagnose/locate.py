@@ -44,6 +44,19 @@ MIN_COUNT = 8
 MIN_EFFECT = 0.1
 
 
+#: Units of each checked quantity and of its means (``units`` of a report's mismatch entries): the
+#: recorded and derived impact outputs, the trajectory level's positions, heights, energies and shares
+#: of boulders, and ``"signature"``, a directional test (a projection of the standardized checks on a
+#: candidate's signature, without a unit).
+QUANTITY_UNITS = {
+    "vt_out": "m/s", "vn_out": "m/s", "omega_out": "rad/s", "e_n": "-", "slip": "m/s", "signature": "-",
+    "runout": "m", "lateral": "m", "lateral_spread": "m", "runout_dispersion": "m", "lateral_dispersion": "m",
+    "pass_beyond": "share", "stops_in_zone": "share", "crossed": "share",
+    "H_max": "m", "H_dispersion": "m", "Ec_max": "kJ", "speed": "m/s",
+    "crossing_lateral": "m", "crossing_dispersion": "m",
+}
+
+
 @dataclass(frozen=True)
 class Component:
     """One (quantity, stratum) of a level; ``binary`` for 0/1 indicators (counts, fractions).
@@ -493,7 +506,8 @@ def compare_components(obs: dict, sim: dict, components: list[Component], fdr: f
 def mismatch_list(table: pd.DataFrame) -> list[dict]:
     """The located mismatches (significant components), strongest first, as report entries."""
     sig = table[table["significant"]].sort_values("q")
-    return [{"quantity": r.quantity, "where": r.where, "effect_size": round(float(r.effect_size), 4),
+    return [{"quantity": r.quantity, "where": r.where, "units": QUANTITY_UNITS.get(r.quantity, ""),
+             "effect_size": round(float(r.effect_size), 4),
              "evidence": {"p": float(r.p), "q": float(r.q), "z": round(float(r.z), 3)},
              "mean_observed": float(r.mean_obs), "mean_simulated": float(r.mean_sim),
              "n_observed": int(r.n_obs), "n_simulated": int(r.n_sim)} for r in sig.itertuples()]

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..report.html import Figure, HtmlReport, KeyValues, Note, Paragraph, Section, Table, figure_png
-from .core import LOO_DRAWS, MIN_GOF_P, DiagnosisResult, write_json
+from .core import FDR, LOO_DRAWS, MIN_GOF_P, DiagnosisResult, write_json
 from .impact import SIGNATURE
 
 log = logging.getLogger(__name__)
@@ -29,7 +29,7 @@ def summary_text(r: DiagnosisResult) -> str:
         omnibus = r.fit_before.get("omnibus")
         return (f"The recordings are consistent with the {r.level}-level model: none of the "
                 f"{r.fit_before.get('n_components', 0)} stratified checks disagrees at a false-discovery rate of "
-                f"1 %." + (f" {omnibus_text(omnibus)}" if omnibus else "")
+                f"{100 * FDR:g} %." + (f" {omnibus_text(omnibus)}" if omnibus else "")
                 + (f" {detection_text(r.fit_before['detection'])}" if r.fit_before.get("detection") else "")
                 + (f" {calibration_text(r.calibration)}" if r.calibration else ""))
     # the strongest check of a measured quantity leads: a directional test's means are projections on a
@@ -132,35 +132,75 @@ def _cdf_figure(level, samples):
     return figure_png(fig, dpi=90)
 
 
+#: Axis labels of the residual panels whose strata name their covariate (``"alpha_in in [25, 35)"``).
+PANEL_LABELS = {"alpha_in": "incidence angle alpha_in [deg]", "v_in": "incident speed v_in [m/s]",
+                "omega_in": "incident spin omega_in [rad/s]", "boulder_radius": "boulder radius [m]",
+                "zone": "zone (id)"}
+
+
+def residual_panel(where: str, default: str) -> str | None:
+    """The panel of a stratum in the residual figure: its covariate, ``"zone"``, else ``default``.
+
+    One panel per covariate, so strata of different covariates (and units) never share an axis. The
+    whole sample (``"all"``) and the per-release strata have no place along a covariate: None (they
+    are in the mismatch table).
+
+    >>> residual_panel("alpha_in in [25, 35)", "s"), residual_panel("zone 2", "s"), residual_panel("line L1", "s")
+    ('alpha_in', 'zone', 's')
+    >>> residual_panel("all", "s") is None and residual_panel("line L1, release 2", "s") is None
+    True
+    """
+    if " in [" in where:
+        return where.split(" in [")[0]
+    if where.startswith("zone "):
+        return "zone"
+    if where == "all" or where.startswith("release ") or ", release " in where:
+        return None
+    return default
+
+
 def _residual_figure(samples, covariate_label):
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
     t0, t1 = samples["table_before"], samples.get("table_after")
     if t0 is None or not len(t0):
         return None
-    fig, ax = plt.subplots(figsize=(8, 3.6))
-    qs = list(dict.fromkeys(t0["quantity"]))
-    for j, q in enumerate(qs):
-        m = (t0["quantity"] == q) & np.isfinite(t0["position"])
-        if not m.any():
-            continue
-        ax.plot(t0.loc[m, "position"], t0.loc[m, "z"], "o--", color=f"C{j % 10}", label=f"{q} baseline", ms=4)
-        if t1 is not None:
-            m1 = (t1["quantity"] == q) & np.isfinite(t1["position"])
-            ax.plot(t1.loc[m1, "position"], t1.loc[m1, "z"], "s-", color=f"C{j % 10}", alpha=0.6, ms=4,
-                    label=f"{q} fitted")
-    ax.axhline(0, color="k", lw=0.8)
-    for v in (-3, 3):
-        ax.axhline(v, color="grey", lw=0.6, ls=":")
-    ax.set_xlabel(covariate_label)
-    ax.set_ylabel("z = (observed - simulated) / SE")
-    ax.legend(fontsize=7, ncol=2)
-    ax.set_title("Standardized residuals of the stratified checks against the locating covariate")
+    tables = [(t0, "baseline", "o--", 1.0)] + ([(t1, "fitted", "s-", 0.6)] if t1 is not None else [])
+    panel_of = {w: residual_panel(w, covariate_label) for t, *_ in tables for w in t["where"]}
+    placed = t0[np.isfinite(t0["position"].to_numpy(float)) & t0["where"].map(panel_of).notna()]
+    panels = list(dict.fromkeys(panel_of[w] for w in placed["where"]))
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(2.0 + 3.4 * len(panels), 3.6), sharey=True, squeeze=False)
+    qs = list(dict.fromkeys(placed["quantity"]))
+    colour = {q: plt.get_cmap("tab20" if len(qs) > 10 else "tab10")(j) for j, q in enumerate(qs)}
+    for ax, panel in zip(axes[0], panels):
+        for t, _, style, alpha in tables:
+            here = t[np.isfinite(t["position"].to_numpy(float)) & (t["where"].map(panel_of) == panel)]
+            for q in qs:
+                rows = here[here["quantity"] == q].sort_values("position")
+                if len(rows):
+                    ax.plot(rows["position"], rows["z"], style, color=colour[q], alpha=alpha, ms=4)
+        if panel == "zone":
+            ax.set_xticks(sorted(set(placed.loc[placed["where"].map(panel_of) == "zone", "position"])))
+        ax.axhline(0, color="k", lw=0.8)
+        for v in (-3, 3):
+            ax.axhline(v, color="grey", lw=0.6, ls=":")
+        ax.set_xlabel(PANEL_LABELS.get(panel, panel), fontsize=8)
+    axes[0][0].set_ylabel("z = (observed - simulated) / SE")
+    # colour: the quantity; line style: the model
+    handles = [Line2D([], [], color=colour[q], lw=2, label=q) for q in qs]
+    handles += [Line2D([], [], color="0.3", ls=style[1:], marker=style[0], alpha=alpha, label=label)
+                for _, label, style, alpha in tables]
+    fig.legend(handles=handles, fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle("Standardized residuals of the stratified checks, by covariate (dotted: z = +/- 3)")
+    fig.tight_layout()
     return figure_png(fig, dpi=90)
 
 
 def _map_figure(level, samples, result):
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(9, 4.2))
+    fig, ax = plt.subplots(figsize=(11, 4.2))
     if level.dem is not None:
         xc, yc = level.dem.spec.centres()
         cs = ax.contour(xc, yc, level.dem.data, levels=15, colors="0.7", linewidths=0.6)
@@ -170,16 +210,25 @@ def _map_figure(level, samples, result):
             zx, zy = zr.spec.centres()
             ax.contourf(zx, zy, zr.data, levels=np.arange(np.nanmin(zr.data) - 0.5, np.nanmax(zr.data) + 1),
                         cmap="Pastel1", alpha=0.35)
-    for key, style, lab in (("baseline", dict(c="C0", s=3, alpha=0.25), "baseline stops"),
-                            ("fitted", dict(c="C3", s=3, alpha=0.25), "fitted-model stops"),
-                            ("observed", dict(c="k", s=6, marker="x"), "recorded stops")):
+            gx, gy = np.meshgrid(zx, zy)
+            for z in np.unique(zr.data[np.isfinite(zr.data)]):
+                here = zr.data == z
+                ax.text(gx[here].mean(), gy[here].mean(), f"zone {z:g}", fontsize=8, color="0.35",
+                        ha="center", va="center")
+    for key, style, lab in (("baseline", dict(c="C0", s=4, alpha=0.3), "baseline stops"),
+                            ("fitted", dict(c="C3", s=5, alpha=0.5), "fitted-model stops"),
+                            ("observed", dict(c="k", s=14, marker="x", linewidths=0.8), "recorded stops")):
         smp = samples.get(key)
         if smp is not None and len(smp.stops):
             ax.scatter(smp.stops["x"], smp.stops["y"], label=lab, **style)
     for name, pts in zip(level.line_names, level.line_points):
         p = np.asarray(pts)
         ax.plot(p[:, 0], p[:, 1], "m-", lw=1)
-        ax.annotate(name, p[-1], fontsize=7, color="m")
+        label_at = p[np.argmax(p[:, 1])]           # the upper end, kept inside the terrain below
+        if level.dem is not None:
+            xc, yc = level.dem.spec.centres()
+            label_at = (np.clip(label_at[0], xc[0], xc[-1]), np.clip(label_at[1], yc[0], yc[-1]))
+        ax.annotate(name, label_at, xytext=(2, -9), textcoords="offset points", fontsize=8, color="m")
     o = level._origin
     ax.plot(*o, "k^", ms=8, label="release")
     cand = samples.get("candidate")
@@ -193,7 +242,7 @@ def _map_figure(level, samples, result):
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("Stop points: recordings, baseline and fitted model (zones shaded)")
     return figure_png(fig, dpi=90)
 
@@ -208,18 +257,23 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
     figs = []
     cdf = _cdf_figure(level, samples)
     if cdf:
-        figs.append(("CDFs before and after", cdf))
-    cov = "distance along the slope s [m] (lines: their position)" if level.name == "trajectory" else \
-        "covariate of the stratum (mid-bin value; alpha_in [deg], v_in [m/s], omega_in [rad/s], radius [m])"
+        figs.append(("CDFs before and after", cdf, "Each recorded quantity: the recordings (black), the baseline "
+                     "model (dashed) and the model with the named mechanism fitted (red)."))
+    cov = "distance along the slope s [m] (lines: their position)" if level.name == "trajectory" else "stratum"
     res = _residual_figure(samples, cov)
     if res:
-        figs.append(("Residuals against the locating covariate", res))
+        figs.append(("Residuals against the locating covariate", res,
+                     "The z of each stratified check at the middle of its stratum, before (baseline) and after "
+                     "(fitted); the checks of the whole sample and of single releases are in the mismatch table."))
     if level.name == "trajectory":
-        figs.append(("Map", _map_figure(level, samples, result)))
+        figs.append(("Map", _map_figure(level, samples, result), "Stop points of the recordings and of both "
+                     "models over the terrain's contours [m], the zones shaded and numbered, the evaluation lines "
+                     "in magenta."))
     mism = [{"quantity": "directional test" if m["quantity"] == SIGNATURE else m["quantity"],
              "where": f"along the signature of {m['where']}" if m["quantity"] == SIGNATURE else m["where"],
-             "effect size": m["effect_size"],
-             "observed": m["mean_observed"], "simulated": m["mean_simulated"], "q": m["evidence"]["q"]}
+             "units": m.get("units") or "-", "standardized difference": m["effect_size"],
+             "observed mean": m["mean_observed"], "simulated mean": m["mean_simulated"],
+             "q": m["evidence"]["q"] or "< 1e-300"}       # an underflowed q-value is no certainty
             for m in result.mismatch]
     cands = [{"rank": c["rank"] if c["rank"] is not None else "moved from " + c["location_search"]["moved_from"],
               "mechanism": c["mechanism"], "location": c["location"],
@@ -248,9 +302,10 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
         fit.append(Paragraph(f"PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE "
                              f"{loo['dse']:.2f}; {_pareto_text(loo)}."))
     sections = [
-        Section("Located mismatch", [Table.from_records(mism, ["quantity", "where", "effect size", "observed",
-                                                               "simulated", "q"], digits=4)]
-                if mism else [Paragraph("none")]),
+        Section("Located mismatch", [Table.from_records(mism, digits=4, caption=(
+            f"The checks that disagree at a false-discovery rate of {100 * FDR:g} %, strongest first. The "
+            "standardized difference is (observed - simulated mean) / simulated sd; a directional test's means "
+            "are projections on a candidate's signature."))] if mism else [Paragraph("none")]),
         Section("Mechanism", mechanism),
         Section("Candidates", [Table.from_records(cands, list(cands[0]) if cands else [], digits=4)]),
         Section("Fit before and after", fit),
@@ -261,7 +316,7 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
         sections.append(Section("What these recordings can resolve", [
             Paragraph(detection_text(result.fit_before["detection"])),
             Table.from_records(detection_rows(result.fit_before["detection"]), digits=4)]))
-    sections += [Section(title, [Figure.from_png(img, alt=title)]) for title, img in figs]
+    sections += [Section(title, [Figure.from_png(img, caption=caption, alt=title)]) for title, img, caption in figs]
     report = HtmlReport(f"Mismatch diagnosis ({result.level} level)",
                         summary=[Note(f"Verdict: {result.verdict}. {summary_text(result)}",
                                       bad=result.verdict != "consistent")],
@@ -325,7 +380,8 @@ def detection_rows(d: dict) -> list[dict]:
     """Rows of the detection-limit table of the HTML report."""
     return [{"mechanism": name, "parameter": e["parameter"], "absent": e["baseline"],
              "detectable beyond": "not within the probes" if e["limit"] is None else e["limit"],
-             "expected z at the probes": ", ".join(f"{p['value']:.4g}: {p['expected_z']:.1f}" for p in e["probes"]),
+             "expected z at the probes": ", ".join(f"{p['value']:.4g}{' (check)' if p.get('checked') else ''}: "
+                                                   f"{p['expected_z']:.1f}" for p in e["probes"]),
              "z needed": e["z_needed"]} for name, e in d.items()]
 
 

@@ -34,12 +34,15 @@ h1 { border-bottom: 2px solid #444; padding-bottom: .2em; }
 h2 { border-bottom: 1px solid #bbb; margin-top: 2em; }
 .subtitle { color: #555; margin-top: -.6em; }
 .summary { background: #f3f6fa; border: 1px solid #c9d6e6; padding: .6em 1.2em; border-radius: 4px; }
+.summary h2 { margin-top: .3em; }
+nav ol { margin-top: 1em; }
 .note { background: #fff6e0; border-left: 4px solid #e0a800; padding: .4em .8em; margin: .8em 0; }
 .note.bad { background: #fdecec; border-left-color: #c0392b; }
 table { border-collapse: collapse; margin: .8em 0; font-size: 92%; }
-th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
+th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: left; }
 th { background: #eee; }
-td:first-child, th:first-child { text-align: left; }
+th.num, td.num { text-align: right; font-variant-numeric: tabular-nums; }
+td.num { white-space: nowrap; }
 table.kv td:first-child { font-weight: 600; background: #fafafa; }
 figure { margin: 1em 0; }
 figure img { max-width: 100%; border: 1px solid #ddd; }
@@ -202,9 +205,14 @@ class Table:
                    caption, digits)
 
     def html(self) -> str:
-        head = "".join(f"<th>{_e(c)}</th>" for c in self.columns)
-        body = "".join("<tr>" + "".join(f"<td>{_e(fmt(v, self.digits))}</td>" for v in row) + "</tr>"
-                       for row in self.rows)
+        # a column of numbers (and empty cells) is right-aligned, so its digits line up; text reads
+        # from the left
+        num = [any(_is_number(r[j]) for r in self.rows) and all(_is_number(r[j]) or r[j] is None for r in self.rows)
+               for j in range(len(self.columns))]
+        cls = [' class="num"' if n else "" for n in num]
+        head = "".join(f"<th{k}>{_e(c)}</th>" for c, k in zip(self.columns, cls))
+        body = "".join("<tr>" + "".join(f"<td{k}>{_e(fmt(v, self.digits))}</td>" for v, k in zip(row, cls))
+                       + "</tr>" for row in self.rows)
         cap = f"<caption>{_e(self.caption)}</caption>" if self.caption else ""
         return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
@@ -212,6 +220,24 @@ class Table:
 def _py(v):
     """numpy scalars -> Python scalars (for fmt)."""
     return v.item() if hasattr(v, "item") else v
+
+
+def _is_number(v) -> bool:
+    """A number, or a bound written as text (``"< 1e-300"``): a cell of a right-aligned column."""
+    if isinstance(v, str):
+        import re
+        return re.fullmatch(r"[<>]=? ?[-+]?[0-9.]+(e[-+]?[0-9]+)?", v.strip()) is not None
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def slug(title: str) -> str:
+    """An HTML id from a section title: lower case, runs of other characters as one ``-``.
+
+    >>> slug("Fit before and after (PSIS-LOO)")
+    'fit-before-and-after-psis-loo'
+    """
+    import re
+    return re.sub(r"[^a-z0-9]+", "-", str(title).lower()).strip("-") or "section"
 
 
 @dataclass
@@ -249,15 +275,23 @@ class Figure:
 
 @dataclass
 class Section:
-    """A titled section: a list of blocks rendered in order."""
+    """A titled section: a list of blocks rendered in order.
+
+    ``anchor``: its HTML id, the target of the report's table of contents; default :func:`slug` of the
+    title.
+    """
 
     title: str
     blocks: list = field(default_factory=list)
     anchor: str = ""
 
-    def html(self) -> str:
-        anchor = f' id="{_e(self.anchor)}"' if self.anchor else ""
-        return f"<section{anchor}><h2>{_e(self.title)}</h2>" + "".join(b.html() for b in self.blocks) + "</section>"
+    def __post_init__(self):
+        self.anchor = self.anchor or slug(self.title)
+
+    def html(self, anchor: str | None = None) -> str:
+        """The section; ``anchor`` replaces its id (the report's, unique among its sections)."""
+        return (f'<section id="{_e(anchor or self.anchor)}"><h2>{_e(self.title)}</h2>'
+                + "".join(b.html() for b in self.blocks) + "</section>")
 
 
 @dataclass
@@ -282,12 +316,16 @@ class HtmlReport:
         sub = f'<p class="subtitle">{_e(self.subtitle)}</p>' if self.subtitle else ""
         summary = ('<div class="summary"><h2>Summary</h2>' + "".join(b.html() for b in self.summary) + "</div>"
                    if self.summary else "")
-        toc = ""
-        if self.sections:
-            toc = "<nav><ol>" + "".join(
-                f'<li><a href="#{_e(s.anchor)}">{_e(s.title)}</a></li>' if s.anchor else f"<li>{_e(s.title)}</li>"
-                for s in self.sections) + "</ol></nav>"
-        body = "".join(s.html() for s in self.sections)
+        # two sections of one title get ids -2, -3... (a link must lead to its own section)
+        ids = []
+        for sec in self.sections:
+            anchor, k = sec.anchor, 2
+            while anchor in ids:
+                anchor, k = f"{sec.anchor}-{k}", k + 1
+            ids.append(anchor)
+        toc = ("<nav><ol>" + "".join(f'<li><a href="#{_e(a)}">{_e(s.title)}</a></li>' for s, a in zip(self.sections, ids))
+               + "</ol></nav>") if self.sections else ""
+        body = "".join(s.html(a) for s, a in zip(self.sections, ids))
         if self.footer:
             body += '<footer class="footer">' + "".join(b.html() for b in self.footer) + "</footer>"
         return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'

@@ -301,7 +301,7 @@ def run_impact(out_dir, observed: pd.DataFrame, setup: dict, *, seed: int = 0, r
             "top_candidates": int(top_candidates), "refine": int(refine), "setup": setup,
             "setup_toml": str(setup_path), "observed_csv": str(out / "observed.csv"),
             "assumptions": list(assumptions),
-            "mismatch": [{k: m.get(k) for k in ("quantity", "where", "effect_size", "mean_observed",
+            "mismatch": [{k: m.get(k) for k in ("quantity", "where", "units", "effect_size", "mean_observed",
                                                 "mean_simulated")} for m in res.mismatch],
             "mechanism": res.mechanism, "parameters": res.parameters,
             "candidates": [{k: c.get(k) for k in ("rank", "mechanism", "location", "share_explained")}
