@@ -953,7 +953,7 @@ def test_recordings_at_the_detection_limit_give_the_z_it_needs(monkeypatch, rho)
     entry = limits["contact_damping"]
     limit = entry["limit"]
     assert entry["z_needed"] == 4.0 and 0.55 < limit < 1.0, entry
-    near = min(entry["probes"], key=lambda p: abs(p["value"] - 1.0))
+    near = min((p for p in entry["probes"] if not p.get("checked")), key=lambda p: abs(p["value"] - 1.0))
     assert near["expected_z"] > 4.0
     name = f"contact_damping {near['value']:.4g}"
     at_limit, at_base = [], []
@@ -986,8 +986,10 @@ def test_probe_noise_is_the_whole_sampling_covariance_of_probe_and_reference():
 
 def test_more_recordings_resolve_a_smaller_change(monkeypatch):
     """The limit comes from the recordings' count and beds: four times the recordings move it toward the
-    baseline; the recordings' values do not enter it (simulations only)."""
+    baseline; the recordings' values do not enter it (simulations only). Without the checks of the limit:
+    the stand-in's response is straight, and a check adds its simulation's noise (about 1 in z)."""
     monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    monkeypatch.setattr(ImpactLevel, "limit_checks", 0)
     sim = PatternSimulator(PATTERN_BED_SD)
     few = ImpactLevel(_even_observed(5, n=120, sim=sim), _Setup(), simulator=sim, replicates=3)
     many = ImpactLevel(_even_observed(5, n=480, sim=sim), _Setup(), simulator=sim, replicates=3)
@@ -1136,3 +1138,64 @@ def test_a_right_fit_passes_the_omnibus_test_of_its_checks():
     assert result.verdict == "missing_physics" and result.mechanism["name"] == "contact_damping"
     damping = [c for c in result.candidates if c["mechanism"] == "contact_damping"][0]
     assert damping["omnibus_after"]["p"] > 0.5 and damping["omnibus_rule"] is True
+
+
+def test_every_quantity_the_impact_level_checks_has_its_units():
+    """``locate.QUANTITY_UNITS`` (the ``units`` of a report's mismatch entries) names every output, the
+    derived slip and the directional tests."""
+    from rockpipe.diagnose.impact import OUTPUTS, SIGNATURE
+    from rockpipe.diagnose.locate import QUANTITY_UNITS
+    level = ImpactLevel(_observed(), _Setup(), simulator=BedSimulator(), replicates=1)
+    checked = {c.quantity for c in level.components(level.observed, level.simulate(None, None, 0))}
+    assert {"vn_out", SIGNATURE} <= checked
+    assert checked | set(OUTPUTS) | {"slip"} <= set(QUANTITY_UNITS)
+    assert QUANTITY_UNITS["vn_out"] == "m/s" and QUANTITY_UNITS["omega_out"] == "rad/s"
+
+
+class LateSimulator(PatternSimulator):
+    """A PatternSimulator whose damping acts late: the vn_out coefficient barely moves down to restitution
+    0.55 and falls steeply after it (as a soil layer is felt only once it is thin): 1 - 0.9 x^8, x the
+    way from 1 to 0.145."""
+
+    def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
+        late = 1.0 - 0.9 * ((1.0 - setup.restitution) / 0.855) ** 8
+        return super().__call__(_Setup(late), conditions, seed=seed, bed_seed=bed_seed)
+
+
+def test_a_limit_interpolated_across_a_wide_step_is_checked_by_a_simulation_at_it(monkeypatch):
+    """The probes of a late response (z about 1 at restitution 0.55, far above the bar at 0.145) put a
+    straight-line limit where the response is still low; the checks simulate there and move the limit to
+    where the expected z reaches the bar, and the probes list the checks."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    sim = LateSimulator(PATTERN_BED_SD)
+    level = ImpactLevel(_pattern_observed(1), _Setup(), simulator=sim, replicates=3)
+    monkeypatch.setattr(ImpactLevel, "limit_checks", 0)
+    plain = level.detection_limits(4.0)["contact_damping"]
+    monkeypatch.setattr(ImpactLevel, "limit_checks", 2)
+    checked = level.detection_limits(4.0)["contact_damping"]
+    far = max(plain["probes"], key=lambda p: abs(p["value"] - 1.0))
+    assert far["expected_z"] > ImpactLevel.limit_check_ratio * 4.0 and not any(p.get("checked") for p in plain["probes"])
+    checks = [p for p in checked["probes"] if p.get("checked")]
+    assert 1 <= len(checks) <= 2 and all(far["value"] < c["value"] <= plain["limit"] + 1e-9 for c in checks), checked
+    assert checked["limit"] < plain["limit"] - 0.05               # the limit moves away from the baseline
+    # the oracle: a fresh simulation's strongest directional test expects far less than the bar at the
+    # straight-line limit, and about the bar at the checked one
+    weights = level.signature_weights()
+    sd = _test_sd(level, weights)
+    cand = level.candidates()[0]
+    assert level._expected_z_at(cand, plain["limit"], 4242, weights, sd) < 0.5 * 4.0
+    z_at = level._expected_z_at(cand, checked["limit"], 4242, weights, sd)
+    assert 0.6 * 4.0 < z_at < 1.6 * 4.0, (z_at, checked)
+
+
+def _test_sd(level, weights):
+    """The directional tests' standard deviations, as detection_limits computes them."""
+    from rockpipe.diagnose.impact import SIGNATURE
+    from rockpipe.diagnose.locate import Realisations
+    base = level.simulate(None, None, 0)
+    comps = level.components(level.observed, base)
+    feats, rv = level.features(base), level.bed_variance(base, comps)
+    bed_var = rv.var if isinstance(rv, Realisations) else (rv or {})
+    n_o, n_s = len(level.observed), len(base)
+    return {name: float(np.sqrt(np.var(feats[(SIGNATURE, name)], ddof=1) * (1 / n_o + 1 / n_s)
+                                + bed_var.get((SIGNATURE, name), 0.0))) for name in weights}

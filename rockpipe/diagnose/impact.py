@@ -57,6 +57,9 @@ MAX_LEVELS = 6
 REPLICATE_SEED_STEP = 100_000
 #: Recorded conditions simulated on each scatter bed, at least (:meth:`ImpactLevel._scatter_conditions`).
 SCATTER_CONDITIONS = 192
+#: A check of a detection limit (:meth:`ImpactLevel._checked_limit`) whose expected z is within this
+#: fraction of the z needed confirms the limit: the checks stop.
+LIMIT_CONFIRMED = 0.25
 #: Recording resolution of the reflected velocities [m/s] and spin [rad/s] (standard deviation of a
 #: Gaussian recording error) added to the predictive covariance of the PSIS-LOO scores.
 RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
@@ -373,6 +376,13 @@ class ImpactLevel:
     #: boulder gave 0.81: against that set the test is no help, and a heavier boulder stays a known
     #: look-alike of contact damping (its signature says so).
     fit_omnibus_p = 0.05
+    #: Simulations that check a detection limit (:meth:`detection_limits`), at most, per mechanism.
+    limit_checks = 2
+    #: A limit is checked by a simulation at it when the probe beyond it expects more than this multiple
+    #: of the z needed: the linear interpolation then spans a step whose shape no simulation has seen.
+    #: Set in session 16 after run 14: its soil_depth limit, 1.727 m, was interpolated between probes
+    #: at 2.025 m (expected z 0) and 0.4725 m (23.5), and a 1.615 m layer drawn beyond it went unseen.
+    limit_check_ratio = 2.0
     #: Fewest beds (``bed`` column) over which :meth:`resample` draws whole beds instead of single
     #: impacts. The impacts of one bed share its packing (see :attr:`bed_scatter`), so resampling them
     #: one by one treats a bed's pattern as if every impact had drawn it anew, and the bootstrap
@@ -878,25 +888,89 @@ class ImpactLevel:
         rv = self.bed_variance(base, comps)
         bed_var = rv.var if isinstance(rv, Realisations) else (rv or {})
         n_o, n_s = max(len(self.observed), 1), len(base)
-        out = {}
+        out, cand_of, test_sd = {}, {}, {}
         for cand, probe, shift, noise in self._probe_shifts:
             entry = out.setdefault(cand.mechanism, {"parameter": cand.parameter, "units": cand.units,
                                                     "baseline": cand.baseline, "probes": []})
+            cand_of[cand.mechanism] = cand
             name = f"{cand.mechanism} {probe:.4g}"
             if name not in weights:
                 continue
             key = (SIGNATURE, name)
             u = np.asarray(feats[key], float)
             sd = float(np.sqrt(u.var(ddof=1) * (1.0 / n_o + 1.0 / n_s) + float(bed_var.get(key, 0.0))))
+            test_sd[name] = sd
             ez = directional_expected_z(shift, noise, sigma, sd) if sd > 0 else 0.0
             entry["probes"].append({"value": round(probe, 6), "expected_z": round(float(ez), 3)})
-        for entry in out.values():
-            values = [p["value"] for p in entry["probes"]]
-            limit = detection_limit(values, [p["expected_z"] for p in entry["probes"]], entry["baseline"],
-                                    z_needed)
+        for mechanism, entry in out.items():
+            limit = self._checked_limit(cand_of[mechanism], entry, weights, test_sd, z_needed)
             entry["limit"] = None if limit is None else round(limit, 6)
             entry["z_needed"] = round(float(z_needed), 3)
         return out
+
+    def _checked_limit(self, cand, entry: dict, weights: dict, test_sd: dict, z_needed: float) -> float | None:
+        """The detection limit of ``entry``'s probes, checked by simulations at it where they are far apart.
+
+        Interpolated linearly (:func:`rockpipe.diagnose.locate.detection_limit`), a limit between a probe
+        that expects little and one that expects far more than ``z_needed`` (:attr:`limit_check_ratio`)
+        assumes a straight response over a step no simulation has seen; a response that rises late (a
+        layer felt only once it is thin) makes such a limit optimistic. The mechanism is then simulated
+        at the limit (seed ``1000 (k + 1) + 100 + i``, ``k`` the candidate's index), its expected z
+        (:meth:`_expected_z_at`) joins the probes as a ``checked`` one, and the limit is interpolated
+        again, up to :attr:`limit_checks` times, or until a check lands within :data:`LIMIT_CONFIRMED` of
+        ``z_needed``. A later check, between two values that both expect
+        some z, is placed where log z interpolates to ``z_needed`` (it converges on a late response
+        where the straight line creeps); the limit reported stays the straight-line one over every
+        probe and check.
+        """
+        probes, base = entry["probes"], entry["baseline"]
+        k = [c.mechanism for c in self.candidates()].index(cand.mechanism)
+        limit = None
+        for i in range(int(self.limit_checks) + 1):
+            probes.sort(key=lambda p: abs(p["value"] - base))
+            limit = detection_limit([p["value"] for p in probes], [p["expected_z"] for p in probes], base,
+                                    z_needed)
+            if limit is None or i == int(self.limit_checks):
+                break
+            beyond = [p for p in probes if abs(p["value"] - base) > abs(limit - base) + 1e-12]
+            if not beyond or beyond[0]["expected_z"] <= self.limit_check_ratio * z_needed:
+                break
+            below = ([p for p in probes if abs(p["value"] - base) <= abs(limit - base) + 1e-12]
+                     or [{"value": base, "expected_z": 0.0}])[-1]
+            at = limit
+            if 0.0 < below["expected_z"] < z_needed:
+                # the bracket's ends both expect something: interpolate log z, the straight line of a
+                # response that grows by a factor per step (a straight line in z stays optimistic)
+                f = np.log(z_needed / below["expected_z"]) / np.log(beyond[0]["expected_z"] / below["expected_z"])
+                at = below["value"] + f * (beyond[0]["value"] - below["value"])
+            ez = self._expected_z_at(cand, at, 1000 * (k + 1) + 100 + i, weights, test_sd)
+            probes.append({"value": round(float(at), 6), "expected_z": round(ez, 3), "checked": True})
+            if abs(ez / z_needed - 1.0) <= LIMIT_CONFIRMED:
+                # the check lands on the bar within its own noise (about 1 in z): a further check would
+                # move the limit by noise only
+                probes.sort(key=lambda p: abs(p["value"] - base))
+                limit = detection_limit([p["value"] for p in probes], [p["expected_z"] for p in probes], base,
+                                        z_needed)
+                break
+        return limit
+
+    def _expected_z_at(self, cand, value: float, seed: int, weights: dict, test_sd: dict) -> float:
+        """Expected z of the strongest of ``cand``'s directional tests, were the recordings at ``value`` [-].
+
+        The shift of the component means from the reference baseline (seed :data:`SIGNATURE_BASE_SEED`,
+        as the probes) to a simulation at ``value``, weighed by each of the mechanism's fixed test
+        directions and divided by that test's standard deviation: a fixed direction's weighted shift is
+        unbiased by the simulation's noise, so no correction is needed (unlike a probe's own direction,
+        :func:`rockpipe.diagnose.locate.directional_expected_z`).
+        """
+        keys = [c.key for c in self._base_components()]
+        ref = self._component_means(self.simulate(None, None, SIGNATURE_BASE_SEED), keys)
+        shift = np.nan_to_num(self._component_means(self.simulate(cand, float(value), seed), keys) - ref)
+        best = 0.0
+        for name, w in weights.items():
+            if name.rsplit(" ", 1)[0] == cand.mechanism and test_sd.get(name, 0.0) > 0:
+                best = max(best, abs(float(np.array([w.get(key, 0.0) for key in keys]) @ shift)) / test_sd[name])
+        return best
 
     def _component_means(self, sample: pd.DataFrame, keys: list) -> np.ndarray:
         """Mean of each component ``keys`` over ``sample`` (NaN where its stratum is empty) [unit]."""
