@@ -918,10 +918,9 @@ class ImpactLevel:
         at the limit (seed ``1000 (k + 1) + 100 + i``, ``k`` the candidate's index), its expected z
         (:meth:`_expected_z_at`) joins the probes as a ``checked`` one, and the limit is interpolated
         again, up to :attr:`limit_checks` times, or until a check lands within :data:`LIMIT_CONFIRMED` of
-        ``z_needed``. A later check, between two values that both expect
-        some z, is placed where log z interpolates to ``z_needed`` (it converges on a late response
-        where the straight line creeps); the limit reported stays the straight-line one over every
-        probe and check.
+        ``z_needed``. A check between two values that both expect some z is placed where log z
+        interpolates to ``z_needed`` (it converges on a late response, where the straight line creeps);
+        the limit reported stays the straight-line one through every probe and check.
         """
         probes, base = entry["probes"], entry["baseline"]
         k = [c.mechanism for c in self.candidates()].index(cand.mechanism)
