@@ -1180,22 +1180,8 @@ def test_a_limit_interpolated_across_a_wide_step_is_checked_by_a_simulation_at_i
     assert checked["limit"] < plain["limit"] - 0.05               # the limit moves away from the baseline
     # the oracle: a fresh simulation's strongest directional test expects far less than the bar at the
     # straight-line limit, and about the bar at the checked one
-    weights = level.signature_weights()
-    sd = _test_sd(level, weights)
+    weights, sd = level.signature_weights(), level.directional_test_sd()
     cand = level.candidates()[0]
     assert level._expected_z_at(cand, plain["limit"], 4242, weights, sd) < 0.5 * 4.0
     z_at = level._expected_z_at(cand, checked["limit"], 4242, weights, sd)
     assert 0.6 * 4.0 < z_at < 1.6 * 4.0, (z_at, checked)
-
-
-def _test_sd(level, weights):
-    """The directional tests' standard deviations, as detection_limits computes them."""
-    from rockpipe.diagnose.impact import SIGNATURE
-    from rockpipe.diagnose.locate import Realisations
-    base = level.simulate(None, None, 0)
-    comps = level.components(level.observed, base)
-    feats, rv = level.features(base), level.bed_variance(base, comps)
-    bed_var = rv.var if isinstance(rv, Realisations) else (rv or {})
-    n_o, n_s = len(level.observed), len(base)
-    return {name: float(np.sqrt(np.var(feats[(SIGNATURE, name)], ddof=1) * (1 / n_o + 1 / n_s)
-                                + bed_var.get((SIGNATURE, name), 0.0))) for name in weights}

@@ -882,13 +882,8 @@ class ImpactLevel:
             return None
         weights = self.signature_weights()
         sigma = self._signature_metric
-        base = self.simulate(None, None, 0)
-        comps = self.components(self.observed, base)
-        feats = self.features(base)
-        rv = self.bed_variance(base, comps)
-        bed_var = rv.var if isinstance(rv, Realisations) else (rv or {})
-        n_o, n_s = max(len(self.observed), 1), len(base)
-        out, cand_of, test_sd = {}, {}, {}
+        test_sd = self.directional_test_sd()
+        out, cand_of = {}, {}
         for cand, probe, shift, noise in self._probe_shifts:
             entry = out.setdefault(cand.mechanism, {"parameter": cand.parameter, "units": cand.units,
                                                     "baseline": cand.baseline, "probes": []})
@@ -896,16 +891,33 @@ class ImpactLevel:
             name = f"{cand.mechanism} {probe:.4g}"
             if name not in weights:
                 continue
-            key = (SIGNATURE, name)
-            u = np.asarray(feats[key], float)
-            sd = float(np.sqrt(u.var(ddof=1) * (1.0 / n_o + 1.0 / n_s) + float(bed_var.get(key, 0.0))))
-            test_sd[name] = sd
+            sd = test_sd[name]
             ez = directional_expected_z(shift, noise, sigma, sd) if sd > 0 else 0.0
             entry["probes"].append({"value": round(probe, 6), "expected_z": round(float(ez), 3)})
         for mechanism, entry in out.items():
             limit = self._checked_limit(cand_of[mechanism], entry, weights, test_sd, z_needed)
             entry["limit"] = None if limit is None else round(limit, 6)
             entry["z_needed"] = round(float(z_needed), 3)
+        return out
+
+    def directional_test_sd(self) -> dict:
+        """``{probe name: standard deviation}`` of each directional test's mean difference [-].
+
+        As the test charges it with the level's recordings: the sampling variance of the per-impact
+        scores over the baseline, ``var (1/N_o + 1/N_s)``, plus the test's bed variance
+        (:meth:`bed_variance`).
+        """
+        base = self.simulate(None, None, 0)
+        comps = self.components(self.observed, base)
+        feats = self.features(base)
+        rv = self.bed_variance(base, comps)
+        bed_var = rv.var if isinstance(rv, Realisations) else (rv or {})
+        n_o, n_s = max(len(self.observed), 1), len(base)
+        out = {}
+        for name in self.signature_weights():
+            key = (SIGNATURE, name)
+            u = np.asarray(feats[key], float)
+            out[name] = float(np.sqrt(u.var(ddof=1) * (1.0 / n_o + 1.0 / n_s) + float(bed_var.get(key, 0.0))))
         return out
 
     def _checked_limit(self, cand, entry: dict, weights: dict, test_sd: dict, z_needed: float) -> float | None:
