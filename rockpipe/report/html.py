@@ -20,6 +20,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -225,7 +226,6 @@ def _py(v):
 def _is_number(v) -> bool:
     """A number, or a bound written as text (``"< 1e-300"``): a cell of a right-aligned column."""
     if isinstance(v, str):
-        import re
         return re.fullmatch(r"[<>]=? ?[-+]?[0-9.]+(e[-+]?[0-9]+)?", v.strip()) is not None
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -236,7 +236,6 @@ def slug(title: str) -> str:
     >>> slug("Fit before and after (PSIS-LOO)")
     'fit-before-and-after-psis-loo'
     """
-    import re
     return re.sub(r"[^a-z0-9]+", "-", str(title).lower()).strip("-") or "section"
 
 
