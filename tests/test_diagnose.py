@@ -265,6 +265,7 @@ def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
     units = {m["quantity"]: m["units"] for m in r.mismatch}
     assert {units.get("vn_out", "m/s"), units.get("vt_out", "m/s")} == {"m/s"} and units.get("e_n", "-") == "-"
     assert "<th>units</th>" in html and '<th class="num">standardized difference</th>' in html
+    assert "<td>restitution [-]</td>" in html                  # each candidate's parameter with its units
 
 
 def test_impact_signature_tests_can_be_switched_off_and_are_checked(tmp_path):

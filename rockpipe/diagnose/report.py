@@ -278,6 +278,7 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
     cands = [{"rank": c["rank"] if c["rank"] is not None else "moved from " + c["location_search"]["moved_from"],
               "mechanism": c["mechanism"], "location": c["location"],
               "share explained": c["share_explained"], "AIC - baseline": c["delta_aic_baseline"],
+              "parameter": f"{c.get('parameter', '')} [{c.get('units') or '-'}]",
               "estimate": (c.get("estimate") or {}).get("estimate"), "deviance fitted": c.get("chi2_fitted"),
               "checks failing after": c.get("n_significant_after"),
               "elpd_diff (PSIS-LOO)": (c.get("loo") or {}).get("elpd_diff"),
