@@ -285,6 +285,9 @@ def test_impact_out_of_catalogue_effect_is_unexplained(tmp_path):
                         progress=False, replicates=4, grid_points=7)
     assert r.mismatch
     assert r.verdict == "unexplained" and r.mechanism is None
+    # the page's fit after is the closest candidate's, and says it was not named
+    closest = r.fit_after["closest_candidate"]
+    assert f"<td>after (the closest, {closest}, fitted; not named)</td>" in (tmp_path / "report.html").read_text()
 
 
 def test_impact_bad_observations_name_the_column(tmp_path):

@@ -287,7 +287,9 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
               "realisation check p": (c.get("realisation_check") or {}).get("p"), "explains": c.get("explains")}
              for c in result.candidates]
     fit_rows = []
-    for lab, f in (("before (baseline)", result.fit_before), ("after (fitted)", result.fit_after)):
+    closest = result.fit_after.get("closest_candidate")
+    after = f"after (the closest, {closest}, fitted; not named)" if closest and not result.mechanism else "after (fitted)"
+    for lab, f in (("before (baseline)", result.fit_before), (after, result.fit_after)):
         fit_rows.append({"model": lab, "deviance chi2": f.get("chi2"), "checks failing": f.get("n_significant"),
                          "elpd_loo": f.get("elpd_loo"), "energy distances": f.get("energy_distance")})
     loo = result.fit_after.get("loo")
