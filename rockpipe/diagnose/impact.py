@@ -936,11 +936,13 @@ class ImpactLevel:
         """
         probes, base = entry["probes"], entry["baseline"]
         k = [c.mechanism for c in self.candidates()].index(cand.mechanism)
+        def through_probes():
+            probes.sort(key=lambda p: abs(p["value"] - base))
+            return detection_limit([p["value"] for p in probes], [p["expected_z"] for p in probes], base, z_needed)
+
         limit = None
         for i in range(int(self.limit_checks) + 1):
-            probes.sort(key=lambda p: abs(p["value"] - base))
-            limit = detection_limit([p["value"] for p in probes], [p["expected_z"] for p in probes], base,
-                                    z_needed)
+            limit = through_probes()
             if limit is None or i == int(self.limit_checks):
                 break
             beyond = [p for p in probes if abs(p["value"] - base) > abs(limit - base) + 1e-12]
@@ -959,9 +961,7 @@ class ImpactLevel:
             if abs(ez / z_needed - 1.0) <= LIMIT_CONFIRMED:
                 # the check lands on the bar within its own noise (about 1 in z): a further check would
                 # move the limit by noise only
-                probes.sort(key=lambda p: abs(p["value"] - base))
-                limit = detection_limit([p["value"] for p in probes], [p["expected_z"] for p in probes], base,
-                                        z_needed)
+                limit = through_probes()
                 break
         return limit
 
