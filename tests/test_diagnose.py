@@ -256,6 +256,8 @@ def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
                         replicates=4, grid_points=7)
     assert r.verdict == "missing_physics"
     assert r.mechanism["name"] == "contact_damping"
+    assert isinstance(r.mechanism["look_alikes"], list)
+    assert all(a["name"] != "contact_damping" for a in r.mechanism["look_alikes"])
     assert r.parameters["low"] <= 0.45 <= r.parameters["high"]
     assert any(m["quantity"] in ("vn_out", "e_n") for m in r.mismatch)
     assert r.fit_after["chi2"] < r.fit_before["chi2"] and r.fit_after["loo"]["elpd_diff"] > 0
@@ -801,6 +803,40 @@ def test_an_ensemble_is_named_over_a_deterministic_candidate_only_when_clearly_b
     assert "loo_vs_chosen" in rough_close.entry
     assert d._choose([forest, rough_far]) is rough_far
     assert d._choose([rough_close]) is rough_close                       # no deterministic alternative
+
+
+def test_mechanisms_the_recordings_cannot_tell_from_the_named_one_are_reported_as_look_alikes():
+    """Another mechanism that explains within LOOK_ALIKE_SE standard errors of the named one's PSIS-LOO is
+    listed beside it (best location per mechanism); one clearly worse, or the named mechanism elsewhere, is not."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.core import LOOK_ALIKE_SE, Diagnosis, look_alikes
+    from rockpipe.diagnose.report import look_alike_text
+
+    rng = np.random.default_rng(5)
+    base = rng.normal(-2.0, 0.5, (20, 300))
+    named_ll = base + 0.3 + _centred(rng, 0.3)
+
+    def cand(mechanism, ll, location="everywhere", value=0.5):
+        m = _modelled(base, ll, ensemble=False, chi2=10.0, mechanism=mechanism, location=location,
+                      estimate={"estimate": value, "low": value - 0.1, "high": value + 0.1})
+        m.candidate = SimpleNamespace(mechanism=mechanism, location=location, parameter="p", units="-")
+        return m
+
+    damping = cand("contact_damping", named_ll)
+    near = cand("porosity", named_ll - 0.005 + _centred(rng, 0.3), value=0.24)     # about -1.5 nats, SE ~ 7
+    far = cand("grain_shape", named_ll - 0.2 + _centred(rng, 0.3))                 # -60 nats
+    elsewhere = cand("contact_damping", named_ll - 0.001 + _centred(rng, 0.3), location="zone 2")
+    chosen = Diagnosis(SimpleNamespace(), seed=0)._choose([damping, near, far, elsewhere])
+    assert chosen is damping
+    alikes = look_alikes(chosen, [damping, near, far, elsewhere])
+    assert [a["name"] for a in alikes] == ["porosity"]
+    assert alikes[0]["estimate"] == 0.24 and alikes[0]["elpd_diff"] > -LOOK_ALIKE_SE * alikes[0]["dse"]
+    assert far.entry["loo_vs_chosen"]["elpd_diff"] < -LOOK_ALIKE_SE * far.entry["loo_vs_chosen"]["dse"]
+    assert look_alikes(chosen, [damping, far]) == []
+    text = look_alike_text({"name": "contact_damping", "look_alikes": alikes})
+    assert "do not tell it from porosity (everywhere) with p = 0.24" in text
+    assert look_alike_text({"name": "contact_damping", "look_alikes": []}) == ""
 
 
 def test_a_stratum_some_realisations_never_reach_stays_in_the_low_rank_model():

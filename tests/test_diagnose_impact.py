@@ -1185,3 +1185,28 @@ def test_a_limit_interpolated_across_a_wide_step_is_checked_by_a_simulation_at_i
     assert level._expected_z_at(cand, plain["limit"], 4242, weights, sd) < 0.5 * 4.0
     z_at = level._expected_z_at(cand, checked["limit"], 4242, weights, sd)
     assert 0.6 * 4.0 < z_at < 1.6 * 4.0, (z_at, checked)
+
+
+def test_inclined_ground_recordings_are_bed_frame_impacts_rotated_into_the_level_frame():
+    """The out-of-catalogue control of the impact benchmark: the same beds and points as flat impacts at
+    ``alpha_in - dip``, their reflected velocity rotated by the dip, recorded with the level-frame angle."""
+    from rockpipe.diagnose import benchmark as bm
+    rng = np.random.default_rng(4)
+    conds = pd.DataFrame({"v_in": rng.uniform(4, 12, 48), "alpha_in": rng.choice([25.0, 45.0, 65.0, 85.0], 48),
+                          "omega_in": np.zeros(48)})
+    case = {"kind": "inclined_ground", "value": 6.0, "obs_seed": 1_005_000}
+    obs = bm.impact_observations(dict(case), _Setup(), conds, BedSimulator(), None)
+    flat = bm.impact_observations({**case, "kind": "null"}, _Setup(), conds.assign(alpha_in=conds["alpha_in"] - 6.0),
+                                  BedSimulator(), None)
+    d = np.radians(6.0)
+    np.testing.assert_array_equal(obs["alpha_in"], conds["alpha_in"])
+    np.testing.assert_allclose(obs["vt_out"], flat["vt_out"] * np.cos(d) + flat["vn_out"] * np.sin(d))
+    np.testing.assert_allclose(obs["vn_out"], flat["vn_out"] * np.cos(d) - flat["vt_out"] * np.sin(d))
+    np.testing.assert_allclose(obs["omega_out"], flat["omega_out"])
+    assert (obs["vn_out"] < flat["vn_out"]).all()                # the dip turns part of vt into -vn
+    # drawn by the benchmark in place of the denser boulder, scored as out of the catalogue
+    cases = bm.impact_cases(8, 3, _Setup(), ["contact_damping"])
+    inclined = [c for c in cases if c["kind"] == "inclined_ground"]
+    assert inclined and all(bm.INCLINED_GROUND_DIP[0] <= c["value"] <= bm.INCLINED_GROUND_DIP[1] for c in inclined)
+    assert "dense_boulder" not in {c["kind"] for c in cases} and "inclined_ground" in bm.OUT_OF_CATALOGUE
+    assert bm.impact_truth(inclined[0], _Setup()).restitution == 1.0           # the described set-up

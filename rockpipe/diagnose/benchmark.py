@@ -8,8 +8,9 @@
   exactly) with a random magnitude (roughness: another random-field realisation than the
   candidates'), and an out-of-catalogue side slope (the terrain tilted sideways by 2-5 deg);
 * impact level (:func:`rockpipe.diagnose.impact_sim.simulate_impacts`, the DEM): a null case, one of
-  the five mechanisms with a random magnitude, and an out-of-catalogue boulder 2-3 times denser
-  than described. Before the draw the described set-up is recorded once and diagnosed as far as its
+  the five mechanisms with a random magnitude, and an out-of-catalogue inclined ground: the soil
+  surface at the impact points dips 3-6 deg along the boulder's travel, while the set-up describes it
+  level and the recordings are taken in the level frame (:func:`inclined_ground_recordings`). Before the draw the described set-up is recorded once and diagnosed as far as its
   detection limits (:func:`design_detection`); a magnitude is drawn beyond its mechanism's limit where
   the limit lies inside the drawn span, and the case is marked ``resolvable``.
 
@@ -55,9 +56,17 @@ SLOPE = {"n_releases": 4, "release_spacing": 15.0, "width": 110.0}
 #: Case kinds and their draw weights at the trajectory level.
 TRAJECTORY_KINDS = {"null": 0.25, "zone_dissipation": 0.25, "forest": 0.15, "terrain_roughness": 0.2,
                     "side_slope": 0.15}
+#: The impact level's out-of-catalogue control is the inclined ground. Until session 17 it was a boulder
+#: 2-3 times denser than described ("dense_boulder", still available to :func:`impact_truth`): 7 of the
+#: 15 drawn since run 3 were named contact damping, and post hoc a boulder 2.13 times denser and its damping
+#: fit, simulated on the same beds, differ by noise only in every check (largest of 32 z values 1.90,
+#: docs/diagnose_runs.md, run 15). A control that is a look-alike of a catalogue mechanism cannot show
+#: that an unexplained mismatch is reported as such.
 IMPACT_KINDS = {"null": 0.25, "contact_damping": 0.13, "rolling_resistance": 0.13, "porosity": 0.13,
-                "grain_shape": 0.13, "soil_depth": 0.13, "dense_boulder": 0.1}
-OUT_OF_CATALOGUE = ("side_slope", "dense_boulder")
+                "grain_shape": 0.13, "soil_depth": 0.13, "inclined_ground": 0.1}
+OUT_OF_CATALOGUE = ("side_slope", "dense_boulder", "inclined_ground")
+#: Dip of the inclined ground [deg] (drawn uniformly).
+INCLINED_GROUND_DIP = (3.0, 6.0)
 #: Impact level: recorded conditions per case, beds they are spread over, simulated beds
 #: (replicates) per diagnosis simulation, bisection steps of the fit, bed width / R_m and impact
 #: points per bed of the benchmark's set-up (small beds: a disc bed settles in 2-5 s, a clump bed in 20-50 s).
@@ -385,12 +394,14 @@ def impact_cases(n: int, seed: int, setup, names, limits: dict | None = None) ->
     The draws (one uniform per case) are the same numbers with or without limits.
     """
     rng = np.random.default_rng(seed)
-    kinds = _kinds(IMPACT_KINDS, n, rng, set(names) | {"null", "dense_boulder"})
+    kinds = _kinds(IMPACT_KINDS, n, rng, set(names) | {"null", "inclined_ground"})
     cases = []
     for i, kind in enumerate(kinds):
         c = {"case": i, "kind": kind, "obs_seed": _obs_seed(seed, i), "location": "everywhere", "value": None}
         if kind == "dense_boulder":
             c["value"] = float(rng.uniform(2.0, 3.0))
+        elif kind == "inclined_ground":
+            c["value"] = float(rng.uniform(*INCLINED_GROUND_DIP))
         elif kind != "null":
             spec = setup.mechanism_spec(kind)
             lo, hi = spec.allowed
@@ -409,14 +420,46 @@ def impact_cases(n: int, seed: int, setup, names, limits: dict | None = None) ->
 
 
 def impact_truth(case: dict, setup):
-    """The set-up the recordings of ``case`` come from (its hidden mechanism switched on)."""
+    """The set-up the recordings of ``case`` come from (its hidden mechanism switched on).
+
+    The inclined ground keeps the described set-up: its recordings differ in geometry only
+    (:func:`inclined_ground_recordings`).
+    """
     import dataclasses
-    if case["kind"] == "null":
+    if case["kind"] in ("null", "inclined_ground"):
         return setup
     if case["kind"] == "dense_boulder":
         return dataclasses.replace(setup, boulder=dataclasses.replace(
             setup.boulder, density=setup.boulder.density * case["value"]))
     return setup.with_mechanism(case["kind"], case["value"])
+
+
+def inclined_ground_recordings(conds: pd.DataFrame, dip: float, simulate) -> pd.DataFrame:
+    """Impacts on ground dipping ``dip`` [deg] along the travel, recorded in the level frame.
+
+    The boulder meets the inclined surface ``dip`` more grazing than its recorded incidence, so each
+    condition is simulated (``simulate(conditions)``, the DEM's bed frame) at ``alpha_in - dip``; the
+    reflected velocity is then rotated into the level frame the recordings are taken in (surface tangent
+    ``(cos d, -sin d)``, normal ``(sin d, cos d)``)::
+
+        vt_out = vt cos d + vn sin d,    vn_out = vn cos d - vt sin d
+
+    and the recorded ``alpha_in`` is the level-frame one. Spin is unchanged by the rotation. Gravity stays
+    normal to the bed in the simulation: over an impact of a few milliseconds its tangential part
+    (g sin d < 1 m/s^2 here) changes the velocity by under 1 cm/s.
+
+    >>> import pandas as pd
+    >>> conds = pd.DataFrame({"v_in": [10.0], "alpha_in": [45.0], "omega_in": [0.0]})
+    >>> flat = lambda c: c.assign(vt_out=6.0, vn_out=2.0, omega_out=20.0, seen=c["alpha_in"])
+    >>> r = inclined_ground_recordings(conds, 5.0, flat)
+    >>> [round(float(r[k].iloc[0]), 4) for k in ("alpha_in", "seen", "vt_out", "vn_out", "omega_out")]
+    [45.0, 40.0, 6.1515, 1.4695, 20.0]
+    """
+    d = np.radians(dip)
+    out = simulate(conds.assign(alpha_in=conds["alpha_in"] - dip))
+    vt, vn = out["vt_out"].to_numpy(float), out["vn_out"].to_numpy(float)
+    return out.assign(alpha_in=conds.loc[out.index, "alpha_in"].to_numpy(),
+                      vt_out=vt * np.cos(d) + vn * np.sin(d), vn_out=vn * np.cos(d) - vt * np.sin(d))
 
 
 def impact_observations(case: dict, truth, conds: pd.DataFrame, simulator, cache) -> pd.DataFrame:
@@ -427,16 +470,22 @@ def impact_observations(case: dict, truth, conds: pd.DataFrame, simulator, cache
     Impacts that did not end ``ok`` are dropped, as a field campaign drops failed recordings.
     """
     import inspect
+
+    def record(table, **seeds):
+        run = lambda c: simulator(truth, c, cache_dir=cache, progress=False, **seeds)  # noqa: E731
+        if case["kind"] == "inclined_ground":
+            return inclined_ground_recordings(table, case["value"], run)
+        return run(table)
+
     if "bed_seed" in inspect.signature(simulator).parameters:
-        parts = [simulator(truth, conds.iloc[k::IMPACT_OBS_BEDS], seed=case["obs_seed"] + 100_000 * k,
-                           bed_seed=case["obs_seed"] + 100_000 * k, cache_dir=cache, progress=False)
-                 for k in range(IMPACT_OBS_BEDS)]
+        parts = [record(conds.iloc[k::IMPACT_OBS_BEDS], seed=case["obs_seed"] + 100_000 * k,
+                        bed_seed=case["obs_seed"] + 100_000 * k) for k in range(IMPACT_OBS_BEDS)]
         # the bed of each recording: the diagnosis adds the bed-to-bed variance of the means
         obs = pd.concat([p.assign(bed=k) for k, p in enumerate(parts)]).sort_index()
         case["obs_bed_porosity"] = [round(float(p.attrs.get("impact_sim", {}).get("bed_porosity", np.nan)), 4)
                                     for p in parts]
     else:
-        obs = simulator(truth, conds, seed=case["obs_seed"], cache_dir=cache, progress=False)
+        obs = record(conds, seed=case["obs_seed"])
     if "status" in obs:
         obs = obs[obs["status"] == "ok"]
     return obs.reset_index(drop=True)

@@ -58,6 +58,10 @@ BOOTSTRAP_VALUES = 7
 #: Standard errors of the pairwise PSIS-LOO difference by which a random-field ensemble must beat an
 #: explaining deterministic candidate to be named (:meth:`Diagnosis._choose`).
 ENSEMBLE_MARGIN_SE = 2.0
+#: Standard errors of the pairwise PSIS-LOO difference within which another mechanism that also explains
+#: the recordings is reported beside the named one as a look-alike (:func:`look_alikes`): the recordings do
+#: not tell the two apart, so the report says so instead of letting the ranking look like a finding.
+LOOK_ALIKE_SE = 2.0
 #: Standard errors of the pairwise PSIS-LOO difference within which explaining candidates of the same
 #: kind (ensembles, or deterministic ones) are a tie that the lower deviance after the fit breaks
 #: (a level may set its own, ``loo_tie_se``; the trajectory level uses none).
@@ -387,7 +391,8 @@ class Diagnosis:
             fit_before["elpd_loo"] = loo["elpd_baseline"]
         mechanism, params = None, {}
         if verdict == "missing_physics":
-            mechanism = {"name": cand.mechanism, "location": cand.location, "doc": cand.doc}
+            mechanism = {"name": cand.mechanism, "location": cand.location, "doc": cand.doc,
+                         "look_alikes": look_alikes(chosen, explaining)}
             params = {"name": cand.parameter, "units": cand.units, "baseline": cand.baseline,
                       **{k: chosen.entry["estimate"][k] for k in ("estimate", "low", "high", "at_edge")}}
         elif chosen is not None:
@@ -887,6 +892,33 @@ class Diagnosis:
         return DiagnosisResult(verdict=verdict, mismatch=mismatch, mechanism=mechanism, parameters=params,
                                candidates=ranked, fit_before=before, fit_after=after, level=self.level.name,
                                seed=self.seed, setup=self.level.describe())
+
+
+def look_alikes(chosen: Modelled, explaining: list, se: float = None) -> list[dict]:
+    """The other mechanisms that explain the recordings about as well as the named one.
+
+    Each explaining candidate of another mechanism whose PSIS-LOO is within ``se`` (default
+    :data:`LOOK_ALIKE_SE`) standard errors of the chosen one's (``loo_vs_chosen``, set by
+    :meth:`Diagnosis._choose`), the best location per mechanism, best first: its name, location,
+    fitted parameter and the pairwise elpd difference (look-alike - named) with its SE. A candidate
+    of the named mechanism at another location is not a look-alike (the location is what differs).
+    """
+    se = LOOK_ALIKE_SE if se is None else float(se)
+    out = {}
+    for m in explaining:
+        cmp = m.entry.get("loo_vs_chosen")
+        if m is chosen or m.candidate.mechanism == chosen.candidate.mechanism or cmp is None:
+            continue
+        if cmp["elpd_diff"] > -se * cmp["dse"]:
+            prev = out.get(m.candidate.mechanism)
+            if prev is None or cmp["elpd_diff"] > prev["elpd_diff"]:
+                est = m.entry.get("estimate") or {}
+                out[m.candidate.mechanism] = {
+                    "name": m.candidate.mechanism, "location": m.candidate.location,
+                    "parameter": m.candidate.parameter, "units": m.candidate.units,
+                    "estimate": est.get("estimate"), "low": est.get("low"), "high": est.get("high"),
+                    "elpd_diff": cmp["elpd_diff"], "dse": cmp["dse"]}
+    return sorted(out.values(), key=lambda e: -e["elpd_diff"])
 
 
 def explains(table_after, chi2_before: float, chi2_after: float) -> bool:

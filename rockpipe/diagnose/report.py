@@ -66,13 +66,31 @@ def summary_text(r: DiagnosisResult) -> str:
                 f"absent = {p['baseline']:.3g}). With it, {r.fit_after.get('n_significant', 0)} checks disagree, "
                 f"the deviance falls from {r.fit_before['chi2']:.1f} to {r.fit_after['chi2']:.1f}; the PSIS-LOO "
                 f"elpd difference (fitted - baseline) is {loo.get('elpd_diff', float('nan')):+.1f} "
-                f"(SE {loo.get('dse', float('nan')):.1f}).")
+                f"(SE {loo.get('dse', float('nan')):.1f})." + look_alike_text(r.mechanism))
     closest = r.fit_after.get("closest_candidate")
     entry = next((c for c in r.candidates if f"{c['mechanism']} @ {c['location']}" == closest), None)
     why = why_not_explained(entry) if entry else f"still leaves {r.fit_after.get('n_significant', '?')} checks " \
         "in disagreement"
     return (lead + " No catalogued mechanism explains it" + (f" (the closest, {closest}, {why})" if closest else "")
             + ": the missing physics is unexplained.")
+
+
+def look_alike_text(mechanism: dict) -> str:
+    """A sentence naming the mechanisms that explain the recordings as well (empty when none do).
+
+    >>> look_alike_text({"name": "contact_damping", "look_alikes": [{"name": "porosity", "location":
+    ...     "everywhere", "parameter": "porosity", "units": "-", "estimate": 0.2444, "elpd_diff": -0.7, "dse": 25.1}]})
+    ' The recordings do not tell it from porosity (everywhere) with porosity = 0.244 (PSIS-LOO difference -0.7, \
+SE 25.1): both explain them, so only a measurement that separates the two can decide.'
+    """
+    alikes = mechanism.get("look_alikes") or []
+    if not alikes:
+        return ""
+    parts = [f"{_named(a)} with {a['parameter']} = {a['estimate']:.3g}{_unit(a)} (PSIS-LOO difference "
+             f"{a['elpd_diff']:+.1f}, SE {a['dse']:.1f})" for a in alikes]
+    both = "both explain" if len(parts) == 1 else "all explain"
+    return (f" The recordings do not tell it from {' or '.join(parts)}: {both} them, so only a measurement that "
+            f"separates the {'two' if len(parts) == 1 else 'candidates'} can decide.")
 
 
 def why_not_explained(entry: dict) -> str:
@@ -300,6 +318,8 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
         mechanism.append(Paragraph(
             f"{p['name']} = {p['estimate']:.4g}{_unit(p)} (95 % interval {p['low']:.4g} to {p['high']:.4g}; "
             f"absent = {p['baseline']:.4g}{'; the estimate is at the edge of the grid' if p.get('at_edge') else ''})"))
+    if result.mechanism and result.mechanism.get("look_alikes"):
+        mechanism.append(Paragraph("Look-alikes:" + look_alike_text(result.mechanism)))
     fit = [Table.from_records(fit_rows, digits=4)]
     if loo:
         fit.append(Paragraph(f"PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE "
