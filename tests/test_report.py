@@ -278,3 +278,65 @@ def test_write_report_html_and_json_agree(tmp_path):
     (tmp_path / "figure7.png").unlink()
     html_path, _, _ = write_report(tmp_path, mode="quick", records=records, provenance={}, wall_time=1.0)
     assert "figure figure7.png is missing" in html_path.read_text()
+
+
+def _capture_figures(monkeypatch):
+    """Keep the matplotlib figures the diagnosis report draws instead of encoding them."""
+    import rockpipe.diagnose.report as rep
+    figures = []
+    monkeypatch.setattr(rep, "figure_png", lambda fig, dpi=90: figures.append(fig) or b"png")
+    return figures
+
+
+def test_the_residual_figure_has_one_panel_per_covariate_and_both_models(monkeypatch):
+    """Strata of different covariates never share an axis; "all" has no place along one; each panel
+    draws the baseline's and the fitted model's residuals of the quantities located there."""
+    import pandas as pd
+
+    import rockpipe.diagnose.report as rep
+    figures = _capture_figures(monkeypatch)
+    rows = [("vt_out", "alpha_in in [25, 35)", 30.0, 3.5), ("vt_out", "alpha_in in [35, 55)", 45.0, 1.0),
+            ("vn_out", "alpha_in in [25, 35)", 30.0, -4.0), ("vn_out", "v_in in [4, 6.6)", 5.3, -2.0),
+            ("vn_out", "v_in in [6.6, 9.2)", 7.9, -1.0), ("e_n", "all", float("nan"), -2.5)]
+    before = pd.DataFrame(rows, columns=["quantity", "where", "position", "z"])
+    after = before.assign(z=before["z"] / 5)
+    assert rep._residual_figure({"table_before": before, "table_after": after}, "s") == b"png"
+    fig = figures[-1]
+    axes = [ax for ax in fig.axes if ax.get_xlabel()]
+    assert [ax.get_xlabel() for ax in axes] == [rep.PANEL_LABELS["alpha_in"], rep.PANEL_LABELS["v_in"]]
+    # the alpha panel: vt_out and vn_out, before and after (4 curves, plus the 3 reference lines)
+    data_lines = [[ln for ln in ax.get_lines() if len(ln.get_xdata()) and ln.get_xdata()[0] not in (0, 1)]
+                  for ax in axes]
+    assert len(axes[0].get_lines()) == 4 + 3 and len(axes[1].get_lines()) == 2 + 3
+    assert sorted(float(x) for ln in data_lines[1] for x in ln.get_xdata()) == [5.3, 5.3, 7.9, 7.9]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["vt_out", "vn_out", "baseline", "fitted"]            # e_n ("all") is not drawn
+    only_all = before[before["where"] == "all"]
+    assert rep._residual_figure({"table_before": only_all}, "s") is None
+
+
+def test_the_map_numbers_its_zones_keeps_line_labels_inside_and_draws_the_named_area(monkeypatch):
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    import rockpipe.diagnose.report as rep
+    figures = _capture_figures(monkeypatch)
+    xc, yc = np.linspace(0.0, 100.0, 21), np.linspace(0.0, 50.0, 11)
+    zones = np.where(xc[None, :] < 50.0, 1.0, 2.0) * np.ones((len(yc), 1))
+    grid = lambda data: SimpleNamespace(spec=SimpleNamespace(centres=lambda: (xc, yc)), data=data)  # noqa: E731
+    level = SimpleNamespace(dem=grid(100.0 - xc[None, :] + 0 * yc[:, None]), zones=SimpleNamespace(raster=grid(zones)),
+                            line_names=["L1"], line_points=[[(70.0, -5.0), (70.0, 80.0)]], _origin=(5.0, 25.0))
+    stops = lambda x: SimpleNamespace(stops=pd.DataFrame({"x": x, "y": [20.0] * len(x)}))  # noqa: E731
+    polygon = ((40.0, 0.0), (60.0, 0.0), (60.0, 50.0), (40.0, 50.0))
+    samples = {"observed": stops([80.0, 85.0]), "baseline": stops([90.0, 95.0, 97.0]), "fitted": stops([82.0]),
+               "candidate": SimpleNamespace(mechanism="forest", spec={"polygon": polygon})}
+    assert rep._map_figure(level, samples, None) == b"png"
+    ax = figures[-1].axes[0]
+    texts = {t.get_text(): t for t in ax.texts}
+    assert {"zone 1", "zone 2"} <= set(texts)
+    x, y = texts["L1"].xy                                  # the line's upper end (y 80) clipped to the terrain
+    assert 0.0 <= x <= 100.0 and 0.0 <= y <= 50.0
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"baseline stops", "fitted-model stops", "recorded stops", "release", "forest area"} <= set(legend)
+    assert (ax.get_xlim(), ax.get_ylim()) == ((0.0, 100.0), (0.0, 50.0))
