@@ -9,7 +9,7 @@
   candidates'), and an out-of-catalogue side slope (the terrain tilted sideways by 2-5 deg);
 * impact level (:func:`rockpipe.diagnose.impact_sim.simulate_impacts`, the DEM): a null case, one of
   the five mechanisms with a random magnitude, and an out-of-catalogue inclined ground: the soil
-  surface at the impact points dips 3-6 deg along the boulder's travel, while the set-up describes it
+  surface at the impact points dips 8-12 deg along the boulder's travel, while the set-up describes it
   level and the recordings are taken in the level frame (:func:`inclined_ground_recordings`). Before the draw the described set-up is recorded once and diagnosed as far as its
   detection limits (:func:`design_detection`); a magnitude is drawn beyond its mechanism's limit where
   the limit lies inside the drawn span, and the case is marked ``resolvable``.
@@ -65,8 +65,11 @@ TRAJECTORY_KINDS = {"null": 0.25, "zone_dissipation": 0.25, "forest": 0.15, "ter
 IMPACT_KINDS = {"null": 0.25, "contact_damping": 0.13, "rolling_resistance": 0.13, "porosity": 0.13,
                 "grain_shape": 0.13, "soil_depth": 0.13, "inclined_ground": 0.1}
 OUT_OF_CATALOGUE = ("side_slope", "dense_boulder", "inclined_ground")
-#: Dip of the inclined ground [deg] (drawn uniformly).
-INCLINED_GROUND_DIP = (3.0, 6.0)
+#: Dip of the inclined ground [deg] (drawn uniformly). Chosen on development sets (seed-71 conditions, new
+#: recordings, obs seeds 7_750_000+; docs/diagnose_runs.md, "Session 17"): 3 and 4.5 deg were consistent (no
+#: check past its bar), 8 and 12 deg unexplained, every candidate's fit failing its omnibus check. A control
+#: below what the checks see would score "not named" without showing anything.
+INCLINED_GROUND_DIP = (8.0, 12.0)
 #: Impact level: recorded conditions per case, beds they are spread over, simulated beds
 #: (replicates) per diagnosis simulation, bisection steps of the fit, bed width / R_m and impact
 #: points per bed of the benchmark's set-up (small beds: a disc bed settles in 2-5 s, a clump bed in 20-50 s).
