@@ -270,6 +270,43 @@ def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
     assert "<td>restitution [-]</td>" in html                  # each candidate's parameter with its units
 
 
+@dataclasses.dataclass(frozen=True)
+class TwinSetup(ToySetup):
+    """A catalogue with a perfect look-alike: ``twin_damping`` acts on the restitution as damping does."""
+
+    SPECS = {**ToySetup.SPECS,
+             "twin_damping": _Spec("twin_damping", "restitution", "-", 1.0, (0.1, 1.0), "twin")}
+
+    def mechanism_spec(self, name):
+        if name == "twin_damping":
+            return dataclasses.replace(self.SPECS[name], baseline=self.restitution)
+        return ToySetup.mechanism_spec(self, name)
+
+    def with_mechanism(self, name, value):
+        return ToySetup.with_mechanism(self, "contact_damping" if name == "twin_damping" else name, value)
+
+
+def twin_simulator(setup, conditions, **kw):
+    return toy_simulator(setup, conditions, **kw)
+
+
+twin_simulator.mechanisms = ("contact_damping", "twin_damping")
+
+
+def test_a_look_alike_that_explains_as_well_is_reported_beside_the_named_mechanism(tmp_path):
+    truth = TwinSetup().with_mechanism("contact_damping", 0.45)
+    r = diagnose_impact(_toy_observed(truth), TwinSetup(), tmp_path, simulator=twin_simulator, progress=False,
+                        replicates=4, grid_points=7)
+    assert r.verdict == "missing_physics" and r.mechanism["name"] in ("contact_damping", "twin_damping")
+    other = ({"contact_damping", "twin_damping"} - {r.mechanism["name"]}).pop()
+    assert [a["name"] for a in r.mechanism["look_alikes"]] == [other]
+    assert abs(r.mechanism["look_alikes"][0]["estimate"] - 0.45) < 0.05       # fitted to the same truth
+    assert json.loads((tmp_path / "report.json").read_text())["mechanism"]["look_alikes"][0]["name"] == other
+    html = (tmp_path / "report.html").read_text()
+    assert f"Look-alikes. The recordings do not tell {r.mechanism['name']} from {other} (everywhere)" in html
+    assert f"do not tell it from {other} (everywhere)" in html                   # the summary's sentence
+
+
 def test_impact_signature_tests_can_be_switched_off_and_are_checked(tmp_path):
     r = diagnose_impact(_toy_observed(ToySetup()), ToySetup(), tmp_path, simulator=toy_simulator, progress=False,
                         replicates=2, grid_points=3, signature_tests=False)

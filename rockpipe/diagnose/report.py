@@ -75,8 +75,10 @@ def summary_text(r: DiagnosisResult) -> str:
             + ": the missing physics is unexplained.")
 
 
-def look_alike_text(mechanism: dict) -> str:
+def look_alike_text(mechanism: dict, subject: str = "it") -> str:
     """A sentence naming the mechanisms that explain the recordings as well (empty when none do).
+
+    ``subject`` is how the sentence refers to the named mechanism ("it" after the verdict's sentence).
 
     >>> look_alike_text({"name": "contact_damping", "look_alikes": [{"name": "porosity", "location":
     ...     "everywhere", "parameter": "porosity", "units": "-", "estimate": 0.2444, "elpd_diff": -0.7, "dse": 25.1}]})
@@ -89,7 +91,7 @@ SE 25.1): both explain them, so only a measurement that separates the two can de
     parts = [f"{_named(a)} with {a['parameter']} = {a['estimate']:.3g}{_unit(a)} (PSIS-LOO difference "
              f"{a['elpd_diff']:+.1f}, SE {a['dse']:.1f})" for a in alikes]
     both = "both explain" if len(parts) == 1 else "all explain"
-    return (f" The recordings do not tell it from {' or '.join(parts)}: {both} them, so only a measurement that "
+    return (f" The recordings do not tell {subject} from {' or '.join(parts)}: {both} them, so only a measurement that "
             f"separates the {'two' if len(parts) == 1 else 'candidates'} can decide.")
 
 
@@ -319,7 +321,7 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
             f"{p['name']} = {p['estimate']:.4g}{_unit(p)} (95 % interval {p['low']:.4g} to {p['high']:.4g}; "
             f"absent = {p['baseline']:.4g}{'; the estimate is at the edge of the grid' if p.get('at_edge') else ''})"))
     if result.mechanism and result.mechanism.get("look_alikes"):
-        mechanism.append(Paragraph("Look-alikes:" + look_alike_text(result.mechanism)))
+        mechanism.append(Paragraph("Look-alikes." + look_alike_text(result.mechanism, result.mechanism["name"])))
     fit = [Table.from_records(fit_rows, digits=4)]
     if loo:
         fit.append(Paragraph(f"PSIS-LOO: elpd difference (fitted - baseline) {loo['elpd_diff']:.2f}, SE "
