@@ -583,6 +583,12 @@ def test_benchmark_scores_and_confusion():
     assert s["confusion"]["forest"]["zone_dissipation"] == 1
     assert "forest" in format_confusion(s)
     assert overlap((0, 10), (5, 20)) == 5 and overlap((0, 1), (2, 3)) == 0
+    # rows recorded before look-alikes were reported have none; a right name with one is counted apart
+    assert s["scores"]["correct_with_look_alikes"] == 0 and "look-alike" not in format_confusion(s)
+    rows[1]["look_alikes"], rows[2]["look_alikes"] = ["forest"], ["terrain_roughness"]
+    s = summarize(rows, "trajectory", 5)
+    assert s["scores"]["correct_with_look_alikes"] == 1 and s["scores"]["effect_correct"] == 1
+    assert "reported with a look-alike (another mechanism explaining within 2 SE of PSIS-LOO): 1" in format_confusion(s)
 
 
 def test_benchmark_counts_the_effect_cases_beyond_the_detection_limit():

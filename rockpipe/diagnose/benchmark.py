@@ -10,9 +10,10 @@
 * impact level (:func:`rockpipe.diagnose.impact_sim.simulate_impacts`, the DEM): a null case, one of
   the five mechanisms with a random magnitude, and an out-of-catalogue inclined ground: the soil
   surface at the impact points dips 8-12 deg along the boulder's travel, while the set-up describes it
-  level and the recordings are taken in the level frame (:func:`inclined_ground_recordings`). Before the draw the described set-up is recorded once and diagnosed as far as its
-  detection limits (:func:`design_detection`); a magnitude is drawn beyond its mechanism's limit where
-  the limit lies inside the drawn span, and the case is marked ``resolvable``.
+  level and the recordings are taken in the level frame (:func:`inclined_ground_recordings`). Before
+  the draw the described set-up is recorded once and diagnosed as far as its detection limits
+  (:func:`design_detection`); a magnitude is drawn beyond its mechanism's limit where the limit lies
+  inside the drawn span, and the case is marked ``resolvable``.
 
 The recordings of a case use their own seeds (never the diagnosis's). The diagnosis sees only the
 recordings and the described set-up; it keeps its root seed across cases, so its baseline,
@@ -331,6 +332,7 @@ def _row(c, result, correct, seconds):
             "elpd_diff": (result.fit_after.get("loo") or {}).get("elpd_diff"),
             "dse": (result.fit_after.get("loo") or {}).get("dse"),
             "fit_improved": bool(result.fit_after.get("improved", False)),
+            "look_alikes": [a["name"] for a in named.get("look_alikes") or []],
             "detectable": beyond_detection_limit(c, result.fit_before.get("detection")), "seconds": round(seconds, 1)}
 
 
@@ -598,6 +600,9 @@ def summarize(rows: list[dict], level: str, seed: int) -> dict:
         "out_of_catalogue_not_named": int(ooc["correct"].sum()) if len(ooc) else 0,
         "fit_improved_in_correct": int(right["fit_improved"].sum()),
         "fit_improved_all_correct": bool(right["fit_improved"].all()) if len(right) else None,
+        # a right name the recordings could not tell from another explaining mechanism (the report says so)
+        "correct_with_look_alikes": int(right["look_alikes"].map(lambda v: bool(v) if isinstance(v, list) else False)
+                                        .sum()) if "look_alikes" in right else 0,
         "air_drag_named": int((df["named"] == "air_drag").sum()),
         "effect_detectable_cases": int(len(seen)), "effect_detectable_correct": int(seen["correct"].sum()),
         "effect_scored_on": "resolvable" if drawn else "all",
@@ -629,6 +634,10 @@ def format_confusion(summary: dict) -> str:
              f"{s['out_of_catalogue_not_named']}/{s['out_of_catalogue_cases']} (unexplained "
              f"{s['out_of_catalogue_unexplained']}); fit improved in {s['fit_improved_in_correct']} correctly "
              f"named case(s); air_drag named {s['air_drag_named']} time(s); targets met: {s['targets_met']}"]
+    if s.get("correct_with_look_alikes"):
+        from .core import LOOK_ALIKE_SE
+        lines.append(f"correctly named case(s) reported with a look-alike (another mechanism explaining within "
+                     f"{LOOK_ALIKE_SE:g} SE of PSIS-LOO): {s['correct_with_look_alikes']}")
     design = (summary.get("design") or {}).get("detection") or {}
     if design:
         lines.append("the design's detection limits: " + ", ".join(

@@ -308,7 +308,8 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
              for c in result.candidates]
     fit_rows = []
     closest = result.fit_after.get("closest_candidate")
-    after = f"after (the closest, {closest}, fitted; not named)" if closest and not result.mechanism else "after (fitted)"
+    after = (f"after (the closest, {closest}, fitted; not named)" if closest and not result.mechanism
+             else "after (fitted)")
     for lab, f in (("before (baseline)", result.fit_before), (after, result.fit_after)):
         fit_rows.append({"model": lab, "deviance chi2": f.get("chi2"), "checks failing": f.get("n_significant"),
                          "elpd_loo": f.get("elpd_loo"), "energy distances": f.get("energy_distance")})
