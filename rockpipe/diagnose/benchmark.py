@@ -450,8 +450,9 @@ def inclined_ground_recordings(conds: pd.DataFrame, dip: float, simulate) -> pd.
         vt_out = vt cos d + vn sin d,    vn_out = vn cos d - vt sin d
 
     and the recorded ``alpha_in`` is the level-frame one. Spin is unchanged by the rotation. Gravity stays
-    normal to the bed in the simulation: over an impact of a few milliseconds its tangential part
-    (g sin d < 1 m/s^2 here) changes the velocity by under 1 cm/s.
+    normal to the bed in the simulation, so two effects of a real inclined bed are left out of this
+    control: the tangential pull g sin d (1.4-2.0 m/s^2 at 8-12 deg) while the boulder is in contact,
+    and grains deposited under a tilted gravity.
 
     >>> import pandas as pd
     >>> conds = pd.DataFrame({"v_in": [10.0], "alpha_in": [45.0], "omega_in": [0.0]})
