@@ -144,7 +144,8 @@ class DiagnosisResult:
         Located mismatches: quantity, where, effect_size (standardized mean difference [-]),
         evidence (p, BH q, z).
     mechanism : dict or None
-        The named mechanism: name, location, doc.
+        The named mechanism: name, location, doc, and look_alikes (the other mechanisms that explain
+        the observations within :data:`LOOK_ALIKE_SE` standard errors of its PSIS-LOO, :func:`look_alikes`).
     parameters : dict
         Fitted parameter of the named mechanism: name, units, estimate, low, high (95 %), baseline.
     candidates : list of dict
