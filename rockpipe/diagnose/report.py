@@ -88,8 +88,8 @@ SE 25.1): both explain them, so only a measurement that separates the two can de
     alikes = mechanism.get("look_alikes") or []
     if not alikes:
         return ""
-    parts = [f"{_named(a)} with {a['parameter']} = {a['estimate']:.3g}{_unit(a)} (PSIS-LOO difference "
-             f"{a['elpd_diff']:+.1f}, SE {a['dse']:.1f})" for a in alikes]
+    parts = [_named(a) + (f" with {a['parameter']} = {a['estimate']:.3g}{_unit(a)}" if a.get("estimate") is not None
+                          else "") + f" (PSIS-LOO difference {a['elpd_diff']:+.1f}, SE {a['dse']:.1f})" for a in alikes]
     both = "both explain" if len(parts) == 1 else "all explain"
     return (f" The recordings do not tell {subject} from {' or '.join(parts)}: {both} them, so only a measurement that "
             f"separates the {'two' if len(parts) == 1 else 'candidates'} can decide.")
