@@ -386,6 +386,20 @@ def test_trajectory_hidden_zone_dissipation_is_located_and_fitted(slope, tmp_pat
     assert html.count("data:image/png;base64,") >= 3
 
 
+def test_trajectory_calibration_at_a_named_zone_holds_the_hidden_factor(slope, tmp_path):
+    """Calibration mode at one location of a zone-located mechanism: the diagnosis weighs every zone, the
+    calibration fits the zone asked for."""
+    path, level, gen = slope
+    obs = _obs_zone(gen, 2, 0.35, 4243)
+    r = diagnose_trajectory(obs, None, tmp_path, level=level, progress=False, top_candidates=1, bootstrap=20,
+                            calibrate="zone 2")
+    c = r.calibration
+    assert (c["mechanism"], c["location"], c["name"]) == ("zone_dissipation", "zone 2", "factor")
+    assert c["baseline"] < c["low"] <= 0.35 <= c["high"]                # absent (0) is ruled out
+    assert len(r.candidates) == len(level.candidates())                 # every zone was still a candidate
+    assert json.loads((tmp_path / "report.json").read_text())["calibration"]["location"] == "zone 2"
+
+
 def test_trajectory_cli_writes_the_report(slope, tmp_path):
     from rockpipe.cli import main
     path, level, gen = slope
@@ -1248,3 +1262,46 @@ def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):
         assert main(["diagnose", "impact", "--observed", "o.csv", "--setup", "s.toml", "--out", str(tmp_path),
                      "--mechanisms", "porosity", "--quiet", "--json"] + extra) == 0
     assert [kw["calibrate"] for kw in seen] == [False, True]
+
+
+def test_trajectory_cli_calibrates_the_one_candidate_or_the_one_at_a_location(monkeypatch, tmp_path):
+    """``rockpipe diagnose trajectory --calibrate [LOCATION]``: off without it, the one candidate with it alone,
+    the candidate at LOCATION with a location."""
+    import rockpipe.diagnose as diagnose
+    from rockpipe.cli import main
+    from rockpipe.diagnose.core import DiagnosisResult
+    seen = []
+
+    def fake(observed, scenario, out_dir, **kw):
+        seen.append(kw)
+        (tmp_path / "report.json").write_text("{}")
+        return DiagnosisResult("consistent", [], None, {}, [], {}, {}, report_json=tmp_path / "report.json",
+                               report_html=tmp_path / "report.html")
+
+    monkeypatch.setattr(diagnose, "diagnose_trajectory", fake)
+    for extra in ([], ["--calibrate"], ["--calibrate", "zone 2"]):
+        assert main(["diagnose", "trajectory", "--observed", "o.csv", "--scenario", "s.toml", "--out", str(tmp_path),
+                     "--mechanisms", "zone_dissipation", "--quiet", "--json"] + extra) == 0
+    assert [kw["calibrate"] for kw in seen] == [False, True, "zone 2"]
+
+
+def test_calibration_mode_picks_a_located_candidate_by_label_or_location():
+    """A mechanism located by zone has one candidate per zone: calibration takes the one named, and says
+    which exist when the name matches none or several."""
+    from types import SimpleNamespace
+
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.name import Candidate
+    cands = [Candidate(m, loc, "p", "-", 1.0, (0.0, 1.0), (), "") for m in ("zone_dissipation", "forest")
+             for loc in ("zone 1", "zone 2")]
+    level = SimpleNamespace(candidates=lambda: cands)
+    d = Diagnosis(level, calibrate="forest @ zone 2")
+    assert d.calibrate and d._calibrated is cands[3]
+    assert not Diagnosis(level).calibrate
+    for bad in ("zone 2", "zone 3", True):          # two candidates at zone 2; none at zone 3; four in all
+        with pytest.raises(InputError, match="calibrate.*zone_dissipation @ zone 1, zone_dissipation @ zone 2"):
+            Diagnosis(level, calibrate=bad)
+    assert Diagnosis(SimpleNamespace(candidates=lambda: cands[:2]), calibrate="zone 1")._calibrated is cands[0]
+    with pytest.raises(InputError, match="calibrate"):
+        Diagnosis(level, calibrate=1.5)
+

@@ -45,6 +45,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     tr.add_argument("--mechanisms", nargs="*", default=None, help="catalogue subset")
     tr.add_argument("--workers", type=int, default=None, help="threads of the compiled kernel (default: all; "
                                                               "the results do not depend on it)")
+    tr.add_argument("--calibrate", nargs="?", const=True, default=False, metavar="LOCATION",
+                    help="fit one candidate even when nothing disagrees and report its estimate and 95 %% interval "
+                         "(report.json: calibration): the one candidate of --mechanisms, or the one at LOCATION "
+                         "(e.g. --mechanisms zone_dissipation --calibrate 'zone 2')")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print report.json")
     tr.set_defaults(func=_cmd_trajectory)
@@ -93,7 +97,8 @@ def _cmd_trajectory(args) -> int:
     from . import diagnose_trajectory
     _check_seed(args.seed)
     r = diagnose_trajectory(args.observed, args.scenario, args.out, seed=args.seed, progress=not args.quiet,
-                            n_boulders=args.boulders, mechanisms=args.mechanisms, workers=args.workers)
+                            n_boulders=args.boulders, mechanisms=args.mechanisms, workers=args.workers,
+                            calibrate=args.calibrate)
     return _print(r, args.json)
 
 

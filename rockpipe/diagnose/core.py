@@ -195,25 +195,20 @@ class Diagnosis:
     top_candidates, refine, bootstrap : int, optional
         Candidates modelled, bisection steps of the fit, bootstrap resamples of the interval
         (defaults :data:`TOP_CANDIDATES`, :data:`REFINE`, :data:`BOOTSTRAP`).
-    calibrate : bool, optional
-        Calibration mode, for a level with exactly one candidate (e.g. ``mechanisms=["porosity"]``):
-        its parameter is also fitted when nothing is located, and the result's ``calibration`` holds the
-        estimate and its interval. A verdict of "consistent" says the recordings do not contradict the
-        described value; the calibration says which values they allow.
+    calibrate : bool or str, optional
+        Calibration mode: one candidate's parameter is also fitted when nothing is located, and the
+        result's ``calibration`` holds the estimate and its interval. A verdict of "consistent" says the
+        recordings do not contradict the described value; the calibration says which values they allow.
+        ``True`` for a level with exactly one candidate (e.g. ``mechanisms=["porosity"]``); a string
+        picks the candidate by its label (``"zone_dissipation @ zone 2"``) or by a location that only
+        one candidate has (``"zone 2"`` with ``mechanisms=["zone_dissipation"]``), so a mechanism located
+        by zone or band is calibrated where the user says while the diagnosis still weighs every candidate.
     """
 
     def __init__(self, level: Level, seed: int = 0, progress=None, *, top_candidates: int = None,
                  refine: int = None, bootstrap: int = None, calibrate: bool = False):
-        if not isinstance(calibrate, (bool, np.bool_)):
-            raise InputError("calibrate", calibrate, "true or false")
-        self.calibrate = bool(calibrate)
-        self._calibrated = None     # the one candidate calibration mode fits
-        if self.calibrate:
-            cands = level.candidates()
-            if len(cands) != 1:
-                raise InputError("calibrate", f"{len(cands)} candidates",
-                                 "exactly one candidate (one mechanism at one location, e.g. mechanisms=['porosity'])")
-            self._calibrated = cands[0]
+        self._calibrated = calibrated_candidate(level, calibrate)   # the one candidate calibration mode fits
+        self.calibrate = self._calibrated is not None
         self.level = level
         self.seed = int(seed)
         self.progress = progress
@@ -893,6 +888,38 @@ class Diagnosis:
         return DiagnosisResult(verdict=verdict, mismatch=mismatch, mechanism=mechanism, parameters=params,
                                candidates=ranked, fit_before=before, fit_after=after, level=self.level.name,
                                seed=self.seed, setup=self.level.describe())
+
+
+def calibrated_candidate(level, calibrate) -> Candidate | None:
+    """The candidate that calibration mode fits (:class:`Diagnosis` ``calibrate``), None when it is off.
+
+    >>> from types import SimpleNamespace
+    >>> zones = [Candidate("zone_dissipation", f"zone {z}", "factor", "-", 1.0, (0.05, 1.0), (), "") for z in (1, 2)]
+    >>> level = SimpleNamespace(candidates=lambda: zones)
+    >>> calibrated_candidate(level, "zone 2").label, calibrated_candidate(level, False)
+    ('zone_dissipation @ zone 2', None)
+    >>> calibrated_candidate(level, True)
+    Traceback (most recent call last):
+    ...
+    rockpipe.errors.InputError: calibrate = '2 candidates' is not allowed: expected exactly one candidate ...
+    """
+    if isinstance(calibrate, (bool, np.bool_)):
+        if not calibrate:
+            return None
+        cands = level.candidates()
+        if len(cands) != 1:
+            raise InputError("calibrate", f"{len(cands)} candidates",
+                             "exactly one candidate (one mechanism at one location, e.g. mechanisms=['porosity']), "
+                             "or the label or location of one of: " + ", ".join(c.label for c in cands))
+        return cands[0]
+    if not isinstance(calibrate, str):
+        raise InputError("calibrate", calibrate, "true, false, or a candidate's label or location")
+    cands = level.candidates()
+    picked = [c for c in cands if c.label == calibrate] or [c for c in cands if c.location == calibrate]
+    if len(picked) != 1:
+        raise InputError("calibrate", calibrate, ("the label or the location of exactly one candidate: "
+                                                  + ", ".join(c.label for c in cands)) if cands else "a level with candidates")
+    return picked[0]
 
 
 def look_alikes(chosen: Modelled, explaining: list, se: float = None) -> list[dict]:
