@@ -1244,10 +1244,9 @@ def test_the_diagnose_examples_run(module):
     assert result.attempted > 0 and result.failed == 0, f"{result.failed} of {result.attempted} examples failed"
 
 
-def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):
-    """``rockpipe diagnose impact --calibrate`` asks the diagnosis for calibration mode (off without it)."""
+def _fake_diagnosis(monkeypatch, tmp_path, function: str) -> list:
+    """Replace ``rockpipe.diagnose.<function>`` by a stand-in that records its keyword arguments."""
     import rockpipe.diagnose as diagnose
-    from rockpipe.cli import main
     from rockpipe.diagnose.core import DiagnosisResult
     seen = []
 
@@ -1257,7 +1256,14 @@ def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):
         return DiagnosisResult("consistent", [], None, {}, [], {}, {}, report_json=tmp_path / "report.json",
                                report_html=tmp_path / "report.html")
 
-    monkeypatch.setattr(diagnose, "diagnose_impact", fake)
+    monkeypatch.setattr(diagnose, function, fake)
+    return seen
+
+
+def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):
+    """``rockpipe diagnose impact --calibrate`` asks the diagnosis for calibration mode (off without it)."""
+    from rockpipe.cli import main
+    seen = _fake_diagnosis(monkeypatch, tmp_path, "diagnose_impact")
     for extra in ([], ["--calibrate"]):
         assert main(["diagnose", "impact", "--observed", "o.csv", "--setup", "s.toml", "--out", str(tmp_path),
                      "--mechanisms", "porosity", "--quiet", "--json"] + extra) == 0
@@ -1267,18 +1273,8 @@ def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):
 def test_trajectory_cli_calibrates_the_one_candidate_or_the_one_at_a_location(monkeypatch, tmp_path):
     """``rockpipe diagnose trajectory --calibrate [LOCATION]``: off without it, the one candidate with it alone,
     the candidate at LOCATION with a location."""
-    import rockpipe.diagnose as diagnose
     from rockpipe.cli import main
-    from rockpipe.diagnose.core import DiagnosisResult
-    seen = []
-
-    def fake(observed, scenario, out_dir, **kw):
-        seen.append(kw)
-        (tmp_path / "report.json").write_text("{}")
-        return DiagnosisResult("consistent", [], None, {}, [], {}, {}, report_json=tmp_path / "report.json",
-                               report_html=tmp_path / "report.html")
-
-    monkeypatch.setattr(diagnose, "diagnose_trajectory", fake)
+    seen = _fake_diagnosis(monkeypatch, tmp_path, "diagnose_trajectory")
     for extra in ([], ["--calibrate"], ["--calibrate", "zone 2"]):
         assert main(["diagnose", "trajectory", "--observed", "o.csv", "--scenario", "s.toml", "--out", str(tmp_path),
                      "--mechanisms", "zone_dissipation", "--quiet", "--json"] + extra) == 0
