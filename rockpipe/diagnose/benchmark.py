@@ -403,9 +403,7 @@ def impact_cases(n: int, seed: int, setup, names, limits: dict | None = None) ->
     cases = []
     for i, kind in enumerate(kinds):
         c = {"case": i, "kind": kind, "obs_seed": _obs_seed(seed, i), "location": "everywhere", "value": None}
-        if kind == "dense_boulder":
-            c["value"] = float(rng.uniform(2.0, 3.0))
-        elif kind == "inclined_ground":
+        if kind == "inclined_ground":
             c["value"] = float(rng.uniform(*INCLINED_GROUND_DIP))
         elif kind != "null":
             spec = setup.mechanism_spec(kind)
