@@ -268,6 +268,10 @@ def test_impact_hidden_damping_is_named_with_an_interval(tmp_path):
     assert {units.get("vn_out", "m/s"), units.get("vt_out", "m/s")} == {"m/s"} and units.get("e_n", "-") == "-"
     assert "<th>units</th>" in html and '<th class="num">standardized difference</th>' in html
     assert "<td>restitution [-]</td>" in html                  # each candidate's parameter with its units
+    # checks the impact level does not make are no columns of dashes; every table scrolls within the page
+    assert "omnibus p after</th>" in html and "explains</th>" in html
+    assert "goodness of fit p" not in html and "realisation check p" not in html
+    assert html.count('<div class="table-wrap"><table>') == html.count("<table>") > 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1258,6 +1262,33 @@ def _fake_diagnosis(monkeypatch, tmp_path, function: str) -> list:
 
     monkeypatch.setattr(diagnose, function, fake)
     return seen
+
+
+def test_calibration_on_consistent_recordings_runs_the_simulations_the_main_path_would(monkeypatch, tmp_path):
+    """Calibration mode on consistent recordings fits its candidate with the seed a diagnosis that models it
+    uses (the candidate's place in the whole catalogue), so both share simulations and the cache."""
+    from rockpipe.diagnose.core import Diagnosis
+    seen = []
+    sim = Diagnosis._sim
+
+    def record(self, cand, value, seed, what="", fitted=False):
+        if cand is not None and what.startswith("fit "):
+            seen.append((cand.label, round(float(value), 6), seed))
+        return sim(self, cand, value, seed, what, fitted)
+
+    monkeypatch.setattr(Diagnosis, "_sim", record)
+    label = "rolling_resistance @ everywhere"                       # not the catalogue's first candidate
+    r = diagnose_impact(_toy_observed(ToySetup()), ToySetup(), tmp_path / "cal", simulator=toy_simulator,
+                        progress=False, replicates=2, grid_points=3, calibrate=label)
+    assert r.verdict == "consistent" and r.calibration["mechanism"] == "rolling_resistance"
+    calibration = {s for lab, _, s in seen if lab == label}
+    seen.clear()
+    truth = ToySetup().with_mechanism("rolling_resistance", 0.6)
+    r = diagnose_impact(_toy_observed(truth), ToySetup(), tmp_path / "main", simulator=toy_simulator,
+                        progress=False, replicates=2, grid_points=3, top_candidates=2)
+    assert r.verdict == "missing_physics"
+    main = {s for lab, _, s in seen if lab == label}
+    assert len(calibration) == 1 and calibration == main, (calibration, main)
 
 
 def test_impact_cli_passes_calibrate(monkeypatch, tmp_path):

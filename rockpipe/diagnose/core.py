@@ -408,8 +408,12 @@ class Diagnosis:
         """The level's one candidate fitted whatever the verdict (calibration mode), with its interval."""
         cand = self._calibrated
         if m is None:
-            m = self._model(observed, cand, self._grid_fit(cand, [cand], obs_f, comps), obs_f, comps, chi2_0,
-                            ll_base)
+            # seeded from the candidate's place in the whole catalogue, as the main path seeds it, so that
+            # the calibration's simulations are the ones a diagnosis modelling it runs (and caches)
+            cands = self.level.candidates()
+            cand = next(c for c in cands if c.label == cand.label)     # by label: a spec may hold arrays
+            fit = self._grid_fit(cand, cands, obs_f, comps)
+            m = self._model(observed, cand, fit, obs_f, comps, chi2_0, ll_base)
         est = m.entry["estimate"]
         if self.bootstrap > 0 and not bootstrapped:
             est.update(self._bootstrap_interval(observed, m.grid, comps, cand.allowed))

@@ -306,6 +306,12 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
               "omnibus p after": (c.get("omnibus_after") or {}).get("p"),
               "realisation check p": (c.get("realisation_check") or {}).get("p"), "explains": c.get("explains")}
              for c in result.candidates]
+    # a check the level does not make (goodness of fit and realisation checks are the trajectory
+    # level's) would be a column of dashes that pushes the verdict column off the page
+    for col in ("goodness of fit p", "omnibus p after", "realisation check p"):
+        if cands and all(c[col] is None for c in cands):
+            for c in cands:
+                del c[col]
     fit_rows = []
     closest = result.fit_after.get("closest_candidate")
     after = (f"after (the closest, {closest}, fitted; not named)" if closest and not result.mechanism

@@ -40,6 +40,7 @@ nav ol { margin-top: 1em; }
 .note { background: #fff6e0; border-left: 4px solid #e0a800; padding: .4em .8em; margin: .8em 0; }
 .note.bad { background: #fdecec; border-left-color: #c0392b; }
 table { border-collapse: collapse; margin: .8em 0; font-size: 92%; }
+.table-wrap { overflow-x: auto; max-width: 100%; }
 th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: left; }
 th { background: #eee; }
 th.num, td.num { text-align: right; font-variant-numeric: tabular-nums; }
@@ -215,7 +216,9 @@ class Table:
         body = "".join("<tr>" + "".join(f"<td{k}>{_e(fmt(v, self.digits))}</td>" for v, k in zip(row, cls))
                        + "</tr>" for row in self.rows)
         cap = f"<caption>{_e(self.caption)}</caption>" if self.caption else ""
-        return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+        # a table wider than the page scrolls inside it instead of spilling over the margin
+        return (f'<div class="table-wrap"><table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+                "</div>")
 
 
 def _py(v):
