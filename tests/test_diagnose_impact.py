@@ -1187,6 +1187,97 @@ def test_a_limit_interpolated_across_a_wide_step_is_checked_by_a_simulation_at_i
     assert 0.6 * 4.0 < z_at < 1.6 * 4.0, (z_at, checked)
 
 
+class _PorositySetup:
+    """Minimal set-up whose one mechanism is porosity (a mechanism that rebuilds the beds)."""
+
+    def __init__(self, porosity=None):
+        from rockpipe.diagnose.impact_sim import IMPACT_MECHANISMS
+        self.spec = IMPACT_MECHANISMS["porosity"]
+        self.porosity = self.spec.baseline if porosity is None else porosity
+
+    def mechanism_spec(self, name):
+        return self.spec
+
+    def with_mechanism(self, name, value):
+        return _PorositySetup(value)
+
+
+class RebuiltBedSimulator(PatternSimulator):
+    """A PatternSimulator whose porosity lowers the vn_out coefficient (as damping does) by ``gain`` times
+    0.6 of the way to the allowed end; the gain is ``level_gain`` on the level's beds and scatter beds
+    (seeds below LIMIT_BED_SET_STEP) and ``true_gain`` on any other bed: with ``true_gain`` 0 the effect
+    is a pattern of the level's beds alone, as run 17's porosity limit was."""
+
+    mechanisms = ("porosity",)
+
+    def __init__(self, bed_sd, true_gain, level_gain=1.0):
+        super().__init__(bed_sd)
+        self.true_gain, self.level_gain = true_gain, level_gain
+
+    def __call__(self, setup, conditions, *, seed=0, cache_dir=None, progress=False, bed_seed=None):
+        from rockpipe.diagnose.impact import LIMIT_BED_SET_STEP
+        lo, hi = setup.spec.allowed
+        x = (setup.porosity - setup.spec.baseline) / (hi - setup.spec.baseline)
+        gain = self.level_gain if bed_seed is not None and bed_seed < LIMIT_BED_SET_STEP else self.true_gain
+        return super().__call__(_Setup(1.0 - 0.6 * gain * x), conditions, seed=seed, bed_seed=bed_seed)
+
+
+def _rebuilt_level(true_gain):
+    sim = RebuiltBedSimulator(PATTERN_BED_SD, true_gain)
+    obs = _even_observed(1, 240, sim=PatternSimulator(PATTERN_BED_SD), seed_base=9000)
+    return ImpactLevel(obs, _PorositySetup(), simulator=sim, replicates=3), sim
+
+
+def test_a_limit_of_a_mechanism_that_rebuilds_the_beds_is_confirmed_on_independent_beds(monkeypatch):
+    """A porosity whose effect is a pattern of the level's own beds (none on other beds) reaches the bar
+    there but not on the independent bed sets: no limit is reported, the level's beds' one is kept under
+    ``level_beds``, and every probe lists its z on each set. The sets' beds are new seeds, far from the
+    level's, its scatter beds and the benchmark's recording beds."""
+    from rockpipe.diagnose.impact import LIMIT_BED_SET_STEP
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    level, sim = _rebuilt_level(true_gain=0.0)
+    entry = level.detection_limits(4.0)["porosity"]
+    assert entry["level_beds"]["limit"] is not None, entry
+    assert entry["limit"] is None, entry
+    sets = ImpactLevel.limit_bed_sets
+    assert entry["bed_sets"]["sets"] == sets >= 2
+    assert all(len(p["by_bed_set"]) == sets and p["expected_z"] < 4.0 for p in entry["probes"]), entry
+    far = max(entry["level_beds"]["probes"], key=lambda p: p["value"])
+    assert far["expected_z"] > 4.0                      # the level's beds alone would have marked it
+    beds = {c["bed_seed"] for c in sim.calls}
+    expected = {LIMIT_BED_SET_STEP * s + r for s in range(1, sets + 1) for r in range(level.replicates)}
+    assert expected <= beds
+    assert beds - expected <= set(range(level.replicates + ImpactLevel.scatter_beds))
+
+
+def test_a_real_effect_of_a_mechanism_that_rebuilds_the_beds_keeps_its_limit(monkeypatch):
+    """The same stand-in with the effect on every bed: the independent bed sets confirm a limit near the
+    level's beds' one; with ``limit_bed_sets`` 0 the level's beds' limit is reported as before, and a
+    mechanism that keeps the beds (contact damping) is never measured on other beds."""
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    level, sim = _rebuilt_level(true_gain=1.0)
+    entry = level.detection_limits(4.0)["porosity"]
+    own = entry["level_beds"]["limit"]
+    lo, hi = level.setup.spec.allowed
+    assert entry["limit"] is not None and abs(entry["limit"] - own) < 0.25 * (hi - level.setup.spec.baseline), entry
+    assert all(min(p["by_bed_set"]) > 0 for p in entry["probes"] if not p.get("checked"))
+    monkeypatch.setattr(ImpactLevel, "limit_bed_sets", 0)
+    plain, _ = _rebuilt_level(true_gain=1.0)
+    bare = plain.detection_limits(4.0)["porosity"]
+    assert "level_beds" not in bare and bare["limit"] == own
+    monkeypatch.setattr(ImpactLevel, "limit_bed_sets", 3)
+    damping = BedSimulator(0.02)
+    ImpactLevel(_observed(120), _Setup(), simulator=damping, replicates=3).detection_limits(4.0)
+    assert max(c["bed_seed"] for c in damping.calls) < 1000
+
+
+def test_bed_sets_need_a_simulator_with_beds():
+    level = ImpactLevel(_observed(), _Setup(), simulator=lambda setup, conditions, seed=0, cache_dir=None,
+                        progress=False: BedSimulator()(setup, conditions, seed=seed))
+    with pytest.raises(InputError, match="bed_set"):
+        level.simulate(None, None, 0, bed_set=1)
+
+
 def test_inclined_ground_recordings_are_bed_frame_impacts_rotated_into_the_level_frame():
     """The out-of-catalogue control of the impact benchmark: the same beds and points as flat impacts at
     ``alpha_in - dip``, their reflected velocity rotated by the dip, recorded with the level-frame angle."""

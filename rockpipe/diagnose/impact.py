@@ -60,6 +60,11 @@ SCATTER_CONDITIONS = 192
 #: A check of a detection limit (:meth:`ImpactLevel._checked_limit`) whose expected z is within this
 #: fraction of the z needed confirms the limit: the checks stop.
 LIMIT_CONFIRMED = 0.25
+#: Offset of the bed seeds (and of the impact-point seeds) of independent bed set s >= 1
+#: (:meth:`ImpactLevel.simulate`'s ``bed_set``): bed r of set s has seed ``bed_seed + LIMIT_BED_SET_STEP s + r``,
+#: far from the described beds and scatter beds (``bed_seed`` + 0-29) and from the benchmark's recording
+#: beds (seeds of a million and more).
+LIMIT_BED_SET_STEP = 10_000
 #: Recording resolution of the reflected velocities [m/s] and spin [rad/s] (standard deviation of a
 #: Gaussian recording error) added to the predictive covariance of the PSIS-LOO scores.
 RESOLUTION = {"vt_out": 0.1, "vn_out": 0.1, "omega_out": 0.5}
@@ -378,6 +383,15 @@ class ImpactLevel:
     fit_omnibus_p = 0.05
     #: Simulations that check a detection limit (:meth:`detection_limits`), at most, per mechanism.
     limit_checks = 2
+    #: Independent bed sets on which the detection limit of a mechanism that rebuilds the beds (porosity,
+    #: grain shape: :meth:`resolution` not None) is confirmed (:meth:`detection_limits`); 0 keeps the
+    #: limit of the level's own beds. Its probes regenerate the level's beds from the same seeds, so the
+    #: new beds resemble the old ones and their shift carries the pattern of that one set of beds, which
+    #: the weights, fitted on it, then find again. Set in session 19 after recorded run 17 (seed 89): its
+    #: porosity limit 0.2624 came from the design's 12 beds (expected z 6.5 at 0.2629); three independent
+    #: bed sets gave 3.7, 2.5 and 1.7, case 1's own recordings 2.2, the bar 4.5, and both porosity cases
+    #: drawn beyond the limit (0.2629, 0.2625) were found consistent.
+    limit_bed_sets = 3
     #: A limit is checked by a simulation at it when the probe beyond it expects more than this multiple
     #: of the z needed: the linear interpolation then spans a step whose shape no simulation has seen.
     #: Set in session 16 after run 14: its soil_depth limit, 1.727 m, was interpolated between probes
@@ -508,6 +522,7 @@ class ImpactLevel:
                 "bed_model": self.bed_model if self.bed_scatter else None, "scatter_beds": int(self.scatter_beds),
                 "signature_tests": bool(self.signature_tests),
                 "signature_bed_directions": int(self.signature_bed_directions) if self.signature_tests else None,
+                "limit_bed_sets": int(self.limit_bed_sets) if self._per_bed else None,
                 "beds": ({"bed_seeds": [self.bed_seed + r for r in range(self.replicates)],
                           "point_seeds": f"seed + {REPLICATE_SEED_STEP} r"} if self._per_bed else None),
                 "mechanisms": self.mechanism_names, "strata": {k: v.tolist() for k, v in self._bins.items()}}
@@ -542,15 +557,27 @@ class ImpactLevel:
         pad = 0.02 * (hi - lo)
         return np.linspace(lo + pad, hi - pad, self.grid_points)
 
-    def simulate(self, candidate: Candidate | None, value: float | None, seed: int) -> pd.DataFrame:
+    def simulate(self, candidate: Candidate | None, value: float | None, seed: int,
+                 bed_set: int = 0) -> pd.DataFrame:
+        """Impacts of the level's conditions with ``candidate`` at ``value`` (None: the described set-up).
+
+        ``seed`` sets the impact points (bed r: ``seed + REPLICATE_SEED_STEP r``). With a per-bed
+        simulator the impacts spread over :attr:`replicates` beds, bed r of seed ``bed_seed + r``;
+        ``bed_set`` s > 0 puts them on an independent set of beds, seeds ``bed_seed +
+        LIMIT_BED_SET_STEP s + r`` (used to confirm detection limits only, :meth:`detection_limits`).
+        Impacts whose status is not ``ok`` are left out. Kept in memory per argument set.
+        """
+        if bed_set and not self._per_bed:
+            raise InputError("bed_set", bed_set, "0 (a simulator without a bed_seed argument has no bed sets)")
         key = (None if candidate is None else candidate.mechanism, None if value is None else round(float(value), 9),
-               int(seed))
+               int(seed)) + ((int(bed_set),) if bed_set else ())
         if key in self._cache:
             return self._cache[key]
         setup = self.setup if candidate is None else self.setup.with_mechanism(candidate.mechanism, value)
         if self._per_bed:
+            first_bed = self.bed_seed + LIMIT_BED_SET_STEP * int(bed_set)
             parts = [self.simulator(setup, self._bed_conditions(r), seed=int(seed) + REPLICATE_SEED_STEP * r,
-                                    bed_seed=self.bed_seed + r, cache_dir=self.cache_dir, progress=self.progress)
+                                    bed_seed=first_bed + r, cache_dir=self.cache_dir, progress=self.progress)
                      for r in range(self.replicates)]
             out = pd.concat([p.assign(**{BED: r}) for r, p in enumerate(parts)], ignore_index=True)
             out.attrs = {"impact_sim_parts": [p.attrs.get("impact_sim", {}) for p in parts]}
@@ -875,8 +902,17 @@ class ImpactLevel:
         :func:`rockpipe.diagnose.locate.detectable_z`). It is what the design can resolve, computed from
         simulations only: a "consistent" verdict rules out changes beyond it, not smaller ones.
 
+        A mechanism that rebuilds the beds (:meth:`resolution` not None) and reaches the bar on the
+        level's beds is measured again on :attr:`limit_bed_sets` independent sets of beds: each probe's
+        shift is simulated on every set against the described set-up on the same set, the shifts are
+        averaged, and the expected z is that of the strongest of the mechanism's (fixed) tests
+        (:meth:`_expected_z_at`). The limit reported is the one through these; the level's own probes
+        and limit are kept under ``level_beds``.
+
         Returns ``{mechanism: {"parameter", "units", "baseline", "limit" (None: not reached within the
-        probes), "probes": [{"value", "expected_z"}], "z_needed"}}``, or None without directional tests.
+        probes), "probes": [{"value", "expected_z"}, ...], "z_needed"}}`` (a probe on the bed sets also
+        has ``by_bed_set``, and its entry ``level_beds`` and ``bed_sets``), or None without directional
+        tests.
         """
         if not self.signature_tests:
             return None
@@ -895,10 +931,68 @@ class ImpactLevel:
             ez = directional_expected_z(shift, noise, sigma, sd) if sd > 0 else 0.0
             entry["probes"].append({"value": round(probe, 6), "expected_z": round(float(ez), 3)})
         for mechanism, entry in out.items():
-            limit = self._checked_limit(cand_of[mechanism], entry, weights, test_sd, z_needed)
+            cand = cand_of[mechanism]
+            limit = self._checked_limit(cand, entry, weights, test_sd, z_needed)
+            if limit is not None and self._confirmed_on_bed_sets(cand):
+                # the level's beds found a limit: measure it again on independent beds (limit_bed_sets).
+                # A limit they do not reach is not reported, while a mechanism the level's beds miss
+                # stays missed: a case is marked resolvable only where both agree
+                entry["level_beds"] = {"probes": entry["probes"], "limit": round(limit, 6)}
+                entry["probes"] = [self._probe_on_bed_sets(cand, probe, seed, weights, test_sd)
+                                   for probe, seed in self._probe_seeds(cand) if f"{mechanism} {probe:.4g}" in weights]
+                limit = self._checked_limit(cand, entry, weights, test_sd, z_needed, bed_sets=True)
+                entry["bed_sets"] = {"sets": int(self.limit_bed_sets),
+                                     "bed_seeds": f"bed_seed + {LIMIT_BED_SET_STEP} s + r, s = 1-{self.limit_bed_sets}"}
             entry["limit"] = None if limit is None else round(limit, 6)
             entry["z_needed"] = round(float(z_needed), 3)
         return out
+
+    def _confirmed_on_bed_sets(self, cand) -> bool:
+        """Whether ``cand``'s detection limit is measured on independent bed sets (:attr:`limit_bed_sets`)."""
+        return bool(self._per_bed and int(self.limit_bed_sets) > 0 and self.resolution(cand) is not None)
+
+    def _probe_seeds(self, cand) -> list[tuple[float, int]]:
+        """``[(probe, impact-point seed)]`` of ``cand``'s probes, as :meth:`signature_weights` simulates them."""
+        k = [c.mechanism for c in self.candidates()].index(cand.mechanism)
+        return [(float(p), 1000 * (k + 1) + j) for j, p in enumerate(cand.probes)]
+
+    def _probe_on_bed_sets(self, cand, value: float, seed: int, weights: dict, test_sd: dict) -> dict:
+        """A probe entry of :meth:`detection_limits` measured on the independent bed sets.
+
+        ``expected_z`` is that of their mean shift (:meth:`_expected_z_at` with ``bed_sets``);
+        ``by_bed_set`` the strongest test's z on each set alone, which shows how much one set of beds
+        decides.
+        """
+        shifts = self._bed_set_shifts(cand, value, seed)
+        return {"value": round(float(value), 6),
+                "expected_z": round(self._strongest_z(cand, np.mean(shifts, axis=0), weights, test_sd), 3),
+                "by_bed_set": [round(self._strongest_z(cand, x, weights, test_sd), 3) for x in shifts]}
+
+    def _bed_set_shifts(self, cand, value: float, seed: int) -> list[np.ndarray]:
+        """Shift of the component means from the described set-up to ``cand`` at ``value`` on each bed set.
+
+        Set s (1 to :attr:`limit_bed_sets`) simulates both on its own beds (``bed_set`` s of
+        :meth:`simulate`), the described set-up at the points of seed ``SIGNATURE_BASE_SEED +
+        LIMIT_BED_SET_STEP s`` and the mechanism at ``seed + LIMIT_BED_SET_STEP s``: the shift is the
+        mechanism's on beds no weight was fitted on, with their own bed draw.
+        """
+        keys = [c.key for c in self._base_components()]
+        out = []
+        for s in range(1, int(self.limit_bed_sets) + 1):
+            step = LIMIT_BED_SET_STEP * s
+            ref = self._component_means(self.simulate(None, None, SIGNATURE_BASE_SEED + step, bed_set=s), keys)
+            at = self._component_means(self.simulate(cand, float(value), int(seed) + step, bed_set=s), keys)
+            out.append(np.nan_to_num(at - ref))
+        return out
+
+    def _strongest_z(self, cand, shift: np.ndarray, weights: dict, test_sd: dict) -> float:
+        """``max |w . shift| / sd`` over ``cand``'s directional tests (weights ``w``, sds ``test_sd``) [-]."""
+        keys = [c.key for c in self._base_components()]
+        best = 0.0
+        for name, w in weights.items():
+            if name.rsplit(" ", 1)[0] == cand.mechanism and test_sd.get(name, 0.0) > 0:
+                best = max(best, abs(float(np.array([w.get(key, 0.0) for key in keys]) @ shift)) / test_sd[name])
+        return best
 
     def directional_test_sd(self) -> dict:
         """``{probe name: standard deviation}`` of each directional test's mean difference [-].
@@ -920,7 +1014,8 @@ class ImpactLevel:
             out[name] = float(np.sqrt(u.var(ddof=1) * (1.0 / n_o + 1.0 / n_s) + float(bed_var.get(key, 0.0))))
         return out
 
-    def _checked_limit(self, cand, entry: dict, weights: dict, test_sd: dict, z_needed: float) -> float | None:
+    def _checked_limit(self, cand, entry: dict, weights: dict, test_sd: dict, z_needed: float,
+                       bed_sets: bool = False) -> float | None:
         """The detection limit of ``entry``'s probes, checked by simulations at it where they are far apart.
 
         Interpolated linearly (:func:`rockpipe.diagnose.locate.detection_limit`), a limit between a probe
@@ -932,7 +1027,8 @@ class ImpactLevel:
         again, up to :attr:`limit_checks` times, or until a check lands within :data:`LIMIT_CONFIRMED` of
         ``z_needed``. A check between two values that both expect some z is placed where log z
         interpolates to ``z_needed`` (it converges on a late response, where the straight line creeps);
-        the limit reported stays the straight-line one through every probe and check.
+        the limit reported stays the straight-line one through every probe and check. With ``bed_sets``
+        the checks are simulated on the independent bed sets (:meth:`_expected_z_at`).
         """
         probes, base = entry["probes"], entry["baseline"]
         k = [c.mechanism for c in self.candidates()].index(cand.mechanism)
@@ -956,8 +1052,13 @@ class ImpactLevel:
                 # response that grows by a factor per step (a straight line in z stays optimistic)
                 f = np.log(z_needed / below["expected_z"]) / np.log(beyond[0]["expected_z"] / below["expected_z"])
                 at = below["value"] + f * (beyond[0]["value"] - below["value"])
-            ez = self._expected_z_at(cand, at, 1000 * (k + 1) + 100 + i, weights, test_sd)
-            probes.append({"value": round(float(at), 6), "expected_z": round(ez, 3), "checked": True})
+            check_seed = 1000 * (k + 1) + 100 + i
+            if bed_sets:
+                probes.append({**self._probe_on_bed_sets(cand, at, check_seed, weights, test_sd), "checked": True})
+                ez = probes[-1]["expected_z"]
+            else:
+                ez = self._expected_z_at(cand, at, check_seed, weights, test_sd)
+                probes.append({"value": round(float(at), 6), "expected_z": round(ez, 3), "checked": True})
             if abs(ez / z_needed - 1.0) <= LIMIT_CONFIRMED:
                 # the check lands on the bar within its own noise (about 1 in z): a further check would
                 # move the limit by noise only
@@ -965,23 +1066,23 @@ class ImpactLevel:
                 break
         return limit
 
-    def _expected_z_at(self, cand, value: float, seed: int, weights: dict, test_sd: dict) -> float:
+    def _expected_z_at(self, cand, value: float, seed: int, weights: dict, test_sd: dict,
+                       bed_sets: bool = False) -> float:
         """Expected z of the strongest of ``cand``'s directional tests, were the recordings at ``value`` [-].
 
         The shift of the component means from the reference baseline (seed :data:`SIGNATURE_BASE_SEED`,
         as the probes) to a simulation at ``value``, weighed by each of the mechanism's fixed test
         directions and divided by that test's standard deviation: a fixed direction's weighted shift is
         unbiased by the simulation's noise, so no correction is needed (unlike a probe's own direction,
-        :func:`rockpipe.diagnose.locate.directional_expected_z`).
+        :func:`rockpipe.diagnose.locate.directional_expected_z`). With ``bed_sets``, the mean of the
+        shifts on the independent bed sets (:meth:`_bed_set_shifts`) instead of the level's beds.
         """
+        if bed_sets:
+            return self._strongest_z(cand, np.mean(self._bed_set_shifts(cand, value, seed), axis=0), weights, test_sd)
         keys = [c.key for c in self._base_components()]
         ref = self._component_means(self.simulate(None, None, SIGNATURE_BASE_SEED), keys)
         shift = np.nan_to_num(self._component_means(self.simulate(cand, float(value), seed), keys) - ref)
-        best = 0.0
-        for name, w in weights.items():
-            if name.rsplit(" ", 1)[0] == cand.mechanism and test_sd.get(name, 0.0) > 0:
-                best = max(best, abs(float(np.array([w.get(key, 0.0) for key in keys]) @ shift)) / test_sd[name])
-        return best
+        return self._strongest_z(cand, shift, weights, test_sd)
 
     def _component_means(self, sample: pd.DataFrame, keys: list) -> np.ndarray:
         """Mean of each component ``keys`` over ``sample`` (NaN where its stratum is empty) [unit]."""
