@@ -409,12 +409,34 @@ def detection_text(d: dict) -> str:
 
 
 def detection_rows(d: dict) -> list[dict]:
-    """Rows of the detection-limit table of the HTML report."""
-    return [{"mechanism": name, "parameter": e["parameter"], "absent": e["baseline"],
-             "detectable beyond": "not within the probes" if e["limit"] is None else e["limit"],
-             "expected z at the probes": ", ".join(f"{p['value']:.4g}{' (check)' if p.get('checked') else ''}: "
-                                                   f"{p['expected_z']:.1f}" for p in e["probes"]),
-             "z needed": e["z_needed"]} for name, e in d.items()]
+    """Rows of the detection-limit table of the HTML report.
+
+    A limit measured again on independent bed sets (``bed_sets``) says so, and one they did not confirm
+    gives the level's own.
+
+    >>> e = {"parameter": "porosity", "baseline": 0.165, "limit": None, "z_needed": 4.5,
+    ...      "probes": [{"value": 0.2686, "expected_z": 2.6, "by_bed_set": [3.7, 2.5, 1.7]}],
+    ...      "level_beds": {"limit": 0.2624, "probes": []}, "bed_sets": {"sets": 3}}
+    >>> row = detection_rows({"porosity": e})[0]
+    >>> row["detectable beyond"]
+    "not within the probes (0.2624 on the level's own beds, not confirmed on 3 independent bed sets)"
+    >>> row["expected z at the probes"]
+    '0.2686: 2.6 (bed sets 3.7, 2.5, 1.7)'
+    """
+    rows = []
+    for name, e in d.items():
+        beyond = "not within the probes" if e["limit"] is None else e["limit"]
+        own, sets = (e.get("level_beds") or {}).get("limit"), (e.get("bed_sets") or {}).get("sets")
+        if sets and own is not None:
+            beyond = (f"{beyond} ({own:.4g} on the level's own beds, "
+                      + ("not confirmed on" if e["limit"] is None else "measured again on")
+                      + f" {sets} independent bed sets)")
+        zs = ", ".join(f"{p['value']:.4g}{' (check)' if p.get('checked') else ''}: {p['expected_z']:.1f}"
+                       + (" (bed sets " + ", ".join(f"{z:.1f}" for z in p["by_bed_set"]) + ")"
+                          if p.get("by_bed_set") else "") for p in e["probes"])
+        rows.append({"mechanism": name, "parameter": e["parameter"], "absent": e["baseline"],
+                     "detectable beyond": beyond, "expected z at the probes": zs, "z needed": e["z_needed"]})
+    return rows
 
 
 def calibration_text(c: dict) -> str:
