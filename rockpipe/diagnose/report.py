@@ -428,7 +428,8 @@ def detection_rows(d: dict) -> list[dict]:
         beyond = "not within the probes" if e["limit"] is None else e["limit"]
         own, sets = (e.get("level_beds") or {}).get("limit"), (e.get("bed_sets") or {}).get("sets")
         if sets and own is not None:
-            beyond = (f"{beyond} ({own:.4g} on the level's own beds, "
+            shown = beyond if e["limit"] is None else f"{e['limit']:.4g}"
+            beyond = (f"{shown} ({own:.4g} on the level's own beds, "
                       + ("not confirmed on" if e["limit"] is None else "measured again on")
                       + f" {sets} independent bed sets)")
         zs = ", ".join(f"{p['value']:.4g}{' (check)' if p.get('checked') else ''}: {p['expected_z']:.1f}"
