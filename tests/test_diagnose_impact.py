@@ -1271,6 +1271,24 @@ def test_a_real_effect_of_a_mechanism_that_rebuilds_the_beds_keeps_its_limit(mon
     assert max(c["bed_seed"] for c in damping.calls) < 1000
 
 
+def test_a_consistent_report_names_no_candidate_and_says_which_limit_was_not_confirmed(monkeypatch, tmp_path):
+    """The HTML report of consistent recordings: the candidates section says none was modelled (no empty
+    table), and the detection table gives the level's own porosity limit as not confirmed on the bed sets."""
+    from rockpipe.diagnose.core import Diagnosis
+    from rockpipe.diagnose.report import write_report
+    monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
+    level, _ = _rebuilt_level(true_gain=0.0)
+    result, samples = Diagnosis(level, seed=0).run(level.observed)
+    assert result.verdict == "consistent" and not result.candidates
+    write_report(result, samples, level, tmp_path)
+    html = (tmp_path / "report.html").read_text()
+    section = html[html.index('<section id="candidates">'):]
+    section = section[:section.index("</section>")]
+    assert "none modelled: the recordings are consistent" in section and "<table" not in section
+    assert "on the level&#x27;s own beds, not confirmed on 3 independent bed sets" in html
+    assert "(bed sets " in html
+
+
 def test_bed_sets_need_a_simulator_with_beds():
     level = ImpactLevel(_observed(), _Setup(), simulator=lambda setup, conditions, seed=0, cache_dir=None,
                         progress=False: BedSimulator()(setup, conditions, seed=seed))

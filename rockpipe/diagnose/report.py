@@ -339,7 +339,8 @@ def write_report(result: DiagnosisResult, samples: dict, level, out_dir) -> Diag
             "standardized difference is (observed - simulated mean) / simulated sd; a directional test's means "
             "are projections on a candidate's signature."))] if mism else [Paragraph("none")]),
         Section("Mechanism", mechanism),
-        Section("Candidates", [Table.from_records(cands, list(cands[0]) if cands else [], digits=4)]),
+        Section("Candidates", [Table.from_records(cands, list(cands[0]), digits=4)] if cands else [Paragraph(
+            "none modelled" + (": the recordings are consistent" if result.verdict == "consistent" else ""))]),
         Section("Fit before and after", fit),
     ]
     if result.calibration:
