@@ -1255,10 +1255,10 @@ def test_a_real_effect_of_a_mechanism_that_rebuilds_the_beds_keeps_its_limit(mon
     level's beds' one; with ``limit_bed_sets`` 0 the level's beds' limit is reported as before, and a
     mechanism that keeps the beds (contact damping) is never measured on other beds."""
     monkeypatch.setattr(ImpactLevel, "bed_scatter", True)
-    level, sim = _rebuilt_level(true_gain=1.0)
+    level, _ = _rebuilt_level(true_gain=1.0)
     entry = level.detection_limits(4.0)["porosity"]
     own = entry["level_beds"]["limit"]
-    lo, hi = level.setup.spec.allowed
+    _, hi = level.setup.spec.allowed
     assert entry["limit"] is not None and abs(entry["limit"] - own) < 0.25 * (hi - level.setup.spec.baseline), entry
     assert all(min(p["by_bed_set"]) > 0 for p in entry["probes"] if not p.get("checked"))
     monkeypatch.setattr(ImpactLevel, "limit_bed_sets", 0)
