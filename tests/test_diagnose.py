@@ -655,6 +655,9 @@ def test_benchmark_scores_the_naming_target_on_the_cases_the_design_can_resolve(
     assert "beyond the design's detection limit: right 2/2" in format_confusion(summary)
     summary["design"] = {"detection": {"porosity": {"limit": None}, "soil_depth": {"limit": 1.7512}}}
     assert "limits: porosity none within the probes, soil_depth 1.751" in format_confusion(summary)
+    summary["design"]["detection"]["grain_shape"] = {"limit": 3.640205, "bed_sets": {"sets": 3},
+                                                     "level_beds": {"limit": 3.513815}}
+    assert "grain_shape 3.64 (on 3 independent bed sets; the level's own beds: 3.514)" in format_confusion(summary)
     rows[1]["predicted"], rows[1]["correct"] = "porosity", False                # one resolvable case misnamed
     assert not summarize(rows, "impact", 5)["scores"]["targets_met"]
 

@@ -640,7 +640,9 @@ def format_confusion(summary: dict) -> str:
     design = (summary.get("design") or {}).get("detection") or {}
     if design:
         lines.append("the design's detection limits: " + ", ".join(
-            f"{k} {v['limit']:.4g}" if v.get("limit") is not None else f"{k} none within the probes"
+            (f"{k} {v['limit']:.4g}" if v.get("limit") is not None else f"{k} none within the probes")
+            + (f" (on {v['bed_sets']['sets']} independent bed sets; the level's own beds: "
+               f"{v['level_beds']['limit']:.4g})" if v.get("bed_sets") and v.get("level_beds") else "")
             for k, v in design.items()))
     if s.get("effect_scored_on") == "resolvable":
         lines.append(f"effect cases drawn beyond the design's detection limit: right {s['effect_resolvable_correct']}/"
