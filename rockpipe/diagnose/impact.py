@@ -906,7 +906,7 @@ class ImpactLevel:
         level's beds is measured again on :attr:`limit_bed_sets` independent sets of beds: each probe's
         shift is simulated on every set against the described set-up on the same set, the shifts are
         averaged, and the expected z is that of the strongest of the mechanism's (fixed) tests
-        (:meth:`_expected_z_at`). The limit reported is the one through these; the level's own probes
+        (:meth:`_probe_on_bed_sets`). The limit reported is the one through these; the level's own probes
         and limit are kept under ``level_beds``.
 
         Returns ``{mechanism: {"parameter", "units", "baseline", "limit" (None: not reached within the
@@ -959,7 +959,7 @@ class ImpactLevel:
     def _probe_on_bed_sets(self, cand, value: float, seed: int, weights: dict, test_sd: dict) -> dict:
         """A probe entry of :meth:`detection_limits` measured on the independent bed sets.
 
-        ``expected_z`` is that of their mean shift (:meth:`_expected_z_at` with ``bed_sets``);
+        ``expected_z`` is that of their mean shift along the strongest of ``cand``'s fixed tests;
         ``by_bed_set`` the strongest test's z on each set alone, which shows how much one set of beds
         decides.
         """
@@ -1028,7 +1028,7 @@ class ImpactLevel:
         ``z_needed``. A check between two values that both expect some z is placed where log z
         interpolates to ``z_needed`` (it converges on a late response, where the straight line creeps);
         the limit reported stays the straight-line one through every probe and check. With ``bed_sets``
-        the checks are simulated on the independent bed sets (:meth:`_expected_z_at`).
+        the checks are simulated on the independent bed sets (:meth:`_probe_on_bed_sets`).
         """
         probes, base = entry["probes"], entry["baseline"]
         k = [c.mechanism for c in self.candidates()].index(cand.mechanism)
@@ -1066,19 +1066,15 @@ class ImpactLevel:
                 break
         return limit
 
-    def _expected_z_at(self, cand, value: float, seed: int, weights: dict, test_sd: dict,
-                       bed_sets: bool = False) -> float:
+    def _expected_z_at(self, cand, value: float, seed: int, weights: dict, test_sd: dict) -> float:
         """Expected z of the strongest of ``cand``'s directional tests, were the recordings at ``value`` [-].
 
         The shift of the component means from the reference baseline (seed :data:`SIGNATURE_BASE_SEED`,
         as the probes) to a simulation at ``value``, weighed by each of the mechanism's fixed test
         directions and divided by that test's standard deviation: a fixed direction's weighted shift is
         unbiased by the simulation's noise, so no correction is needed (unlike a probe's own direction,
-        :func:`rockpipe.diagnose.locate.directional_expected_z`). With ``bed_sets``, the mean of the
-        shifts on the independent bed sets (:meth:`_bed_set_shifts`) instead of the level's beds.
+        :func:`rockpipe.diagnose.locate.directional_expected_z`).
         """
-        if bed_sets:
-            return self._strongest_z(cand, np.mean(self._bed_set_shifts(cand, value, seed), axis=0), weights, test_sd)
         keys = [c.key for c in self._base_components()]
         ref = self._component_means(self.simulate(None, None, SIGNATURE_BASE_SEED), keys)
         shift = np.nan_to_num(self._component_means(self.simulate(cand, float(value), seed), keys) - ref)
